@@ -1,0 +1,59 @@
+"""The ``blinr`` command line: each sub-command lives in its own module under ``blinr.commands``.
+
+A command module defines ``register(subparsers)`` which adds its parser and sets
+``func`` (called with the parsed namespace, returns an exit code). Modules import heavy
+libraries (torch, bpy) inside their functions, so ``blinr --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from blinr import __version__
+
+COMMAND_MODULES = [
+    "blinr.commands.demo",
+    "blinr.commands.prior",
+    "blinr.commands.detections",
+    "blinr.commands.track",
+    "blinr.commands.eval",
+    "blinr.commands.synth",
+    "blinr.commands.blender",
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="blinr", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"blinr {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:  # command not built yet
+                continue
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted; rerun the same command to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

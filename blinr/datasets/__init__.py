@@ -1,0 +1,1 @@
+"""Dataset readers and writers (nuScenes, KITTI, blinr's own sequence format)."""

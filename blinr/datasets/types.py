@@ -1,0 +1,59 @@
+"""The dataset-neutral sequence model every reader produces (frames, cameras, ground truth,
+detections). Boxes are BOX7 in the world frame (:mod:`blinr.frames`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from blinr.scene import Camera
+
+
+@dataclass
+class Annotation:
+    """A ground-truth box: BOX7 in the world, class label, instance (track) id, lidar+radar
+    point count (-1 if unknown) and a visibility level (dataset-specific, -1 if unknown)."""
+
+    box: np.ndarray
+    label: str
+    instance_id: str
+    num_pts: int = -1
+    visibility: int = -1
+
+
+@dataclass
+class Detection:
+    """A 3D detection: BOX7 in the world, confidence, class label; ``velocity`` (vx, vy) if known."""
+
+    box: np.ndarray
+    score: float
+    label: str
+    velocity: np.ndarray | None = None
+
+
+@dataclass
+class Frame:
+    """One time step: index in the sequence, timestamp (seconds), dataset token (nuScenes
+    sample token, KITTI frame number as string), cameras, ego pose and ground truth."""
+
+    index: int
+    timestamp: float
+    token: str
+    cameras: list[Camera] = field(default_factory=list)
+    T_ego_to_world: np.ndarray = field(default_factory=lambda: np.eye(4))
+    annotations: list[Annotation] = field(default_factory=list)
+
+
+@dataclass
+class Sequence:
+    """Frames in time order (strictly increasing timestamps)."""
+
+    name: str
+    frames: list[Frame]
+
+    def __post_init__(self) -> None:
+        ts = [f.timestamp for f in self.frames]
+        for a, b, f in zip(ts, ts[1:], self.frames[1:], strict=False):
+            if not b > a:
+                raise ValueError(f"sequence {self.name!r}: timestamps not strictly increasing at frame {f.index} ({a} -> {b})")

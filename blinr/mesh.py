@@ -1,0 +1,44 @@
+"""In-memory textured triangle mesh: what the prior exports and the Blender layer imports."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class TexturedMesh:
+    """A triangle mesh with one UV set and one texture image.
+
+    ``vertices`` (V, 3) float32 in the object's canonical frame (x forward, z up, metres or
+    normalised units as the producer documents); ``faces`` (F, 3) int32 indices into
+    ``vertices``; ``uvs`` (V, 2) float32 in [0, 1] with v up (OpenGL/Blender convention),
+    one per vertex (seams are split vertices); ``texture`` (H, W, 3) uint8 RGB, row 0 at the top.
+    ``vertex_colors`` (V, 3) float32 in [0, 1] is optional.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    uvs: np.ndarray | None = None
+    texture: np.ndarray | None = None
+    vertex_colors: np.ndarray | None = None
+    name: str = "mesh"
+
+    def __post_init__(self) -> None:
+        self.vertices = np.asarray(self.vertices, dtype=np.float32)
+        self.faces = np.asarray(self.faces, dtype=np.int32)
+        if self.vertices.ndim != 2 or self.vertices.shape[1] != 3:
+            raise ValueError(f"{self.name}: vertices must be (V, 3), got {self.vertices.shape}")
+        if self.faces.ndim != 2 or self.faces.shape[1] != 3:
+            raise ValueError(f"{self.name}: faces must be (F, 3), got {self.faces.shape}")
+        if len(self.faces) and (self.faces.min() < 0 or self.faces.max() >= len(self.vertices)):
+            raise ValueError(f"{self.name}: face index out of range [0, {len(self.vertices)})")
+        if self.uvs is not None:
+            self.uvs = np.asarray(self.uvs, dtype=np.float32)
+            if self.uvs.shape != (len(self.vertices), 2):
+                raise ValueError(f"{self.name}: uvs must be (V, 2) = ({len(self.vertices)}, 2), got {self.uvs.shape}")
+        if self.texture is not None:
+            self.texture = np.asarray(self.texture)
+            if self.texture.ndim != 3 or self.texture.shape[2] != 3 or self.texture.dtype != np.uint8:
+                raise ValueError(f"{self.name}: texture must be (H, W, 3) uint8, got {self.texture.shape} {self.texture.dtype}")
