@@ -1,0 +1,83 @@
+"""Overlays for people: track-coloured 3D boxes drawn over camera images, and MP4 writing.
+
+Boxes are BOX7 in the world; cameras are :class:`blinr.scene.Camera` (OpenCV frame).
+"""
+
+from __future__ import annotations
+
+import colorsys
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from blinr.frames import box7_corners, transform_points
+from blinr.io import atomic_write_bytes
+from blinr.scene import Camera
+
+BOX_EDGES = [(0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7)]
+
+
+def track_colour(track_id: int) -> tuple[int, int, int]:
+    """A stable, distinct RGB colour (0-255) for a track id (golden-ratio hue walk)."""
+    h = (int(track_id) * 0.618033988749895) % 1.0
+    r, g, b = colorsys.hsv_to_rgb(h, 0.85, 1.0)
+    return int(r * 255), int(g * 255), int(b * 255)
+
+
+def draw_box(image: np.ndarray, camera: Camera, box: Sequence[float], colour: tuple[int, int, int], label: str = "",
+             thickness: int = 2, near: float = 0.1) -> np.ndarray:
+    """Draw one BOX7 as a wireframe on an RGB uint8 image (in place); edges behind the camera are clipped."""
+    corners = transform_points(camera.T_world_to_cam, box7_corners(np.asarray(box)[None])[0])
+    for a, b in BOX_EDGES:
+        pa, pb = corners[a].copy(), corners[b].copy()
+        if pa[2] < near and pb[2] < near:
+            continue
+        if pa[2] < near or pb[2] < near:  # clip the segment to the near plane
+            t = (near - pa[2]) / (pb[2] - pa[2])
+            q = pa + t * (pb - pa)
+            pa, pb = (q, pb) if pa[2] < near else (pa, q)
+        ua = camera.K @ pa
+        ub = camera.K @ pb
+        p0 = (int(round(ua[0] / ua[2])), int(round(ua[1] / ua[2])))
+        p1 = (int(round(ub[0] / ub[2])), int(round(ub[1] / ub[2])))
+        cv2.line(image, p0, p1, colour, thickness, cv2.LINE_AA)
+    if label:
+        top = corners[4:][corners[4:, 2] > near]
+        if len(top):
+            uv = (camera.K @ top.T).T
+            uv = uv[:, :2] / uv[:, 2:3]
+            x, y = int(uv[:, 0].min()), int(uv[:, 1].min()) - 4
+            cv2.putText(image, label, (x, max(y, 12)), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour, 1, cv2.LINE_AA)
+    return image
+
+
+def draw_tracks(image: np.ndarray, camera: Camera, tracks: Iterable[tuple[int, Sequence[float]]]) -> np.ndarray:
+    """Copy of ``image`` with every ``(track_id, box)`` drawn in its track colour and labelled with its id."""
+    out = np.ascontiguousarray(image.copy())
+    for track_id, box in tracks:
+        draw_box(out, camera, box, track_colour(track_id), label=str(track_id))
+    return out
+
+
+def write_mp4(frames: Sequence[np.ndarray], path: str | Path, fps: float = 5.0) -> Path:
+    """Write RGB uint8 frames (all the same size) as an MP4 (mp4v), atomically."""
+    path = Path(path)
+    if not frames:
+        raise ValueError(f"{path}: no frames to write")
+    h, w = frames[0].shape[:2]
+    tmp = path.with_name(f".{path.stem}.tmp.mp4")
+    writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+    if not writer.isOpened():
+        raise RuntimeError(f"{path}: OpenCV could not open an MP4 writer")
+    try:
+        for f in frames:
+            if f.shape[:2] != (h, w):
+                raise ValueError(f"{path}: frame size {f.shape[:2]} differs from the first frame's {(h, w)}")
+            writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    finally:
+        writer.release()
+    data = tmp.read_bytes()
+    tmp.unlink()
+    return atomic_write_bytes(path, data)
