@@ -1,0 +1,153 @@
+"""TexturedMesh (numpy) -> Blender mesh object, built straight from arrays: ``from_pydata`` for
+geometry, ``foreach_set`` for UVs and vertex colours, ``images.new`` + ``pixels.foreach_set`` +
+``pack()`` for the texture, so a saved .blend carries everything."""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+
+from blinr.blender.util import BlenderInputError
+from blinr.mesh import TexturedMesh
+
+
+def check_mesh(mesh: TexturedMesh, *, require_uvs: bool = False) -> None:
+    """Raise :class:`BlenderInputError` for meshes Blender cannot show as given."""
+    if len(mesh.faces) == 0:
+        raise BlenderInputError(f"mesh {mesh.name!r} has no faces")
+    if mesh.texture is not None and mesh.uvs is None:
+        raise BlenderInputError(f"mesh {mesh.name!r} has a texture but no UVs: cannot map it (export UVs or drop the texture)")
+    if require_uvs and mesh.uvs is None:
+        raise BlenderInputError(f"mesh {mesh.name!r} has no UVs")
+    if not np.isfinite(mesh.vertices).all():
+        raise BlenderInputError(f"mesh {mesh.name!r} has non-finite vertices")
+
+
+def image_from_array(name: str, rgb: np.ndarray, *, pack: bool = True):
+    """A Blender image from an (H, W, 3|4) uint8 or float array with row 0 at the top."""
+    import bpy
+
+    arr = np.asarray(rgb)
+    if arr.dtype == np.uint8:
+        arr = arr.astype(np.float32) / 255.0
+    arr = arr.astype(np.float32)
+    h, w = arr.shape[:2]
+    if arr.shape[2] == 3:
+        arr = np.concatenate([arr, np.ones((h, w, 1), np.float32)], axis=2)
+    img = bpy.data.images.new(name, width=w, height=h, alpha=False)
+    img.pixels.foreach_set(np.ascontiguousarray(arr[::-1]).ravel())  # Blender rows start at the bottom
+    img.update()
+    if pack:
+        img.pack()
+    return img
+
+
+def _material(name: str, *, image=None, vertex_colors: bool = False, color=(0.6, 0.6, 0.6, 1.0), roughness: float = 0.6):
+    import bpy
+
+    mat = bpy.data.materials.new(name)
+    if mat.node_tree is None:  # Blender < 5.0
+        mat.use_nodes = True
+    nt = mat.node_tree
+    bsdf = next(n for n in nt.nodes if n.type == "BSDF_PRINCIPLED")
+    bsdf.inputs["Roughness"].default_value = roughness
+    bsdf.inputs["Base Color"].default_value = color
+    if image is not None:
+        tex = nt.nodes.new("ShaderNodeTexImage")
+        tex.image = image
+        tex.interpolation = "Linear"
+        nt.links.new(tex.outputs["Color"], bsdf.inputs["Base Color"])
+    elif vertex_colors:
+        attr = nt.nodes.new("ShaderNodeAttribute")
+        attr.attribute_name = "Col"
+        nt.links.new(attr.outputs["Color"], bsdf.inputs["Base Color"])
+    mat.diffuse_color = color
+    return mat
+
+
+def flat_material(name: str, color, *, emission: float = 0.0, roughness: float = 0.6):
+    """A plain Principled material of RGBA ``color`` (optionally glowing, for labels/wireframes)."""
+    mat = _material(name, color=tuple(color), roughness=roughness)
+    if emission > 0:
+        bsdf = next(n for n in mat.node_tree.nodes if n.type == "BSDF_PRINCIPLED")
+        bsdf.inputs["Emission Color"].default_value = tuple(color)
+        bsdf.inputs["Emission Strength"].default_value = emission
+    return mat
+
+
+def mesh_data_from_numpy(mesh: TexturedMesh, name: str | None = None, *, require_uvs: bool = False):
+    """Blender mesh datablock of ``mesh`` with its UV layer, vertex colours ('Col') and a material
+    (image texture when ``mesh.texture`` is set, vertex colours when only those are, grey else)."""
+    import bpy
+
+    check_mesh(mesh, require_uvs=require_uvs)
+    name = name or mesh.name
+    me = bpy.data.meshes.new(name)
+    me.from_pydata(mesh.vertices.astype(float).tolist(), [], mesh.faces.tolist())
+    loop_verts = mesh.faces.reshape(-1)
+    if mesh.uvs is not None:
+        uv = me.uv_layers.new(name="UVMap")
+        uv.data.foreach_set("uv", np.ascontiguousarray(mesh.uvs[loop_verts], dtype=np.float32).ravel())
+    if mesh.vertex_colors is not None:
+        col = me.color_attributes.new("Col", "FLOAT_COLOR", "POINT")
+        rgba = np.concatenate([mesh.vertex_colors, np.ones((len(mesh.vertices), 1), np.float32)], axis=1)
+        col.data.foreach_set("color", np.ascontiguousarray(rgba, dtype=np.float32).ravel())
+    me.validate(verbose=False)
+    me.update()
+    if mesh.texture is not None:
+        img = image_from_array(f"{name}_texture", mesh.texture)
+        mat = _material(f"{name}_material", image=img)
+    elif mesh.vertex_colors is not None:
+        mat = _material(f"{name}_material", vertex_colors=True)
+    else:
+        print(f"blinr: warning: mesh {name!r} has neither a texture nor vertex colours; using grey", file=sys.stderr)
+        mat = _material(f"{name}_material")
+    me.materials.append(mat)
+    return me
+
+
+def mesh_object_from_numpy(mesh: TexturedMesh, name: str | None = None, *, collection=None, parent=None,
+                           pass_index: int = 0, require_uvs: bool = False):
+    """A Blender mesh object of ``mesh`` linked into ``collection`` (default: the scene's), parented
+    to ``parent`` (keeping the mesh in the parent's local frame) with ``pass_index`` for masks."""
+    import bpy
+
+    me = mesh_data_from_numpy(mesh, name, require_uvs=require_uvs)
+    ob = bpy.data.objects.new(name or mesh.name, me)
+    (collection or bpy.context.scene.collection).objects.link(ob)
+    if parent is not None:
+        ob.parent = parent
+    ob.pass_index = int(pass_index)
+    return ob
+
+
+def box_mesh(name: str = "box", size=(1.0, 1.0, 1.0)) -> TexturedMesh:
+    """A closed axis-aligned box centred at the origin (canonical frame)."""
+    sx, sy, sz = (0.5 * float(s) for s in size)
+    v = np.array([[x, y, z] for z in (-sz, sz) for y in (-sy, sy) for x in (-sx, sx)], np.float32)
+    f = np.array([[0, 2, 3], [0, 3, 1], [4, 5, 7], [4, 7, 6], [0, 1, 5], [0, 5, 4],
+                  [2, 6, 7], [2, 7, 3], [0, 4, 6], [0, 6, 2], [1, 3, 7], [1, 7, 5]], np.int32)
+    return TexturedMesh(v, f, name=name)
+
+
+def wireframe_box_object(name: str, *, collection=None, parent=None, thickness: float = 0.04, material=None):
+    """A unit-cube edge cage (12 edges, rendered through a Wireframe modifier) for box replays."""
+    import bpy
+
+    me = bpy.data.meshes.new(name)
+    v = [(x, y, z) for z in (-0.5, 0.5) for y in (-0.5, 0.5) for x in (-0.5, 0.5)]
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    me.from_pydata(v, [], quads)
+    me.update()
+    ob = bpy.data.objects.new(name, me)
+    (collection or bpy.context.scene.collection).objects.link(ob)
+    if parent is not None:
+        ob.parent = parent
+    mod = ob.modifiers.new("wire", "WIREFRAME")
+    mod.thickness = thickness
+    mod.use_relative_offset = False
+    mod.use_even_offset = False
+    if material is not None:
+        me.materials.append(material)
+    return ob

@@ -1,0 +1,44 @@
+"""Helpers shared by the Blender jobs (bpy-free at import time)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+
+class BlenderInputError(ValueError):
+    """Bad input for a Blender job (missing run-folder files, a mesh without UVs, a camera with
+    zero focal length ...): the message says what and where; callers report it and go on."""
+
+
+def script_args(argv: list[str] | None = None) -> list[str]:
+    """The job's own arguments: after ``--`` when present (``blender -b --python S -- ARGS``),
+    else everything after the program name (``python -m blinr.blender.JOB ARGS``)."""
+    argv = list(sys.argv if argv is None else argv)
+    if "--" in argv:
+        return argv[argv.index("--") + 1 :]
+    return argv[1:]
+
+
+def ensure_repo_on_path() -> None:
+    """Inside a Blender binary, make ``import blinr`` work when the script is run from a checkout."""
+    root = Path(__file__).resolve().parents[2]
+    if str(root) not in sys.path:
+        sys.path.insert(0, str(root))
+
+
+def reset_blender() -> None:
+    """Empty the bpy session (``read_factory_settings(use_empty=True)``)."""
+    import bpy
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+
+
+def run_job(main, argv: list[str] | None = None) -> int:
+    """Run a job's ``main(args)`` and turn bad input into one line on stderr and exit code 2,
+    so a Blender session that ran the script keeps going."""
+    try:
+        return int(main(script_args(argv)) or 0)
+    except BlenderInputError as exc:
+        print(f"blinr: error: {exc}", file=sys.stderr)
+        return 2

@@ -1,0 +1,172 @@
+"""Blender layer: camera conversion, mesh import, scene graph, Cycles passes (tiny renders)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.blender
+bpy = pytest.importorskip("bpy")
+
+from blinr.blender.camera import blender_project, camera_settings, opencv_to_blender_camera  # noqa: E402
+from blinr.blender.exr import read_exr  # noqa: E402
+from blinr.blender.mesh import box_mesh, mesh_object_from_numpy  # noqa: E402
+from blinr.blender.render import render_passes  # noqa: E402
+from blinr.blender.scene import add_lighting, build_scene  # noqa: E402
+from blinr.blender.util import BlenderInputError, reset_blender, script_args  # noqa: E402
+from blinr.frames import project_points, transform_points  # noqa: E402
+from blinr.mesh import TexturedMesh  # noqa: E402
+from blinr.scene import Camera, Scene, SceneObject  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def fresh_blender():
+    reset_blender()
+    yield
+    reset_blender()
+
+
+def look_at(eye, target, up=(0, 0, 1)) -> np.ndarray:
+    """OpenCV T_world_to_cam of a camera at ``eye`` looking at ``target``."""
+    eye, target, up = (np.asarray(v, float) for v in (eye, target, up))
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = -R @ eye
+    return T
+
+
+@pytest.mark.parametrize("fy_ratio,size", [(1.0, (64, 48)), (1.1, (64, 48)), (0.9, (48, 64))])
+def test_camera_projection_matches_opencv(fy_ratio, size):
+    rng = np.random.default_rng(0)
+    W, H = size
+    K = np.array([[55.0, 0, 29.3], [0, 55.0 * fy_ratio, 26.1], [0, 0, 1]])
+    T = look_at((3.0, -7.0, 2.0), (0.5, 1.0, 0.4))
+    cam = opencv_to_blender_camera(K, T, W, H, name="c")
+    pts_cam = np.stack([rng.uniform(-2, 2, 50), rng.uniform(-1.5, 1.5, 50), rng.uniform(3, 20, 50)], -1)
+    pts = transform_points(np.linalg.inv(T), pts_cam)
+    bpy.context.view_layer.update()
+    ours, depth = blender_project(bpy.context.scene, cam, pts)
+    ref, zref = project_points(K, T, pts)
+    assert np.abs(ours - ref).max() < 0.05
+    assert np.abs(depth - zref).max() < 1e-4
+
+
+def test_camera_rejects_zero_focal_length():
+    K = np.array([[0.0, 0, 32], [0, 0.0, 24], [0, 0, 1]])
+    with pytest.raises(BlenderInputError, match="focal length"):
+        opencv_to_blender_camera(K, np.eye(4), 64, 48)
+    with pytest.raises(BlenderInputError, match="size"):
+        camera_settings(np.diag([50.0, 50.0, 1.0]), 0, 48)
+    assert bpy.context.scene is not None  # Blender keeps going
+
+
+def test_mesh_from_numpy_uvs_and_packed_texture():
+    m = box_mesh("b", (1, 1, 1))
+    uv = np.random.default_rng(1).random((8, 2)).astype(np.float32)
+    tex = np.zeros((4, 8, 3), np.uint8)
+    tex[0] = (255, 0, 0)  # top row red
+    ob = mesh_object_from_numpy(TexturedMesh(m.vertices, m.faces, uvs=uv, texture=tex, name="b"), pass_index=7)
+    me = ob.data
+    assert len(me.vertices) == 8 and len(me.polygons) == 12 and ob.pass_index == 7
+    got = np.zeros(len(me.loops) * 2, np.float32)
+    me.uv_layers[0].data.foreach_get("uv", got)
+    assert np.allclose(got.reshape(-1, 2), uv[m.faces.reshape(-1)])
+    img = next(n for n in me.materials[0].node_tree.nodes if n.type == "TEX_IMAGE").image
+    assert img.packed_file is not None and tuple(img.size) == (8, 4)
+    px = np.zeros(8 * 4 * 4, np.float32)
+    img.pixels.foreach_get(px)
+    assert np.allclose(px.reshape(4, 8, 4)[-1, :, :3], (1, 0, 0))  # Blender's last row = our top row
+
+
+def test_mesh_with_texture_but_no_uvs_is_a_clear_error():
+    m = box_mesh("nouv")
+    bad = TexturedMesh(m.vertices, m.faces, texture=np.zeros((2, 2, 3), np.uint8), name="nouv")
+    with pytest.raises(BlenderInputError, match="no UVs"):
+        mesh_object_from_numpy(bad)
+
+
+def _box_scene(W=64, H=48):
+    K = np.array([[60.0, 0, (W - 1) / 2 + 1.3], [0, 60.0, (H - 1) / 2 - 0.7], [0, 0, 1]])
+    cam = Camera("front", K, look_at((0.0, -9.0, 1.6), (0.0, 0.0, 0.7)), W, H)
+    objs = [
+        SceneObject(0, [-1.2, 0.0, 0.75, 4.0, 1.8, 1.5, 0.4], scale=1.0, mesh=box_mesh("a", (4.0, 1.8, 1.5))),
+        SceneObject(1, [2.5, 3.0, 0.75, 4.0, 1.8, 1.5, -0.3], scale=2.0, mesh=box_mesh("b", (2.0, 0.9, 0.75))),
+    ]
+    return Scene(0, 0.0, [cam], objs)
+
+
+def test_cycles_passes_mask_and_depth():
+    sc = _box_scene()
+    built = build_scene(sc)
+    add_lighting()
+    assert set(built.empties) == {("object", 0, 0), ("object", 0, 1)}
+    r = render_passes(samples=4, seed=0)
+    assert r.rgb.shape == (48, 64, 3) and r.object_index.shape == (48, 64)
+    assert set(np.unique(r.object_index)) == {0, 1, 2}
+    # depth: finite exactly on objects, and the front face of object 0 at a plausible distance
+    assert np.isinf(r.depth[r.object_index == 0]).all()
+    assert np.isfinite(r.depth[r.object_index > 0]).all()
+    cam = sc.cameras[0]
+    centre_depth = transform_points(cam.T_world_to_cam, sc.objects[0].box[None, :3])[0, 2]
+    d0 = r.depth[r.object_index == 1]
+    assert centre_depth - 3 < np.median(d0) < centre_depth
+    # masks: projected centroid of each box lies inside its mask's bounding box
+    for obj in sc.objects:
+        pix, _ = project_points(cam.K, cam.T_world_to_cam, obj.box[None, :3])
+        u, v = pix[0]
+        ys, xs = np.nonzero(r.mask(obj.object_id + 1))
+        assert xs.min() - 1 <= u <= xs.max() + 1 and ys.min() - 1 <= v <= ys.max() + 1
+    # seeded: bit-identical rerun
+    r2 = render_passes(samples=4, seed=0)
+    assert np.array_equal(r.rgb, r2.rgb)
+
+
+def test_exr_reader_roundtrip_codecs(tmp_path):
+    build_scene(_box_scene(32, 24))
+    sc = bpy.context.scene
+    sc.render.engine = "CYCLES"
+    sc.cycles.samples = 1
+    sc.view_layers[0].use_pass_z = True
+    for codec in ("NONE", "ZIP", "ZIPS"):
+        ims = sc.render.image_settings
+        ims.media_type = "MULTI_LAYER_IMAGE"
+        ims.file_format = "OPEN_EXR_MULTILAYER"
+        ims.exr_codec = codec
+        ims.color_depth = "16" if codec == "ZIPS" else "32"
+        sc.render.filepath = str(tmp_path / f"{codec}.exr")
+        bpy.ops.render.render(write_still=True)
+    chans = [read_exr(tmp_path / f"{c}.exr") for c in ("NONE", "ZIP", "ZIPS")]
+    assert np.array_equal(chans[0]["ViewLayer.Depth.Z"], chans[1]["ViewLayer.Depth.Z"])
+    assert np.allclose(chans[0]["ViewLayer.Combined.R"], chans[2]["ViewLayer.Combined.R"], atol=2e-3)
+
+
+def test_run_scene_keyframes_tracks():
+    sc0, sc1 = _box_scene(), _box_scene()
+    sc1.frame_index, sc1.timestamp = 1, 0.5
+    for i, s in enumerate((sc0, sc1)):
+        for o in s.objects:
+            o.track_id = 10 + o.object_id
+            o.box = o.box + np.array([i * 1.0, 0, 0, 0, 0, 0, 0])
+    sc1.objects[1].mesh = None  # keeps showing the frame-0 mesh
+    built = build_scene([sc0, sc1], boxes=True)
+    assert set(built.empties) == {10, 11}
+    assert "track_0010" in bpy.data.collections
+    e = built.empties[10]
+    sc = bpy.context.scene
+    sc.frame_set(1)
+    assert abs(e.matrix_world.translation.x - (-0.2)) < 1e-5
+    assert bpy.context.scene.render.fps == 2
+    m0, m1 = built.meshes[10]
+    assert m0.hide_render and not m1.hide_render
+    assert not built.meshes[11][0].hide_render
+
+
+def test_script_args():
+    assert script_args(["blender", "-b", "--python", "x.py", "--", "--a", "1"]) == ["--a", "1"]
+    assert script_args(["x.py", "--a", "1"]) == ["--a", "1"]
