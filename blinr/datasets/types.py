@@ -13,23 +13,29 @@ from blinr.scene import Camera
 @dataclass
 class Annotation:
     """A ground-truth box: BOX7 in the world, class label, instance (track) id, lidar+radar
-    point count (-1 if unknown) and a visibility level (dataset-specific, -1 if unknown)."""
+    point count (-1 if unknown) and a visibility level (dataset-specific, -1 if unknown).
+
+    ``label`` is the benchmark class (nuScenes detection/tracking name such as ``"car"``, KITTI
+    type such as ``"Car"``); ``category`` the dataset's full category (``"vehicle.car"``), or ""."""
 
     box: np.ndarray
     label: str
     instance_id: str
     num_pts: int = -1
     visibility: int = -1
+    category: str = ""
 
 
 @dataclass
 class Detection:
-    """A 3D detection: BOX7 in the world, confidence, class label; ``velocity`` (vx, vy) if known."""
+    """A 3D detection: BOX7 in the world, confidence, class label; ``velocity`` (vx, vy) if known;
+    ``camera``: the camera it was detected in (monocular detectors), if known."""
 
     box: np.ndarray
     score: float
     label: str
     velocity: np.ndarray | None = None
+    camera: str | None = None
 
 
 @dataclass

@@ -1,0 +1,1 @@
+"""Detections: loading detection-results files and the monocular-detector simulator."""

@@ -1,0 +1,168 @@
+"""nuScenes detection-results JSON: reading (validated against a sequence) and writing.
+
+Format (nuScenes detection submission): ``{"meta": {...}, "results": {sample_token: [{"sample_token",
+"translation" [x, y, z] (global), "size" [w, l, h], "rotation" [w, x, y, z], "velocity" [vx, vy],
+"detection_name", "detection_score", "attribute_name"}]}}``.
+
+Validation (errors name the file and the field):
+
+- a token that is no sample of the sequence: if no token at all belongs to the sequence the file
+  is for another scene (error); if the database knows it (another scene of a full database) it is
+  skipped with a log line; otherwise it is an unknown sample token (error);
+- non-finite or malformed numbers, non-positive sizes, a zero quaternion: error;
+- samples of the sequence without an entry, or with an empty list: empty frames (logged).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from blinr.datasets.types import Detection, Sequence
+from blinr.frames import box7_from_nuscenes, nuscenes_from_box7
+from blinr.io import atomic_write_json
+
+log = logging.getLogger(__name__)
+
+
+class DetectionFileError(ValueError):
+    """A detection-results file that cannot be used as given."""
+
+
+def _numbers(path, where: str, field: str, value: Any, n: int) -> list[float]:
+    if not isinstance(value, (list, tuple)) or len(value) != n:
+        raise DetectionFileError(f"{path}: {where}: field '{field}' must be a list of {n} numbers, got {value!r}")
+    try:
+        out = [float(v) for v in value]
+    except (TypeError, ValueError):
+        raise DetectionFileError(f"{path}: {where}: field '{field}' must be numbers, got {value!r}") from None
+    if not all(math.isfinite(v) for v in out):
+        raise DetectionFileError(f"{path}: {where}: field '{field}' is not finite: {value!r}")
+    return out
+
+
+def parse_detection(path, where: str, d: Any) -> Detection:
+    """One detection-results entry -> :class:`Detection` (validated)."""
+    if not isinstance(d, dict):
+        raise DetectionFileError(f"{path}: {where}: expected an object, got {type(d).__name__}")
+    for key in ("translation", "size", "rotation", "detection_name", "detection_score"):
+        if key not in d:
+            raise DetectionFileError(f"{path}: {where}: field '{key}' missing")
+    t = _numbers(path, where, "translation", d["translation"], 3)
+    s = _numbers(path, where, "size", d["size"], 3)
+    if min(s) <= 0:
+        raise DetectionFileError(f"{path}: {where}: field 'size' must be positive, got {s}")
+    r = _numbers(path, where, "rotation", d["rotation"], 4)
+    if sum(v * v for v in r) < 1e-12:
+        raise DetectionFileError(f"{path}: {where}: field 'rotation' is a zero quaternion")
+    try:
+        score = float(d["detection_score"])
+    except (TypeError, ValueError):
+        raise DetectionFileError(
+            f"{path}: {where}: field 'detection_score' must be a number, got {d['detection_score']!r}"
+        ) from None
+    if not math.isfinite(score):
+        raise DetectionFileError(f"{path}: {where}: field 'detection_score' is not finite")
+    vel = d.get("velocity")
+    velocity = None
+    if vel is not None:
+        v = _numbers(path, where, "velocity", list(vel)[:2], 2) if isinstance(vel, (list, tuple)) and len(vel) >= 2 else None
+        if v is None:
+            raise DetectionFileError(f"{path}: {where}: field 'velocity' must be [vx, vy], got {vel!r}")
+        velocity = np.asarray(v)
+    name = d["detection_name"]
+    if not isinstance(name, str) or not name:
+        raise DetectionFileError(f"{path}: {where}: field 'detection_name' must be a non-empty string")
+    return Detection(box=box7_from_nuscenes(t, s, r), score=score, label=name, velocity=velocity, camera=d.get("camera"))
+
+
+def read_detection_results(
+    path: str | os.PathLike,
+    sequence: Sequence,
+    known_token: Callable[[str], bool] | None = None,
+) -> tuple[list[list[Detection]], dict[str, Any]]:
+    """Read a detection-results file for ``sequence``; returns (detections per frame, meta).
+
+    ``known_token(token)`` tells whether a token not in the sequence is a sample of the database
+    (then it is skipped); without it every such token is an error.
+    """
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: detections file not found") from None
+    except json.JSONDecodeError as exc:
+        raise DetectionFileError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("results"), dict):
+        raise DetectionFileError(f"{path}: field 'results' missing or not an object of sample_token -> list of detections")
+    results: dict[str, Any] = data["results"]
+    meta = data.get("meta") if isinstance(data.get("meta"), dict) else {}
+    index = {f.token: i for i, f in enumerate(sequence.frames)}
+    in_seq = [t for t in results if t in index]
+    others = [t for t in results if t not in index]
+    if results and not in_seq:
+        raise DetectionFileError(
+            f"{path}: field 'results': none of its {len(results)} sample tokens belongs to sequence {sequence.name!r} "
+            f"(first: {next(iter(results))!r}); is this a detections file for another scene?"
+        )
+    unknown = [t for t in others if known_token is None or not known_token(t)]
+    if unknown:
+        raise DetectionFileError(
+            f"{path}: field 'results': {len(unknown)} unknown sample token(s), e.g. {unknown[0]!r} (not in {sequence.name!r})"
+        )
+    if others:
+        log.info("%s: %d sample(s) of other scenes skipped", path, len(others))
+    per_frame: list[list[Detection]] = [[] for _ in sequence.frames]
+    for tok in in_seq:
+        entries = results[tok]
+        if not isinstance(entries, list):
+            raise DetectionFileError(f"{path}: results[{tok!r}] must be a list, got {type(entries).__name__}")
+        dets = []
+        for j, d in enumerate(entries):
+            where = f"results[{tok!r}][{j}]"
+            if isinstance(d, dict) and d.get("sample_token", tok) != tok:
+                raise DetectionFileError(f"{path}: {where}: field 'sample_token' {d['sample_token']!r} differs from its key")
+            dets.append(parse_detection(path, where, d))
+        per_frame[index[tok]] = dets
+    missing = [f.index for f in sequence.frames if f.token not in results]
+    if missing:
+        log.warning(
+            "%s: %d sample(s) of %s have no entry (frames %s); treated as empty", path, len(missing), sequence.name, missing[:10]
+        )
+    return per_frame, meta
+
+
+def detection_json(sample_token: str, det: Detection) -> dict[str, Any]:
+    nb = nuscenes_from_box7(det.box)
+    out = {
+        "sample_token": sample_token,
+        "translation": nb["translation"],
+        "size": nb["size"],
+        "rotation": nb["rotation"],
+        "velocity": [0.0, 0.0] if det.velocity is None else [float(v) for v in det.velocity[:2]],
+        "detection_name": det.label,
+        "detection_score": float(det.score),
+        "attribute_name": "",
+    }
+    if det.camera is not None:
+        out["camera"] = det.camera
+    return out
+
+
+def write_detection_results(
+    path: str | os.PathLike, sequence: Sequence, per_frame: list[list[Detection]], meta: dict | None = None
+) -> Path:
+    """Write detections in the detection-results format (every sample gets an entry), atomically."""
+    if len(per_frame) != len(sequence.frames):
+        raise ValueError(f"{len(per_frame)} frames of detections for {len(sequence.frames)} samples")
+    base = {"use_camera": True, "use_lidar": False, "use_radar": False, "use_map": False, "use_external": False}
+    base.update(meta or {})
+    results = {f.token: [detection_json(f.token, d) for d in dets] for f, dets in zip(sequence.frames, per_frame, strict=True)}
+    return atomic_write_json(path, {"meta": base, "results": results})

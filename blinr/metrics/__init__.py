@@ -1,0 +1,1 @@
+"""Evaluation: nuScenes TrackingEvaluation wrapper (and KITTI / motmetrics helpers)."""

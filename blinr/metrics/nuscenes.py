@@ -1,0 +1,226 @@
+"""nuScenes tracking metrics through the devkit's own ``TrackingEvaluation`` (REFERENCE 5).
+
+``TrackingEval`` wants the full database and a predefined split, so this module does what its
+loader does and then calls ``nuscenes.eval.tracking.algo.TrackingEvaluation`` directly:
+
+1. ``config_factory('tracking_nips_2019')`` first (it sets the devkit's tracking class names);
+2. ground truth of every scene the results touch: boxes of tracking classes, dropping boxes with
+   zero lidar+radar points and boxes beyond the class range (bird's-eye distance to the ego);
+3. predictions: validated (known sample tokens, finite numbers, tracking names), filtered by class
+   range, each box given its track's mean score;
+4. both interpolated over missing frames (the devkit's ``interpolate_tracks``);
+5. AMOTA / AMOTP as means over the recall thresholds (NaN -> worst value), the CLEAR metrics at
+   the threshold of best MOTA (as ``TrackingEval`` does).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import logging
+import math
+import os
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+SUMMARY_KEYS = ("amota", "amotp", "mota", "motp", "recall", "ids", "fp", "fn", "tp", "gt", "frag", "mt", "ml")
+
+
+class ResultsFileError(ValueError):
+    pass
+
+
+def load_results(path: str | os.PathLike) -> dict[str, Any]:
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: results file not found") from None
+    except json.JSONDecodeError as exc:
+        raise ResultsFileError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("results"), dict):
+        raise ResultsFileError(f"{path}: field 'results' missing or not an object of sample_token -> list of boxes")
+    return data
+
+
+def _ego_poses(nusc, sample_token: str) -> np.ndarray:
+    sample = nusc.get("sample", sample_token)
+    sd = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
+    return np.asarray(nusc.get("ego_pose", sd["ego_pose_token"])["translation"], dtype=float)
+
+
+def _scene_samples(nusc, scene_token: str) -> list[dict]:
+    scene = nusc.get("scene", scene_token)
+    out, tok = [], scene["first_sample_token"]
+    while tok:
+        s = nusc.get("sample", tok)
+        out.append(s)
+        tok = s["next"]
+    return out
+
+
+def evaluate_tracking(
+    nusc,
+    results: dict[str, Any],
+    class_name: str = "car",
+    source: str = "results",
+    verbose: bool = False,
+) -> dict[str, Any]:
+    """Evaluate a tracking submission dict for ``class_name``; returns a dict of metrics
+    (``amota``, ``amotp``, ``mota``, ``motp``, ``recall``, ``ids``, ``fp``, ``fn``, ...)."""
+    from nuscenes.eval.common.config import config_factory
+    from nuscenes.eval.detection.utils import category_to_detection_name
+
+    cfg = config_factory("tracking_nips_2019")  # first: sets tracking_names in the devkit
+    from nuscenes.eval.tracking.algo import TrackingEvaluation
+    from nuscenes.eval.tracking.data_classes import TrackingBox, TrackingMetricData
+    from nuscenes.eval.tracking.loaders import interpolate_tracks
+
+    if class_name not in cfg.tracking_names:
+        raise ValueError(f"class {class_name!r} is not a nuScenes tracking class ({', '.join(cfg.tracking_names)})")
+    class_range = float(cfg.class_range[class_name])
+    preds = results.get("results")
+    if not isinstance(preds, dict):
+        raise ResultsFileError(f"{source}: field 'results' missing or not an object")
+
+    sample_tokens = set(nusc._token2ind["sample"].keys())
+    unknown = [t for t in preds if t not in sample_tokens]
+    if unknown:
+        raise ResultsFileError(f"{source}: field 'results': {len(unknown)} unknown sample token(s), e.g. {unknown[0]!r}")
+    scene_tokens = sorted({nusc.get("sample", t)["scene_token"] for t in preds})
+    if not scene_tokens:
+        raise ResultsFileError(f"{source}: field 'results' is empty")
+
+    def in_range(trans, ego) -> bool:
+        return math.hypot(trans[0] - ego[0], trans[1] - ego[1]) <= class_range
+
+    tracks_gt: dict[str, dict[int, list]] = {}
+    tracks_pred: dict[str, dict[int, list]] = {}
+    n_missing = 0
+    for sc in scene_tokens:
+        gt_sc: dict[int, list] = defaultdict(list)
+        pr_sc: dict[int, list] = defaultdict(list)
+        for s in _scene_samples(nusc, sc):
+            ts = s["timestamp"]
+            gt_sc[ts] = []
+            pr_sc[ts] = []
+            ego = _ego_poses(nusc, s["token"])
+            for atok in s["anns"]:
+                a = nusc.get("sample_annotation", atok)
+                name = category_to_detection_name(a["category_name"])
+                if name not in cfg.tracking_names:
+                    continue
+                npts = int(a["num_lidar_pts"] + a["num_radar_pts"])
+                if npts == 0 or not in_range(a["translation"], ego):
+                    continue
+                gt_sc[ts].append(
+                    TrackingBox(
+                        sample_token=s["token"],
+                        translation=tuple(a["translation"]),
+                        size=tuple(a["size"]),
+                        rotation=tuple(a["rotation"]),
+                        velocity=tuple(nusc.box_velocity(a["token"])[:2]),
+                        ego_translation=tuple(np.asarray(a["translation"]) - ego),
+                        num_pts=npts,
+                        tracking_id=a["instance_token"],
+                        tracking_name=name,
+                        tracking_score=-1.0,
+                    )
+                )
+            if s["token"] not in preds:
+                n_missing += 1
+                continue
+            boxes = preds[s["token"]]
+            if not isinstance(boxes, list):
+                raise ResultsFileError(f"{source}: results[{s['token']!r}] must be a list")
+            if len(boxes) > cfg.max_boxes_per_sample:
+                raise ResultsFileError(f"{source}: results[{s['token']!r}] has {len(boxes)} boxes (> {cfg.max_boxes_per_sample})")
+            for j, b in enumerate(boxes):
+                where = f"{source}: results[{s['token']!r}][{j}]"
+                try:
+                    trans = [float(v) for v in b["translation"]]
+                    size = [float(v) for v in b["size"]]
+                    rot = [float(v) for v in b["rotation"]]
+                    vel = [float(v) for v in b.get("velocity", [0.0, 0.0])][:2]
+                    score = float(b["tracking_score"])
+                    tid = str(b["tracking_id"])
+                    name = b["tracking_name"]
+                except (KeyError, TypeError, ValueError) as exc:
+                    raise ResultsFileError(f"{where}: malformed or missing field ({exc})") from None
+                vals = trans + size + rot + vel + [score]
+                if len(trans) != 3 or len(size) != 3 or len(rot) != 4 or not all(math.isfinite(v) for v in vals):
+                    raise ResultsFileError(f"{where}: translation/size/rotation/velocity/tracking_score must be finite numbers")
+                if name not in cfg.tracking_names:
+                    raise ResultsFileError(f"{where}: field 'tracking_name' {name!r} is not a tracking class")
+                if name != class_name or not in_range(trans, ego):
+                    continue
+                pr_sc[ts].append(
+                    TrackingBox(
+                        sample_token=s["token"],
+                        translation=tuple(trans),
+                        size=tuple(size),
+                        rotation=tuple(rot),
+                        velocity=tuple(vel),
+                        ego_translation=tuple(np.asarray(trans) - ego),
+                        tracking_id=tid,
+                        tracking_name=name,
+                        tracking_score=score,
+                    )
+                )
+        # track mean score (before interpolation, as the devkit)
+        scores = defaultdict(list)
+        for bxs in pr_sc.values():
+            for b in bxs:
+                scores[b.tracking_id].append(b.tracking_score)
+        mean = {k: float(np.mean(v)) for k, v in scores.items()}
+        for bxs in pr_sc.values():
+            for b in bxs:
+                b.tracking_score = mean[b.tracking_id]
+        tracks_gt[sc] = interpolate_tracks(gt_sc)
+        tracks_pred[sc] = defaultdict(list, sorted(interpolate_tracks(pr_sc).items(), key=lambda kv: kv[0]))
+    if n_missing:
+        log.warning("%s: %d sample(s) of the evaluated scene(s) have no entry; counted as empty", source, n_missing)
+
+    TrackingMetricData.set_nelem(cfg.num_thresholds)
+    ev = TrackingEvaluation(
+        tracks_gt,
+        tracks_pred,
+        class_name,
+        cfg.dist_fcn_callable,
+        cfg.dist_th_tp,
+        cfg.min_recall,
+        num_thresholds=TrackingMetricData.nelem,
+        metric_worst=cfg.metric_worst,
+        verbose=verbose,
+    )
+    sink = io.StringIO()
+    with contextlib.redirect_stdout(sink):
+        md = ev.accumulate()
+    out: dict[str, Any] = {"class": class_name, "scenes": [nusc.get("scene", s)["name"] for s in scene_tokens]}
+    n_gt = sum(1 for sc in tracks_gt.values() for bxs in sc.values() for b in bxs if b.tracking_name == class_name)
+    out["gt_boxes"] = n_gt
+    mota = np.asarray(md.mota, dtype=float)
+    if n_gt == 0 or np.all(np.isnan(mota)):
+        for k in SUMMARY_KEYS:
+            out[k] = None
+        out["amota"] = 0.0 if n_gt else None
+        out["amotp"] = float(cfg.metric_worst["amotp"]) if n_gt else None
+        if n_gt:
+            out.update({"recall": 0.0, "mota": 0.0, "fn": n_gt, "ids": 0, "tp": 0})
+        return out
+    best = int(np.nanargmax(mota))
+    for key in ("mota", "motp", "recall", "ids", "fp", "fn", "tp", "gt", "frag", "mt", "ml", "faf", "tid", "lgd"):
+        v = float(np.asarray(md.get_metric(key), dtype=float)[best])
+        out[key] = int(v) if key in ("ids", "fp", "fn", "tp", "gt", "frag", "mt", "ml") and math.isfinite(v) else v
+    for name, per_thr in (("amota", "motar"), ("amotp", "motp")):
+        vals = np.array(md.get_metric(per_thr), dtype=float)
+        vals[np.isnan(vals)] = cfg.metric_worst[name]
+        out[name] = float(np.mean(vals))
+    out["best_threshold"] = float(np.asarray(md.confidence, dtype=float)[best])
+    return out

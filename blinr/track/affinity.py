@@ -1,0 +1,105 @@
+"""Affinity of Eq. 10 between tracks and observations, and camera field-of-view checks.
+
+A = w_iou * IoU_3D + w_latent * max(cos(z_track, z_obs), 0) + w_centroid * max(1 - d / d0, 0),
+with d the bird's-eye centre distance; pairs with d >= gate are implausible (no affinity, never
+matched). The latent term is 0 where either side has no embedding.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from blinr.scene import Camera
+from blinr.track.iou import iou_3d
+
+
+@dataclass(frozen=True)
+class AffinityWeights:
+    iou: float = 1.4
+    latent: float = 0.4
+    centroid: float = 1.0
+    centroid_scale: float = 8.5  # d0, metres
+    gate: float = 15.0  # metres
+
+
+@dataclass
+class Affinity:
+    iou: np.ndarray
+    latent: np.ndarray
+    centroid: np.ndarray
+    total: np.ndarray
+    valid: np.ndarray  # False where gated out
+
+
+def _stack(emb: Sequence[np.ndarray | None]) -> tuple[np.ndarray, np.ndarray]:
+    have = np.array([e is not None for e in emb], bool)
+    if not have.any():
+        return np.zeros((len(emb), 1)), have
+    dim = next(e for e in emb if e is not None).shape[0]
+    out = np.zeros((len(emb), dim))
+    for i, e in enumerate(emb):
+        if e is not None:
+            if e.shape[0] != dim:
+                raise ValueError(f"embeddings of different sizes ({e.shape[0]} vs {dim})")
+            n = np.linalg.norm(e)
+            out[i] = e / n if n > 0 else 0.0
+    return out, have
+
+
+def cosine_matrix(a: Sequence[np.ndarray | None], b: Sequence[np.ndarray | None]) -> np.ndarray:
+    """Cosine similarity (N, M); 0 where either embedding is missing."""
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros((len(a), len(b)))
+    ea, ha = _stack(a)
+    eb, hb = _stack(b)
+    if ea.shape[1] != eb.shape[1]:
+        if ha.any() and hb.any():
+            raise ValueError(f"track and observation embeddings differ in size ({ea.shape[1]} vs {eb.shape[1]})")
+        return np.zeros((len(a), len(b)))
+    return np.where(ha[:, None] & hb[None], ea @ eb.T, 0.0)
+
+
+def affinity(
+    track_boxes: np.ndarray,
+    track_emb: Sequence[np.ndarray | None],
+    obs_boxes: np.ndarray,
+    obs_emb: Sequence[np.ndarray | None],
+    weights: AffinityWeights,
+) -> Affinity:
+    tb = np.asarray(track_boxes, dtype=float).reshape(-1, 7)
+    ob = np.asarray(obs_boxes, dtype=float).reshape(-1, 7)
+    iou = iou_3d(tb, ob)
+    d = np.hypot(tb[:, None, 0] - ob[None, :, 0], tb[:, None, 1] - ob[None, :, 1])
+    valid = d < weights.gate
+    lat = np.maximum(cosine_matrix(track_emb, obs_emb), 0.0) if weights.latent else np.zeros_like(iou)
+    cen = np.maximum(1.0 - d / weights.centroid_scale, 0.0)
+    total = weights.iou * iou + weights.latent * lat + weights.centroid * cen
+    total = np.where(valid, total, 0.0)
+    return Affinity(iou=iou, latent=lat, centroid=cen, total=total, valid=valid)
+
+
+def fov_margin(point_world: np.ndarray, camera: Camera, tolerance_deg: float = 15.0) -> float:
+    """Horizontal field-of-view margin (radians) of a world point in ``camera``: positive inside
+    the horizontal FoV widened by ``tolerance_deg`` on each side, negative outside (behind the
+    camera is always outside)."""
+    p = camera.T_world_to_cam[:3, :3] @ np.asarray(point_world, dtype=float)[:3] + camera.T_world_to_cam[:3, 3]
+    fx, cx = camera.K[0, 0], camera.K[0, 2]
+    half_left = math.atan2(cx + 0.5, fx)
+    half_right = math.atan2(camera.width - 0.5 - cx, fx)
+    ang = math.atan2(p[0], p[2])  # 0 on the optical axis, +-pi behind
+    tol = math.radians(tolerance_deg)
+    return min(half_right + tol - ang, half_left + tol + ang)
+
+
+def best_camera(point_world: np.ndarray, cameras: Sequence[Camera], tolerance_deg: float = 15.0) -> tuple[str | None, float]:
+    """The camera with the largest FoV margin and that margin (name None if no camera)."""
+    best, margin = None, -math.inf
+    for cam in cameras:
+        m = fov_margin(point_world, cam, tolerance_deg)
+        if m > margin:
+            best, margin = cam.name, m
+    return best, margin

@@ -1,0 +1,293 @@
+"""The INR tracker (paper section 3.3): Kalman prediction, Eq. 10 affinity, Hungarian assignment,
+tracked/lost lifecycle with N_life, removal outside every camera, EMA of embeddings.
+
+Per frame (:meth:`InrTracker.step`):
+
+1. observations below ``min_score`` or of another class are skipped (recorded);
+2. every live track is predicted one frame ahead (constant velocity);
+3. affinity (Eq. 10) between predicted tracks and observations; Hungarian assignment (scipy) on
+   it; a pair is kept if it is not gated and its affinity >= ``accept``;
+4. matched: Kalman update (with orientation correction), state ``tracked``, lost counter 0,
+   embedding EMA, score = the observation's; unmatched track: ``lost``, counter + 1, removed when
+   the counter exceeds ``n_life``; unmatched observation: a new track;
+5. if cameras are given, a track whose centre is outside every camera's horizontal field of view
+   (widened by ``fov_tolerance_deg``) is removed.
+
+Embedding EMA: the paper prints beta = 2/(T-1) (T = observations so far), undefined at T = 1 and
+above 1 at T = 2. ``ema="running"`` (preset ``paper``) uses the usual EMA weight 2/(T+1), i.e.
+z <- (1 - beta) z + beta z_obs with beta = 2/(T+1): 1 at the first observation, 2/3 at the
+second, tending to a long memory. ``ema="fixed"`` (preset ``reference``) uses the reference
+code's z <- 0.8 z + 0.2 z_obs.
+
+Same inputs -> same tracks (no randomness; Hungarian ties are broken by scipy deterministically).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from blinr.scene import Camera
+from blinr.track.affinity import Affinity, AffinityWeights, affinity, best_camera
+from blinr.track.kalman import BoxKalman
+from blinr.track.types import Observation
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    name: str = "reference"
+    kalman: str = "reference"  # reference | paper | ab3dmot (see blinr.track.kalman)
+    weights: AffinityWeights = field(default_factory=AffinityWeights)
+    accept: float = 0.48  # minimum affinity of a match
+    min_score: float = 0.4  # observations below are not tracked
+    n_life: int = 7  # a lost track is removed when its lost counter exceeds this
+    ema: str = "fixed"  # fixed | running
+    ema_alpha: float = 0.2  # weight of the new embedding (fixed EMA)
+    fov_tolerance_deg: float = 15.0
+    output_box: str = "state"  # state | observation (box reported for a matched track)
+    labels: tuple[str, ...] | None = ("car",)
+
+    def with_(self, **kw: Any) -> TrackerConfig:
+        if "weights" in kw and isinstance(kw["weights"], dict):
+            kw["weights"] = replace(self.weights, **kw["weights"])
+        return replace(self, **kw)
+
+
+PRESETS: dict[str, TrackerConfig] = {
+    # REFERENCE 2: the public code's tracker
+    "reference": TrackerConfig(name="reference", kalman="reference", ema="fixed", output_box="observation"),
+    # REFERENCE 1: the paper as printed (its state/observation; EMA weight 2/(T+1), see module doc)
+    "paper": TrackerConfig(name="paper", kalman="paper", ema="running", output_box="state"),
+}
+
+
+def preset(name: str, **overrides: Any) -> TrackerConfig:
+    if name not in PRESETS:
+        raise ValueError(f"unknown tracker preset {name!r}; choose from {', '.join(PRESETS)}")
+    return PRESETS[name].with_(**overrides) if overrides else PRESETS[name]
+
+
+@dataclass
+class Track:
+    track_id: int
+    kf: BoxKalman
+    label: str
+    score: float
+    embedding: np.ndarray | None
+    n_obs: int = 1
+    age: int = 1
+    hits: int = 1
+    lost_count: int = 0
+    state: str = "new"
+    last_box: np.ndarray | None = None  # box reported this frame
+    camera: str | None = None
+    detection_index: int | None = None
+    affinity: dict[str, float] | None = None
+    removed_reason: str | None = None
+
+    @property
+    def box(self) -> np.ndarray:
+        return self.kf.box if self.last_box is None else self.last_box
+
+
+@dataclass
+class TrackOutput:
+    """A track's status after a frame (what the run folder's ``tracks`` records hold)."""
+
+    track_id: int
+    box: np.ndarray
+    score: float
+    label: str
+    state: str
+    age: int
+    hits: int
+    lost_count: int
+    reported: bool
+    detection_index: int | None
+    affinity: dict[str, float | None] | None
+    velocity: np.ndarray | None = None
+    removed_reason: str | None = None
+
+    def to_record(self) -> dict[str, Any]:
+        rec = {
+            "track_id": self.track_id,
+            "box": [float(v) for v in self.box],
+            "score": float(self.score),
+            "label": self.label,
+            "state": self.state,
+            "age": self.age,
+            "hits": self.hits,
+            "lost_count": self.lost_count,
+            "reported": bool(self.reported),
+            "detection_index": self.detection_index,
+            "affinity": self.affinity,
+        }
+        if self.removed_reason:
+            rec["removed_reason"] = self.removed_reason
+        return rec
+
+
+@dataclass
+class StepResult:
+    tracks: list[TrackOutput]
+    skipped: list[dict[str, Any]]
+
+    @property
+    def reported(self) -> list[TrackOutput]:
+        return [t for t in self.tracks if t.reported]
+
+
+def _match(total: np.ndarray, valid: np.ndarray, accept: float) -> list[tuple[int, int]]:
+    from scipy.optimize import linear_sum_assignment
+
+    if total.size == 0:
+        return []
+    cost = np.where(valid, -total, 1e6)
+    rows, cols = linear_sum_assignment(cost)
+    return [(int(r), int(c)) for r, c in zip(rows, cols, strict=True) if valid[r, c] and total[r, c] >= accept]
+
+
+def filter_observations(
+    observations: Sequence[Observation], labels: tuple[str, ...] | None, min_score: float
+) -> tuple[list[int], list[dict[str, Any]]]:
+    keep, skipped = [], []
+    for i, o in enumerate(observations):
+        if labels is not None and o.label not in labels:
+            continue  # other classes are simply not this tracker's business
+        if o.score < min_score:
+            skipped.append({"detection_index": o.detection_index, "reason": f"score {o.score:.3f} < {min_score}"})
+            continue
+        keep.append(i)
+    return keep, skipped
+
+
+class InrTracker:
+    """The paper's tracker. ``step`` once per frame, in time order."""
+
+    def __init__(self, config: TrackerConfig | str = "reference"):
+        self.config = preset(config) if isinstance(config, str) else config
+        if self.config.ema not in ("fixed", "running"):
+            raise ValueError(f"tracker config: ema must be 'fixed' or 'running', got {self.config.ema!r}")
+        if self.config.output_box not in ("state", "observation"):
+            raise ValueError(f"tracker config: output_box must be 'state' or 'observation', got {self.config.output_box!r}")
+        self.tracks: list[Track] = []
+        self.next_id = 1
+        self.frame_count = 0
+
+    def _ema(self, track: Track, emb: np.ndarray | None) -> None:
+        if emb is None:
+            return
+        if track.embedding is None or track.embedding.shape != emb.shape:
+            track.embedding = emb.copy()
+            return
+        beta = self.config.ema_alpha if self.config.ema == "fixed" else 2.0 / (track.n_obs + 1.0)
+        track.embedding = (1.0 - beta) * track.embedding + beta * emb
+
+    def step(self, observations: Sequence[Observation], cameras: Sequence[Camera] | None = None) -> StepResult:
+        cfg = self.config
+        self.frame_count += 1
+        keep, skipped = filter_observations(observations, cfg.labels, cfg.min_score)
+        obs = [observations[i] for i in keep]
+        if cameras:
+            inside = []
+            for o in obs:
+                _, margin = best_camera(o.box[:3], cameras, cfg.fov_tolerance_deg)
+                if margin < 0:
+                    skipped.append({"detection_index": o.detection_index, "reason": "outside every camera's view"})
+                else:
+                    inside.append(o)
+            obs = inside
+
+        for t in self.tracks:
+            t.kf.predict()
+            t.last_box = None
+            t.age += 1
+        pred = np.array([t.kf.box for t in self.tracks]).reshape(-1, 7)
+        ob = np.array([o.box for o in obs]).reshape(-1, 7)
+        aff: Affinity = affinity(pred, [t.embedding for t in self.tracks], ob, [o.embedding for o in obs], cfg.weights)
+        matches = _match(aff.total, aff.valid, cfg.accept)
+        matched_t = {r for r, _ in matches}
+        matched_o = {c for _, c in matches}
+
+        for r, c in matches:
+            t, o = self.tracks[r], obs[c]
+            t.kf.update(o.box)
+            if cfg.output_box == "observation":
+                t.last_box = o.box.copy()
+            t.hits += 1
+            t.n_obs += 1
+            t.lost_count = 0
+            t.state = "tracked"
+            t.score = o.score
+            t.camera = o.camera
+            t.detection_index = o.detection_index
+            t.affinity = {
+                "iou": float(aff.iou[r, c]),
+                "latent": float(aff.latent[r, c]),
+                "centroid": float(aff.centroid[r, c]),
+                "total": float(aff.total[r, c]),
+            }
+            self._ema(t, o.embedding)
+
+        for r, t in enumerate(self.tracks):
+            if r not in matched_t:
+                t.lost_count += 1
+                t.state = "lost"
+                t.detection_index = None
+                t.affinity = None
+                if t.lost_count > cfg.n_life:
+                    t.state, t.removed_reason = "removed", "lost_too_long"
+
+        for c, o in enumerate(obs):
+            if c in matched_o:
+                continue
+            t = Track(
+                track_id=self.next_id,
+                kf=BoxKalman(o.box, cfg.kalman),
+                label=o.label,
+                score=o.score,
+                embedding=None if o.embedding is None else o.embedding.copy(),
+                camera=o.camera,
+                detection_index=o.detection_index,
+            )
+            if cfg.output_box == "observation":
+                t.last_box = o.box.copy()
+            self.next_id += 1
+            self.tracks.append(t)
+
+        if cameras:
+            for t in self.tracks:
+                if t.state == "removed":
+                    continue
+                cam, margin = best_camera(t.box[:3], cameras, cfg.fov_tolerance_deg)
+                if margin < 0:
+                    t.state, t.removed_reason = "removed", "outside_cameras"
+                elif t.state == "lost":
+                    t.camera = cam
+
+        outputs = [
+            TrackOutput(
+                track_id=t.track_id,
+                box=t.box.copy(),
+                score=t.score,
+                label=t.label,
+                state=t.state,
+                age=t.age,
+                hits=t.hits,
+                lost_count=t.lost_count,
+                reported=t.state in ("tracked", "new"),
+                detection_index=t.detection_index,
+                affinity=t.affinity,
+                velocity=t.kf.velocity,
+                removed_reason=t.removed_reason,
+            )
+            for t in self.tracks
+        ]
+        self.tracks = [t for t in self.tracks if t.state != "removed"]
+        return StepResult(tracks=outputs, skipped=skipped)
