@@ -1,0 +1,202 @@
+"""Reading a run folder (``docs/run_format.md``) for the Blender layer, bpy-free: frame records ->
+:class:`blinr.scene.Scene` per frame (objects = tracks, with the matched fit's mesh and scale),
+and the explanation lines the add-on shows for a selected object.
+
+Missing or broken files raise :class:`BlenderInputError` naming the file; a missing optional asset
+(a mesh GLB, a photo) is collected in ``LoadedRun.problems`` and the rest still loads.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from blinr.blender.util import BlenderInputError
+from blinr.mesh import TexturedMesh
+from blinr.scene import Camera, Scene, SceneObject
+
+DEFAULT_CANONICAL_EXTENT = 0.9  # the prior's canonical car spans about [-0.45, 0.45] along its length
+
+
+@dataclass
+class LoadedRun:
+    path: Path
+    meta: dict
+    records: dict[int, dict]
+    scenes: list[Scene]
+    problems: list[str] = field(default_factory=list)
+
+    @property
+    def frame_indices(self) -> list[int]:
+        return sorted(self.records)
+
+
+def _read_json(path: Path, what: str):
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise BlenderInputError(f"{path}: missing ({what})") from None
+    except json.JSONDecodeError as exc:
+        raise BlenderInputError(f"{path}: not valid JSON ({exc})") from None
+
+
+def load_glb_mesh(path: Path, name: str) -> TexturedMesh:
+    """A GLB written by the prior's exporter (trimesh, canonical frame kept as stored) as a TexturedMesh."""
+    import trimesh
+
+    try:
+        tm = trimesh.load(str(path), force="mesh", process=False)
+    except Exception as exc:  # noqa: BLE001 - any loader failure is bad input
+        raise BlenderInputError(f"{path}: cannot read mesh ({exc})") from None
+    uvs = texture = colors = None
+    vis = tm.visual
+    if getattr(vis, "uv", None) is not None and len(vis.uv) == len(tm.vertices):
+        uvs = np.asarray(vis.uv, np.float32)
+        mat = getattr(vis, "material", None)
+        img = getattr(mat, "baseColorTexture", None) or getattr(mat, "image", None)
+        if img is not None:
+            texture = np.asarray(img.convert("RGB"), dtype=np.uint8)
+    elif getattr(vis, "vertex_colors", None) is not None and len(vis.vertex_colors) == len(tm.vertices):
+        colors = np.asarray(vis.vertex_colors[:, :3], np.float32) / 255.0
+    return TexturedMesh(np.asarray(tm.vertices), np.asarray(tm.faces), uvs=uvs, texture=texture, vertex_colors=colors, name=name)
+
+
+def camera_from_record(c: dict, where: str) -> Camera:
+    try:
+        K = np.asarray(c["K"], float)
+        cam = Camera(str(c["name"]), K, np.asarray(c["T_world_to_cam"], float), int(c["width"]), int(c["height"]),
+                     Path(c["image_path"]) if c.get("image_path") else None)
+    except KeyError as exc:
+        raise BlenderInputError(f"{where}: camera field {exc} missing") from None
+    except (ValueError, TypeError) as exc:
+        raise BlenderInputError(f"{where}: {exc}") from None
+    return cam
+
+
+def load_run(path: str | Path, *, meshes: bool = True, frames: list[int] | None = None) -> LoadedRun:
+    """Read ``run.json`` and the frame records of a run folder into per-frame scenes whose objects are
+    the live tracks (state != "removed" ... removed tracks are shown on their last frame too)."""
+    path = Path(path)
+    if not path.is_dir():
+        raise BlenderInputError(f"{path}: run folder not found")
+    meta = _read_json(path / "run.json", "run.json: not a run folder")
+    fdir = path / "frames"
+    if not fdir.is_dir():
+        raise BlenderInputError(f"{fdir}: missing (the run folder has no frame records)")
+    files = sorted(p for p in fdir.glob("*.json") if p.stem.isdigit())
+    if frames is not None:
+        want = {int(i) for i in frames}
+        files = [p for p in files if int(p.stem) in want]
+    if not files:
+        raise BlenderInputError(f"{fdir}: no frame records (frames/NNNNNN.json)")
+    records, scenes, problems = {}, [], []
+    mesh_cache: dict[str, TexturedMesh | None] = {}
+    last_scale: dict[int, float] = {}
+    for p in files:
+        rec = _read_json(p, "frame record")
+        for key in ("frame_index", "timestamp", "cameras", "tracks"):
+            if key not in rec:
+                raise BlenderInputError(f"{p}: field {key!r} missing")
+        fi = int(rec["frame_index"])
+        records[fi] = rec
+        cams = [camera_from_record(c, f"{p} camera {i}") for i, c in enumerate(rec["cameras"])]
+        fits_by_det = {f.get("detection_index"): f for f in rec.get("fits", [])}
+        objs = []
+        for t in rec["tracks"]:
+            try:
+                tid = int(t["track_id"])
+                box = np.asarray(t["box"], float)
+            except (KeyError, TypeError, ValueError) as exc:
+                raise BlenderInputError(f"{p}: bad track entry ({exc})") from None
+            fit = fits_by_det.get(t.get("detection_index")) if t.get("detection_index") is not None else None
+            default_scale = last_scale.get(tid, float(box[3]) / DEFAULT_CANONICAL_EXTENT)
+            scale = float(fit["scale"]) if fit and fit.get("scale") else default_scale
+            last_scale[tid] = scale
+            mesh = None
+            if meshes and fit and fit.get("mesh"):
+                mp = path / fit["mesh"]
+                if str(mp) not in mesh_cache:
+                    if not mp.is_file():
+                        problems.append(f"{p.name}: track {tid}: mesh file {mp} missing")
+                        mesh_cache[str(mp)] = None
+                    else:
+                        try:
+                            mesh_cache[str(mp)] = load_glb_mesh(mp, f"track_{tid:04d}_f{fi:06d}")
+                        except BlenderInputError as exc:
+                            problems.append(str(exc))
+                            mesh_cache[str(mp)] = None
+                mesh = mesh_cache[str(mp)]
+            try:
+                objs.append(SceneObject(object_id=tid, box=box, scale=scale, label=t.get("label", "car"),
+                                        score=float(t.get("score", 1.0)), detection_index=t.get("detection_index"),
+                                        track_id=tid, mesh=mesh))
+            except ValueError as exc:
+                raise BlenderInputError(f"{p}: track {tid}: {exc}") from None
+        scenes.append(Scene(fi, float(rec["timestamp"]), cams, objs))
+    scenes.sort(key=lambda s: s.frame_index)
+    return LoadedRun(path, meta, records, scenes, problems)
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return "nan" if math.isnan(v) else f"{v:.4g}"
+    return str(v)
+
+
+def latent_distance(a: dict | None, b: dict | None) -> float | None:
+    """Euclidean distance between two fits' ``[w_shape, w_texture]`` latents (None if either lacks them)."""
+    if not a or not b or a.get("w_shape") is None or b.get("w_shape") is None:
+        return None
+    va = np.concatenate([np.asarray(a["w_shape"], float), np.asarray(a.get("w_texture") or [], float)])
+    vb = np.concatenate([np.asarray(b["w_shape"], float), np.asarray(b.get("w_texture") or [], float)])
+    if va.shape != vb.shape:
+        return None
+    return float(np.linalg.norm(va - vb))
+
+
+def explain_track(run: LoadedRun, frame_index: int, track_id: int) -> list[tuple[str, str]]:
+    """(label, value) lines explaining track ``track_id`` at ``frame_index``: state, score, the matched
+    detection, each affinity term, the fit's final losses and the latent distance to the track's
+    previous fit."""
+    rec = run.records.get(int(frame_index))
+    if rec is None:
+        return [("frame", f"{frame_index}: no record")]
+    track = next((t for t in rec["tracks"] if int(t["track_id"]) == int(track_id)), None)
+    if track is None:
+        return [("track", f"{track_id} not alive at frame {frame_index}")]
+    lines = [("frame", str(frame_index)), ("track", str(track_id)), ("state", track.get("state", "-")),
+             ("score", _fmt(track.get("score"))), ("age / hits / lost", f"{track.get('age', '-')} / {track.get('hits', '-')} / "
+                                                                         f"{track.get('lost_count', '-')}")]
+    det = track.get("detection_index")
+    lines.append(("matched detection", _fmt(det)))
+    if det is not None and 0 <= int(det) < len(rec.get("detections", [])):
+        d = rec["detections"][int(det)]
+        lines.append(("detection score", _fmt(d.get("score"))))
+    aff = track.get("affinity") or {}
+    for term in ("iou", "latent", "centroid", "total"):
+        lines.append((f"affinity {term}", _fmt(aff.get(term))))
+    fit = next((f for f in rec.get("fits", []) if det is not None and f.get("detection_index") == det), None)
+    if fit:
+        losses = fit.get("losses") or []
+        if losses:
+            last = losses[-1]
+            for k, v in last.items():
+                if k != "step":
+                    lines.append((f"loss {k}", _fmt(v)))
+            lines.append(("fit steps", str(len(losses))))
+        prev = None
+        for fi in sorted(i for i in run.records if i < int(frame_index)):
+            r = run.records[fi]
+            t = next((t for t in r["tracks"] if int(t["track_id"]) == int(track_id)), None)
+            if t and t.get("detection_index") is not None:
+                prev = next((f for f in r.get("fits", []) if f.get("detection_index") == t["detection_index"]), prev)
+        lines.append(("latent distance to previous fit", _fmt(latent_distance(fit, prev))))
+    if track.get("removed_reason"):
+        lines.append(("removed because", track["removed_reason"]))
+    return lines
