@@ -1,0 +1,22 @@
+"""diffrender: a small differentiable mesh rasterizer in pure PyTorch (CPU and CUDA, batched).
+
+nvdiffrast-like composable ops on packed meshes (all meshes of all images in one call)::
+
+    import diffrender as dr
+    rast = dr.rasterize(verts_cam, faces, face_image, face_object, K, size=(H, W))
+    col = dr.interpolate(colors, rast, faces)
+    img = dr.antialias(col, rast, verts_cam, faces, K, background)
+
+Imports nothing from blinr.
+"""
+
+from .camera import crop_image, crop_intrinsics, full_frame_box, intrinsics, look_at, project, world_to_camera
+from .raster import Raster, interpolate, rasterize
+from .shading import composite, face_normals, shade_lambert, texture, vertex_normals
+from .silhouette import EdgeTopology, antialias, edge_topology
+
+__all__ = [
+    "EdgeTopology", "Raster", "antialias", "composite", "crop_image", "crop_intrinsics", "edge_topology", "face_normals",
+    "full_frame_box", "interpolate", "intrinsics", "look_at", "project", "rasterize", "shade_lambert", "texture",
+    "vertex_normals", "world_to_camera",
+]

@@ -1,0 +1,88 @@
+"""Texture lookup, Lambert shading, vertex normals and compositing."""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["texture", "shade_lambert", "composite", "vertex_normals", "face_normals"]
+
+
+def texture(images: torch.Tensor, uv: torch.Tensor, image_index: torch.Tensor | int | None = None, *,
+            v_up: bool = True, wrap: str = "clamp") -> torch.Tensor:
+    """Bilinear lookup of ``images`` (T, Ht, Wt, C) at ``uv`` (B, H, W, 2) -> (B, H, W, C).
+
+    ``image_index``: which texture each pixel reads, (B,) per image, (B, H, W) per pixel, an int, or None
+    (texture 0 if T == 1, else texture b for image b). uv in [0, 1]; ``v_up`` (default, OpenGL/Blender/
+    glTF-as-exported-by-trimesh convention) puts v = 1 at the first row. ``wrap``: "clamp" or "repeat".
+    Differentiable w.r.t. ``images`` and ``uv``.
+    """
+    t, ht, wt, c = images.shape
+    b, h, w, _ = uv.shape
+    if image_index is None:
+        image_index = torch.zeros(b, dtype=torch.long, device=uv.device) if t == 1 else torch.arange(b, device=uv.device)
+    image_index = torch.as_tensor(image_index, dtype=torch.long, device=uv.device)
+    if image_index.dim() == 0:
+        image_index = image_index.expand(b)
+    if image_index.dim() == 1:
+        image_index = image_index[:, None, None].expand(b, h, w)
+    if image_index.numel() and (int(image_index.min()) < 0 or int(image_index.max()) >= t):
+        raise ValueError(f"texture: image_index out of range [0, {t})")
+    uv = torch.nan_to_num(uv)
+    x = uv[..., 0] * wt - 0.5
+    y = ((1 - uv[..., 1]) if v_up else uv[..., 1]) * ht - 0.5
+    x0f, y0f = torch.floor(x), torch.floor(y)
+    fx, fy = (x - x0f)[..., None], (y - y0f)[..., None]
+    x0, y0 = x0f.long(), y0f.long()
+
+    def fix(i, n):
+        return i.remainder(n) if wrap == "repeat" else i.clamp(0, n - 1)
+
+    if wrap not in ("clamp", "repeat"):
+        raise ValueError(f"texture: wrap must be 'clamp' or 'repeat', got {wrap!r}")
+    xa, xb = fix(x0, wt), fix(x0 + 1, wt)
+    ya, yb = fix(y0, ht), fix(y0 + 1, ht)
+    flat = images.reshape(-1, c)
+    base = image_index * (ht * wt)
+
+    def tap(yy, xx):
+        return flat[(base + yy * wt + xx).reshape(-1)].view(b, h, w, c)
+
+    top = tap(ya, xa) * (1 - fx) + tap(ya, xb) * fx
+    bot = tap(yb, xa) * (1 - fx) + tap(yb, xb) * fx
+    return top * (1 - fy) + bot * fy
+
+
+def shade_lambert(albedo: torch.Tensor, normals: torch.Tensor, light_dir, ambient: float = 0.3,
+                  diffuse: float | None = None, two_sided: bool = True) -> torch.Tensor:
+    """``albedo * (ambient + diffuse * max(0, n . l))``; ``diffuse`` defaults to 1 - ambient.
+
+    albedo (..., C); normals (..., 3) (normalised here; zero normals give ambient only); light_dir (3,)
+    or (..., 3), pointing towards the light (camera frame if the normals are). ``two_sided`` uses |n . l|.
+    """
+    if diffuse is None:
+        diffuse = 1.0 - ambient
+    light = torch.as_tensor(light_dir, dtype=normals.dtype, device=normals.device)
+    light = light / light.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    n = normals / normals.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    ndl = (n * light).sum(-1, keepdim=True)
+    ndl = ndl.abs() if two_sided else ndl.clamp_min(0)
+    return albedo * (ambient + diffuse * ndl)
+
+
+def composite(color: torch.Tensor, mask: torch.Tensor, background) -> torch.Tensor:
+    """``color`` (B, H, W, C) where ``mask`` (B, H, W), else ``background`` (broadcastable to color)."""
+    bg = torch.as_tensor(background, dtype=color.dtype, device=color.device)
+    return torch.where(mask[..., None], color, bg.expand_as(color))
+
+
+def face_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """Unnormalised face normals (F, 3) = (v1 - v0) x (v2 - v0) (length = 2 x area)."""
+    tri = verts[faces]
+    return torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+
+
+def vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """Area-weighted unit vertex normals (V, 3) (zero for unused vertices). Differentiable."""
+    fn = face_normals(verts, faces.long())
+    vn = torch.zeros_like(verts).index_add(0, faces.reshape(-1).long(), fn.repeat_interleave(3, 0))
+    return vn / vn.norm(dim=-1, keepdim=True).clamp_min(1e-12)
