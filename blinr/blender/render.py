@@ -133,18 +133,19 @@ def render_passes(scene=None, *, out_path: str | Path | None = None, samples: in
 
 
 def render_png(path: str | Path, scene=None, *, samples: int = 16, seed: int = 0, frame: int | None = None,
-               threads: int | None = None, filter_width: float = 1.5) -> Path:
-    """Render the active camera to an 8-bit sRGB PNG at ``path`` (replays, previews)."""
+               threads: int | None = None, filter_width: float = 1.5, transparent: bool = False) -> Path:
+    """Render the active camera to an 8-bit sRGB PNG at ``path`` (replays, previews); RGBA with a
+    transparent film when ``transparent``."""
     import bpy
 
     scene = scene or bpy.context.scene
-    configure_cycles(scene, samples=samples, seed=seed, filter_width=filter_width, threads=threads)
+    configure_cycles(scene, samples=samples, seed=seed, filter_width=filter_width, threads=threads, transparent=transparent)
     if frame is not None:
         scene.frame_set(int(frame))
     ims = scene.render.image_settings
     ims.media_type = "IMAGE"
     ims.file_format = "PNG"
-    ims.color_mode = "RGB"
+    ims.color_mode = "RGBA" if transparent else "RGB"
     ims.color_depth = "8"
     scene.view_settings.view_transform = "Standard"
     path = Path(path)

@@ -102,8 +102,10 @@ def _build(frames, scene, meshes, boxes, track_colors, camera, index_by, root_na
     import bpy
 
     animated = len(frames) > 1
+    clear_built(root_name)
     root = _child_collection(scene.collection, root_name)
-    cam_col = _child_collection(root, "cameras")
+    sub = (lambda n: n) if root_name == "blinr" else (lambda n: f"{root_name}.{n}")  # names are global in bpy.data
+    cam_col = _child_collection(root, sub("cameras"))
     out = BuiltScene(scene=scene, frames=[f.frame_index for f in frames])
     scene.frame_start = frames[0].frame_index
     scene.frame_end = frames[-1].frame_index
@@ -124,11 +126,11 @@ def _build(frames, scene, meshes, boxes, track_colors, camera, index_by, root_na
                 opencv_to_blender_camera(cam.K, cam.T_world_to_cam, cam.width, cam.height, scene=scene, cam_obj=obj,
                                          frame=f.frame_index if animated else None)
     if out.cameras:
-        active = out.cameras.get(camera) if camera else next(iter(out.cameras.values()))
-        if active is None:
+        active_name = camera or next(iter(out.cameras))
+        if active_name not in out.cameras:
             raise KeyError(f"no camera named {camera!r} (have {sorted(out.cameras)})")
-        scene.camera = active
-        c0 = next(c for f in frames for c in f.cameras if c.name == active.name)
+        scene.camera = out.cameras[active_name]
+        c0 = next(c for f in frames for c in f.cameras if c.name == active_name)
         scene.render.resolution_x, scene.render.resolution_y = c0.width, c0.height
     # objects: collect each key's observations over time
     obs: dict = {}
@@ -139,7 +141,7 @@ def _build(frames, scene, meshes, boxes, track_colors, camera, index_by, root_na
     for key, seq in obs.items():
         tracked = not isinstance(key, tuple)
         name = f"track_{key:04d}" if tracked else f"object_f{key[1]:06d}_{key[2]:03d}"
-        col = _child_collection(root, name) if tracked else _child_collection(root, "objects")
+        col = _child_collection(root, sub(name) if tracked else sub("objects"))
         empty = bpy.data.objects.new(name, None)
         empty.empty_display_type = "CUBE"
         empty.empty_display_size = 0.5
@@ -195,6 +197,20 @@ def _build(frames, scene, meshes, boxes, track_colors, camera, index_by, root_na
                     _set_visible(box, fi in present, fi)
     scene.frame_set(scene.frame_start)
     return out
+
+
+def clear_built(root_name: str = "blinr") -> None:
+    """Remove what an earlier :func:`build_scene` made under ``root_name`` (objects and collections)."""
+    import bpy
+
+    root = bpy.data.collections.get(root_name)
+    if root is None:
+        return
+    for ob in list(root.all_objects):
+        bpy.data.objects.remove(ob, do_unlink=True)
+    for col in list(root.children_recursive):
+        bpy.data.collections.remove(col)
+    bpy.data.collections.remove(root)
 
 
 def _fps(timestamps, indices) -> float:

@@ -1,0 +1,208 @@
+"""Tracking replays: a run folder -> an animated Blender scene (track-coloured meshes and box
+wireframes, track ids as text labels), rendered with Cycles to a PNG sequence and an MP4, optionally
+over the camera photos, and saved as a .blend.
+
+Headless::
+
+    python -m blinr.blender.replay RUN --out DIR [--camera NAME --samples 8 --scale 50 --photos]
+    blender -b --python blinr/blender/replay.py -- RUN --out DIR ...
+"""
+
+from __future__ import annotations
+
+if __name__ == "__main__" and not __package__:  # blender -b --python blinr/blender/replay.py -- ...
+    import pathlib
+    import sys
+
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2]))
+
+import argparse  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from blinr.blender.util import BlenderInputError, run_job  # noqa: E402
+
+
+def _add_labels(built, run, scene, camera_obj):
+    """A text label (track id) per track, above its box, facing the camera, keyframed with the track."""
+    import bpy
+
+    from blinr.blender.mesh import flat_material
+    from blinr.blender.scene import track_color
+
+    labels = {}
+    for key, empty in built.empties.items():
+        if isinstance(key, tuple):
+            continue
+        curve = bpy.data.curves.new(f"label_{key:04d}", type="FONT")
+        curve.body = str(key)
+        curve.align_x = "CENTER"
+        curve.size = 1.2
+        curve.extrude = 0.02
+        ob = bpy.data.objects.new(f"track_{key:04d}_label", curve)
+        empty.users_collection[0].objects.link(ob)
+        curve.materials.append(flat_material(f"label_{key:04d}_mat", track_color(key), emission=4.0))
+        if camera_obj is not None:
+            con = ob.constraints.new("TRACK_TO")
+            con.target = camera_obj
+            con.track_axis = "TRACK_Z"
+            con.up_axis = "UP_Y"
+        labels[key] = ob
+    for s in run.scenes:
+        present = {o.track_id: o for o in s.objects}
+        for key, ob in labels.items():
+            o = present.get(key)
+            if o is not None:
+                ob.location = (float(o.box[0]), float(o.box[1]), float(o.box[2] + o.box[5] / 2 + 0.4))
+                ob.keyframe_insert("location", frame=s.frame_index)
+            ob.hide_render = ob.hide_viewport = o is None
+            ob.keyframe_insert("hide_render", frame=s.frame_index)
+            ob.keyframe_insert("hide_viewport", frame=s.frame_index)
+    return labels
+
+
+def _photo(cam, width, height):
+    import cv2
+
+    if cam is None or cam.image_path is None:
+        return None
+    img = cv2.imread(str(cam.image_path), cv2.IMREAD_COLOR)
+    if img is None:
+        return None
+    img = img[:, :, ::-1]
+    if img.shape[:2] != (height, width):
+        img = cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA)
+    return img
+
+
+def _hud(img: np.ndarray, text: str) -> np.ndarray:
+    import cv2
+
+    out = np.ascontiguousarray(img.copy())
+    scale = max(0.35, img.shape[0] / 500)
+    cv2.putText(out, text, (6, int(18 * scale / 0.5)), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(out, text, (6, int(18 * scale / 0.5)), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
+    return out
+
+
+def render_replay(run_path, out_dir, *, camera: str | None = None, samples: int = 8, resolution_percentage: int = 100,
+                  meshes: bool = True, boxes: bool = True, labels: bool = True, photos: bool = False, ground: bool | None = None,
+                  seed: int = 0, threads: int | None = None, max_frames: int | None = None, reset: bool = True,
+                  save_blend: bool = True) -> dict:
+    """Render the replay of ``run_path`` into ``out_dir``: ``frames/NNNNNN.png``, ``replay.mp4``,
+    ``replay.blend``. ``photos``: composite over each frame's camera photo (and show it as the
+    camera background in the .blend); ``ground``: add a ground plane (default: when not over photos).
+    Returns ``{"frames": [png], "mp4": path, "blend": path or None, "problems": [...]}``."""
+    import bpy
+    import cv2
+
+    from blinr.blender.render import render_png
+    from blinr.blender.runs import load_run
+    from blinr.blender.scene import add_ground_plane, add_lighting, build_scene
+    from blinr.blender.util import reset_blender
+    from blinr.overlay import write_mp4
+
+    out_dir = Path(out_dir)
+    frames = None
+    run = load_run(run_path, meshes=False)
+    if max_frames is not None:
+        frames = run.frame_indices[: int(max_frames)]
+    run = load_run(run_path, meshes=meshes, frames=frames)
+    if reset:
+        reset_blender()
+        scene = bpy.context.scene
+    else:  # inside a user's session: a scene of its own, so the user's scene is left as it was
+        old = bpy.data.scenes.get("blinr_replay")
+        if old is not None:
+            bpy.data.scenes.remove(old)
+        scene = bpy.data.scenes.new("blinr_replay")
+    built = build_scene(run.scenes, meshes=meshes, boxes=boxes, track_colors=True, camera=camera, scene=scene,
+                        root_name="blinr" if reset else "blinr_replay")
+    if scene.camera is None:
+        raise BlenderInputError(f"{run_path}: the frame records have no cameras to render from")
+    cam_name = scene.camera.name
+    add_lighting(scene)
+    if ground if ground is not None else not photos:
+        add_ground_plane(scene, z=_ground_z(run))
+    if labels:
+        _add_labels(built, run, scene, scene.camera)
+    if photos:
+        _camera_backgrounds(scene.camera, run, cam_name)
+    scene.render.resolution_percentage = int(resolution_percentage)
+    scene.render.film_transparent = bool(photos)
+    pngs, images = [], []
+    fdir = out_dir / "frames"
+    for s in run.scenes:
+        p = fdir / f"{s.frame_index:06d}.png"
+        scene.render.film_transparent = bool(photos)
+        render_png(p, scene, samples=samples, seed=seed, frame=s.frame_index, threads=threads, transparent=bool(photos))
+        img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+        rgb = img[:, :, 2::-1] if img.shape[2] >= 3 else img
+        if photos:
+            cam = next((c for c in s.cameras if c.name == cam_name), None)
+            bg = _photo(cam, img.shape[1], img.shape[0])
+            if bg is None:
+                bg = np.full_like(rgb, 40)
+                run.problems.append(f"frame {s.frame_index}: no photo for camera {cam_name!r}")
+            a = img[:, :, 3:4].astype(np.float32) / 255.0 if img.shape[2] == 4 else 1.0
+            rgb = (rgb.astype(np.float32) * a + bg.astype(np.float32) * (1 - a) + 0.5).astype(np.uint8)
+        n_tracks = len([o for o in s.objects if o.track_id is not None])
+        rgb = _hud(rgb, f"frame {s.frame_index}  tracks {n_tracks}")
+        cv2.imwrite(str(p), rgb[:, :, ::-1])
+        pngs.append(p)
+        images.append(rgb)
+    fps = scene.render.fps
+    mp4 = write_mp4(images, out_dir / "replay.mp4", fps=float(fps))
+    blend = None
+    if save_blend:
+        blend = out_dir / "replay.blend"
+        scene.frame_set(scene.frame_start)
+        bpy.ops.wm.save_as_mainfile(filepath=str(blend), check_existing=False, compress=True)
+    return {"frames": pngs, "mp4": mp4, "blend": blend, "problems": run.problems}
+
+
+def _ground_z(run) -> float:
+    zs = [float(o.box[2] - o.box[5] / 2) for s in run.scenes for o in s.objects]
+    return float(np.median(zs)) if zs else 0.0
+
+
+def _camera_backgrounds(cam_obj, run, cam_name):
+    """Show the photos behind the camera in the viewport (an image sequence is not assumed: the
+    first frame's photo; the renders are composited per frame by :func:`render_replay`)."""
+    import bpy
+
+    for s in run.scenes:
+        cam = next((c for c in s.cameras if c.name == cam_name), None)
+        if cam is not None and cam.image_path is not None and Path(cam.image_path).is_file():
+            img = bpy.data.images.load(str(cam.image_path), check_existing=True)
+            cam_obj.data.show_background_images = True
+            bg = cam_obj.data.background_images.new()
+            bg.image = img
+            bg.alpha = 1.0
+            return
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="blinr.blender.replay", description="Render a tracking replay of a blinr run folder.")
+    ap.add_argument("run", type=Path, help="run folder (run.json, frames/)")
+    ap.add_argument("--out", type=Path, required=True, help="output folder (frames/*.png, replay.mp4, replay.blend)")
+    ap.add_argument("--camera", default=None, help="camera to render from (default: the first)")
+    ap.add_argument("--samples", type=int, default=8)
+    ap.add_argument("--scale", type=int, default=100, help="resolution percentage")
+    ap.add_argument("--photos", action="store_true", help="composite over the camera photos")
+    ap.add_argument("--no-meshes", action="store_true", help="boxes and labels only")
+    ap.add_argument("--max-frames", type=int, default=None)
+    ap.add_argument("--threads", type=int, default=None)
+    args = ap.parse_args(argv)
+    out = render_replay(args.run, args.out, camera=args.camera, samples=args.samples, resolution_percentage=args.scale,
+                        photos=args.photos, meshes=not args.no_meshes, max_frames=args.max_frames, threads=args.threads)
+    for p in out["problems"]:
+        print(f"blinr: warning: {p}", file=sys.stderr)
+    print(f"replay: {len(out['frames'])} frames -> {out['mp4']} ({out['blend']})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run_job(main))

@@ -1,0 +1,61 @@
+"""``blinr blender``: the Blender layer's jobs (bpy imported only when a job runs).
+
+- ``blinr blender build-addon --out DIR``: write the installable add-on zip
+- ``blinr blender replay RUN --out DIR``: render a tracking replay (PNGs, MP4, .blend)
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("blender", help="Blender jobs: add-on zip, replays", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="blender_command", metavar="JOB")
+    b = sub.add_parser("build-addon", help="write the installable add-on zip (Blender >= 4.2 extension)")
+    b.add_argument("--out", type=Path, required=True, help="folder for <id>-<version>.zip")
+    b.add_argument("--overwrite", action="store_true")
+    b.set_defaults(func=_build_addon)
+    r = sub.add_parser("replay", help="render a tracking replay of a run folder")
+    r.add_argument("run", type=Path)
+    r.add_argument("--out", type=Path, required=True)
+    r.add_argument("--camera", default=None)
+    r.add_argument("--samples", type=int, default=8)
+    r.add_argument("--scale", type=int, default=100, help="resolution percentage")
+    r.add_argument("--photos", action="store_true", help="composite over the camera photos")
+    r.add_argument("--no-meshes", action="store_true")
+    r.add_argument("--max-frames", type=int, default=None)
+    r.set_defaults(func=_replay)
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+
+
+def _build_addon(args) -> int:
+    from blinr.blender.addon_build import build_addon_zip
+    from blinr.io import OutputExistsError
+
+    try:
+        path = build_addon_zip(args.out, overwrite=args.overwrite)
+    except (OutputExistsError, FileNotFoundError, ValueError) as exc:
+        print(f"blinr: error: {exc}", file=sys.stderr)
+        return 2
+    print(path)
+    return 0
+
+
+def _replay(args) -> int:
+    try:
+        import bpy  # noqa: F401
+    except ImportError:
+        print("blinr: error: bpy is not installed (pip install -e '.[blender]'), or run "
+              "`blender -b --python blinr/blender/replay.py -- RUN --out DIR`", file=sys.stderr)
+        return 2
+    from blinr.blender import replay
+    from blinr.blender.util import run_job
+
+    argv = [str(args.run), "--out", str(args.out), "--samples", str(args.samples), "--scale", str(args.scale)]
+    argv += ["--camera", args.camera] if args.camera else []
+    argv += ["--photos"] if args.photos else []
+    argv += ["--no-meshes"] if args.no_meshes else []
+    argv += ["--max-frames", str(args.max_frames)] if args.max_frames is not None else []
+    return run_job(replay.main, ["replay", *argv])

@@ -1,0 +1,162 @@
+"""The add-on: build the zip, install it into the bpy module, register/unregister, run its operators
+in background mode (open run, build scene, scrub, explanation, modal fit with progress/cancel,
+replay) and bad input (missing files, zero focal length) reported without stopping Blender."""
+
+from __future__ import annotations
+
+import json
+import sys
+import zipfile
+
+import pytest
+
+pytestmark = pytest.mark.blender
+bpy = pytest.importorskip("bpy")
+
+from blinr.blender.addon_build import build_addon_zip, read_manifest  # noqa: E402
+from blinr.blender.testing import write_demo_run  # noqa: E402
+from blinr.blender.util import reset_blender  # noqa: E402
+
+MODULE = "bl_ext.blinr_test.blinr"
+
+
+@pytest.fixture(scope="module")
+def addon_zip(tmp_path_factory):
+    return build_addon_zip(tmp_path_factory.mktemp("zip"))
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("run")
+    return write_demo_run(root / "run", frames=3, width=48, height=32, image_dir=root / "images")
+
+
+@pytest.fixture
+def addon(addon_zip, tmp_path):
+    reset_blender()
+    bpy.context.preferences.extensions.repos.new(name="blinr_test", module="blinr_test", custom_directory=str(tmp_path / "ext"),
+                                                 source="USER")
+    done = bpy.ops.extensions.package_install_files(filepath=str(addon_zip), repo="blinr_test", enable_on_install=True)
+    assert done == {"FINISHED"}
+    yield sys.modules[MODULE]
+    reset_blender()
+
+
+def test_zip_is_an_extension(addon_zip):
+    with zipfile.ZipFile(addon_zip) as zf:
+        names = set(zf.namelist())
+    assert {"blender_manifest.toml", "__init__.py"} <= names
+    m = read_manifest()
+    assert m["type"] == "add-on" and m["blender_version_min"] >= "4.2"
+
+
+def test_register_unregister(addon):
+    assert hasattr(bpy.types, "BLINR_PT_panel") and hasattr(bpy.types.Scene, "blinr")
+    assert MODULE in bpy.context.preferences.addons
+    bpy.ops.preferences.addon_disable(module=MODULE)
+    assert not hasattr(bpy.types, "BLINR_PT_panel") and not hasattr(bpy.types.Scene, "blinr")
+    bpy.ops.preferences.addon_enable(module=MODULE)
+    assert hasattr(bpy.types, "BLINR_PT_panel")
+
+
+def test_operators_open_build_scrub_explain_replay(addon, demo_run, tmp_path):
+    assert bpy.app.background
+    sc = bpy.context.scene
+    assert bpy.ops.blinr.open_run(directory=str(demo_run)) == {"FINISHED"}
+    assert bpy.ops.blinr.build_scene() == {"FINISHED"}
+    assert "track_0001" in bpy.data.collections and "track_0002" in bpy.data.collections
+    assert (sc.frame_start, sc.frame_end) == (0, 2)
+    assert bpy.ops.blinr.step_frame(delta=1) == {"FINISHED"} and sc.frame_current == 1
+    bpy.ops.blinr.step_frame(delta=5)
+    assert sc.frame_current == 2
+    # select the track-1 mesh: the panel explains it through its parent empty
+    mesh = next(o for o in bpy.data.objects if o.name.startswith("track_0001_mesh"))
+    bpy.context.view_layer.objects.active = mesh
+    lines = dict(addon.panel_explanation(bpy.context))
+    assert lines["track"] == "1" and lines["state"] == "tracked" and lines["matched detection"] == "0"
+    for term in ("iou", "latent", "centroid", "total"):
+        assert f"affinity {term}" in lines
+    assert "loss total" in lines and lines["latent distance to previous fit"] != "-"
+    sc.blinr.replay_dir = str(tmp_path / "replay")
+    sc.blinr.replay_samples = 2
+    assert bpy.ops.blinr.render_replay() == {"FINISHED"}
+    assert (tmp_path / "replay" / "replay.mp4").stat().st_size > 0
+    assert len(list((tmp_path / "replay" / "frames").glob("*.png"))) == 3
+
+
+def _fake_steps(n, cancel_at=None):
+    def steps(run_path, frame_index, **kw):
+        import numpy as np
+
+        for i in range(n):
+            if cancel_at is not None and i == cancel_at:
+                bpy.context.scene.blinr.cancel_requested = True
+            yield i / n, f"step {i}"
+        box = np.array([0, 0, 0.75, 4.5, 1.9, 1.5, 0.1])
+        return [{"detection_index": 0, "fitted": True, "box": box, "scale": 5.0, "mesh": None}]
+    return steps
+
+
+def test_fit_frame_progress_and_cancel(addon, demo_run, monkeypatch):
+    from blinr.blender import fitjob
+
+    sc = bpy.context.scene
+    sc.blinr.run_path = str(demo_run)
+    sc.frame_set(0)
+    monkeypatch.setattr(fitjob, "fit_frame_steps", _fake_steps(4))
+    assert bpy.ops.blinr.fit_frame() == {"FINISHED"}
+    assert sc.blinr.fit_progress == 1.0 and sc.blinr.fit_message.startswith("done")
+    assert "blinr_fit_f000000" in bpy.data.collections
+    monkeypatch.setattr(fitjob, "fit_frame_steps", _fake_steps(6, cancel_at=2))
+    assert bpy.ops.blinr.fit_frame() == {"CANCELLED"}
+    assert sc.blinr.fit_message == "cancelled" and sc.blinr.fit_progress < 1.0
+
+
+def test_bad_input_is_reported_and_blender_keeps_running(addon, demo_run, tmp_path, capsys):
+    sc = bpy.context.scene
+    # not a run folder
+    (tmp_path / "empty").mkdir()
+    sc.blinr.run_path = str(tmp_path / "empty")
+    with pytest.raises(RuntimeError, match="run.json"):  # bpy.ops turns an ERROR report into RuntimeError
+        bpy.ops.blinr.build_scene()
+    assert "run.json" in capsys.readouterr().err
+    # zero focal length in a frame record
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(demo_run, bad)
+    rec = json.loads((bad / "frames" / "000001.json").read_text())
+    rec["cameras"][0]["K"][0][0] = 0.0
+    (bad / "frames" / "000001.json").write_text(json.dumps(rec))
+    sc.blinr.run_path = str(bad)
+    with pytest.raises(RuntimeError, match="focal"):
+        bpy.ops.blinr.open_run()
+    # a missing mesh file: a warning, the rest is built
+    shutil.copytree(demo_run, tmp_path / "nomesh")
+    (tmp_path / "nomesh" / "meshes" / "f000001_o000.glb").unlink()
+    sc.blinr.run_path = str(tmp_path / "nomesh")
+    assert bpy.ops.blinr.build_scene() == {"FINISHED"}
+    assert "f000001_o000.glb missing" in capsys.readouterr().err
+    # fitting with no detections
+    rec = json.loads((tmp_path / "nomesh" / "frames" / "000000.json").read_text())
+    rec["detections"] = []
+    (tmp_path / "nomesh" / "frames" / "000000.json").write_text(json.dumps(rec))
+    sc.frame_set(0)
+    with pytest.raises(RuntimeError, match="no detections"):
+        bpy.ops.blinr.fit_frame()
+    assert bpy.context.scene is not None and bpy.ops.blinr.step_frame(delta=1) == {"FINISHED"}
+
+
+def test_addon_import_does_not_import_torch(addon_zip, tmp_path):
+    import subprocess
+
+    code = (
+        "import sys, bpy\n"
+        f"bpy.context.preferences.extensions.repos.new(name='t', module='t', custom_directory={str(tmp_path / 'e')!r},"
+        " source='USER')\n"
+        f"bpy.ops.extensions.package_install_files(filepath={str(addon_zip)!r}, repo='t', enable_on_install=True)\n"
+        "assert hasattr(bpy.types, 'BLINR_PT_panel')\n"
+        "print('TORCH' if 'torch' in sys.modules else 'NOTORCH')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env={"HOME": str(tmp_path)})
+    assert "NOTORCH" in out.stdout, out.stdout + out.stderr
