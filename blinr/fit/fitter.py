@@ -1,0 +1,523 @@
+"""The inverse-rendering fitter: refine each detection's pose, scale and latents by rendering
+all objects of a frame together and comparing them with the photos (paper sections 3.1-3.2).
+
+Entry point: :func:`fit_frame` (one frame, all its cameras, one batched forward per step).
+
+Parameters per object (optimised by Adam, one parameter group each, learning rates from the
+schedule, :mod:`blinr.fit.schedule`): ``texture`` w_T, ``shape`` w_S, ``scale`` log s, ``rotation``
+yaw (or an so(3) vector with ``rotation="so3"``), and the translation. With ``translation="ray"``
+(default) the centre is expressed in the object's primary camera (the one it covers most pixels
+of): ``depth`` is the log distance along the camera ray (relative steps: depth errors of camera
+detectors grow with range) and ``translation`` the two lateral offsets in metres at the initial
+depth; ``translation="world"`` optimises world xyz in metres (the reference code's choice).
+
+Initialisation from a detection BOX7: centre, heading, scale = max(l, w, h) / 0.9 (the prior's
+cars have largest half-extent ~0.45 in the normalised frame; world = scale x canonical);
+latents per REFERENCE section 2: w_S = truncate(map_shape(-0.1 * 1)), w_T = truncate(map_texture(+0.1 * 1)),
+psi 0.7 (``latent_init="avg"`` starts from the average latents instead).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from blinr.datasets.types import Detection, Frame
+from blinr.fit.losses import embedding_regulariser, masked_rgb_l2
+from blinr.fit.perceptual import make_perceptual
+from blinr.fit.render import ViewSet, build_views, render_views, so3_exp, yaw_matrix
+from blinr.fit.schedule import GROUPS, make_schedule
+from blinr.frames import wrap_angle
+
+log = logging.getLogger(__name__)
+
+CANONICAL_EXTENT = 0.9  # the prior's cars: largest half-extent ~0.45 (docs/architecture.md)
+
+
+class FitInputError(ValueError):
+    """Unusable input to :func:`fit_frame` (the message names the file or field)."""
+
+
+@dataclass
+class FitConfig:
+    """Everything that steers a fit; the defaults are what ``blinr track`` uses.
+
+    Schedule: ``preset`` (``blinr``, ``paper``, ``reference``, ``none``), ``repeat`` (each step
+    repeated), ``steps`` (length of ``none``), ``lr`` (per-group overrides).
+    Loss: ``w_rgb`` x masked RGB L2 (Eq. 3) + ``w_perc`` x perceptual (Eq. 4, metric ``perceptual``:
+    ``gradpyr`` offline default, ``lpips`` with ImageNet VGG16 weights from ``vgg_weights`` /
+    ``$BLINR_VGG16_WEIGHTS`` / torchvision's cache, ``auto`` = lpips when found, or ``random_vgg``,
+    ``randconv``, ``ssim``, ``l2``) + ``w_embed_shape`` / ``w_embed_texture`` x Eq. 9 with ``alpha``.
+    Rendering: ``patch_size`` (working resolution of each object-centred patch), ``pad_frac`` /
+    ``pad_image_frac`` (window padding), ``background`` (``photo``: renders are composited over the
+    photo patch, ``black``), ``shading`` (Lambert blend). ``labels``: detection classes fitted
+    (others are returned unfitted). ``size_from``: ``detection`` (refined size = detection size x
+    s / s0) or ``mesh`` (generated mesh's extent x s). ``flip_test``: also try yaw + pi at the start
+    and keep the better of the two per object. ``patch_dir``: write the rendered/photo/mask patches
+    as PNG there.
+    """
+
+    preset: str = "blinr"
+    repeat: int = 1
+    steps: int | None = None
+    lr: dict[str, float] = field(default_factory=dict)
+    rotation: str = "yaw"
+    translation: str = "ray"
+    perceptual: str = "gradpyr"
+    vgg_weights: str | None = None
+    w_rgb: float = 2.0
+    w_perc: float = 10.0
+    w_embed_shape: float = 3.0
+    w_embed_texture: float = 10.0
+    alpha: float = 0.7
+    patch_size: int = 96
+    pad_frac: float = 0.15
+    pad_image_frac: float = 0.005
+    min_px: float = 6.0
+    background: str = "plate"
+    shading: float = 0.0
+    latent_init: str = "reference"
+    labels: tuple[str, ...] = ("car",)
+    size_from: str = "detection"
+    flip_test: bool = False
+    patch_dir: str | None = None
+    seed: int = 0
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        for name, allowed in (
+            ("rotation", ("yaw", "so3")), ("translation", ("ray", "world")), ("background", ("plate", "photo", "black")),
+            ("latent_init", ("reference", "avg")), ("size_from", ("detection", "mesh")),
+        ):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"FitConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if self.patch_size < 16:
+            raise ValueError(f"FitConfig.patch_size must be >= 16, got {self.patch_size}")
+        bad = set(self.lr) - set(GROUPS)
+        if bad:
+            raise ValueError(f"FitConfig.lr: unknown groups {sorted(bad)} (have {GROUPS})")
+
+
+@dataclass
+class FitResult:
+    """The fit of one detection (``detection_index`` into the list given to :func:`fit_frame`).
+
+    ``fitted`` False: the detection was not optimised (``skip_reason`` says why); ``box`` is then
+    the detection's box and the latents/embedding are None. Otherwise: ``box`` the refined BOX7
+    in the world, ``scale`` (world = scale x canonical), ``w_shape`` / ``w_texture`` the latents,
+    ``embedding`` = concat(w_shape, w_texture) (what the tracker compares), ``losses`` the object's
+    total loss before each step plus the final one (len = steps + 1), ``loss_terms`` per term,
+    ``camera`` the primary camera (largest visible area) and ``cameras`` all cameras it was fitted
+    in; ``patch_render`` (S, S, 3) float render over black, ``patch_mask`` (S, S) bool its own
+    instance mask (after occlusion), ``patch_photo`` (S, S, 3) the same window of the photo, and
+    ``patch_box`` that window (x0, y0, x1, y1, source pixels) in ``camera``; ``patch_paths`` if
+    written."""
+
+    detection_index: int
+    box_init: np.ndarray
+    box: np.ndarray
+    label: str
+    score: float
+    fitted: bool = True
+    skip_reason: str = ""
+    scale: float | None = None
+    w_shape: np.ndarray | None = None
+    w_texture: np.ndarray | None = None
+    embedding: np.ndarray | None = None
+    losses: list[float] = field(default_factory=list)
+    loss_terms: dict[str, list[float]] = field(default_factory=dict)
+    camera: str | None = None
+    cameras: list[str] = field(default_factory=list)
+    patch_box: np.ndarray | None = None
+    patch_render: np.ndarray | None = None
+    patch_mask: np.ndarray | None = None
+    patch_photo: np.ndarray | None = None
+    patch_paths: dict[str, str] = field(default_factory=dict)
+
+
+# ------------------------------------------------------------------------------------------ inputs
+
+
+def load_image(path) -> np.ndarray:
+    """RGB float32 (H, W, 3) in [0, 1]; FitInputError naming the file if missing or unreadable."""
+    from PIL import Image, UnidentifiedImageError
+
+    p = Path(path)
+    if not p.is_file():
+        raise FitInputError(f"camera image not found: {p}")
+    try:
+        with Image.open(p) as im:
+            arr = np.asarray(im.convert("RGB"), dtype=np.float32) / 255.0
+    except (UnidentifiedImageError, OSError, ValueError) as e:
+        raise FitInputError(f"camera image unreadable (corrupt or not an image): {p}: {e}") from e
+    return arr
+
+
+def _check_image(name: str, img, cam) -> torch.Tensor:
+    a = np.asarray(img)
+    where = f"images[{name!r}]" + (f" ({cam.image_path})" if cam.image_path else "")
+    if a.ndim != 3 or a.shape[2] not in (3, 4):
+        raise FitInputError(f"{where}: expected an (H, W, 3) RGB image, got shape {a.shape}")
+    if a.shape[:2] != (cam.height, cam.width):
+        raise FitInputError(f"{where}: image is {a.shape[1]}x{a.shape[0]} but the camera says {cam.width}x{cam.height}")
+    a = a[..., :3]
+    if a.dtype == np.uint8:
+        a = a.astype(np.float32) / 255.0
+    a = np.asarray(a, dtype=np.float32)
+    if not np.isfinite(a).all():
+        raise FitInputError(f"{where}: image holds NaN or infinite values")
+    return torch.from_numpy(np.clip(a, 0.0, 1.0))
+
+
+def _check_detection(i: int, d: Detection) -> str:
+    b = np.asarray(d.box, dtype=float)
+    if b.shape != (7,):
+        return f"detection {i}: box must be 7 numbers (x, y, z, l, w, h, yaw), got shape {b.shape}"
+    if not np.isfinite(b).all():
+        return f"detection {i}: box holds NaN or infinite values {b.tolist()}"
+    if (b[3:6] <= 0).any():
+        return f"detection {i}: box size (l, w, h) must be positive, got {b[3:6].tolist()}"
+    return ""
+
+
+# ------------------------------------------------------------------------------------------ latents
+
+
+def _z_dim(G, which: str) -> int:
+    cfg = getattr(G, "config", None)
+    if isinstance(cfg, dict) and "z_dim" in cfg:
+        return int(cfg["z_dim"])
+    for name in (f"z_dim_{which}", f"{which}_z_dim", "z_dim"):
+        if hasattr(G, name):
+            return int(getattr(G, name))
+    net = getattr(G, f"map_{which}")
+    for p in (net.parameters() if hasattr(net, "parameters") else []):
+        if p.dim() == 2:
+            return int(p.shape[1])
+    raise AttributeError(f"prior has no z dimension for {which!r}")
+
+
+def initial_latents(G, n: int, mode: str = "reference") -> tuple[torch.Tensor, torch.Tensor]:
+    """(n, Ds), (n, Dt) starting latents (REFERENCE section 2, or the average latents)."""
+    ws_avg = torch.as_tensor(G.w_avg_shape).float().reshape(-1)
+    wt_avg = torch.as_tensor(G.w_avg_texture).float().reshape(-1)
+    if mode == "avg":
+        return ws_avg.expand(n, -1).clone(), wt_avg.expand(n, -1).clone()
+    with torch.no_grad():
+        zs = -0.1 * torch.ones(1, _z_dim(G, "shape"))
+        zt = 0.1 * torch.ones(1, _z_dim(G, "texture"))
+        ws = G.truncate(G.map_shape(zs), psi=0.7).reshape(1, -1)
+        wt = G.truncate(G.map_texture(zt), psi=0.7).reshape(1, -1)
+    return ws.expand(n, -1).clone().float(), wt.expand(n, -1).clone().float()
+
+
+# ------------------------------------------------------------------------------------------ fitting
+
+
+class _Objects:
+    """The optimised parameters of the fitted objects and their mapping to R, t, s."""
+
+    def __init__(self, boxes: np.ndarray, primary_T: np.ndarray, ws: torch.Tensor, wt: torch.Tensor, cfg: FitConfig):
+        n = len(boxes)
+        self.cfg = cfg
+        b = torch.tensor(boxes, dtype=torch.float32)
+        self.s0 = b[:, 3:6].amax(1) / CANONICAL_EXTENT
+        self.params: dict[str, torch.Tensor] = {
+            "texture": wt.clone(),
+            "shape": ws.clone(),
+            "scale": torch.zeros(n),
+        }
+        if cfg.rotation == "yaw":
+            self.params["rotation"] = b[:, 6].clone()
+        else:
+            self.params["rotation"] = torch.stack([torch.zeros(n), torch.zeros(n), b[:, 6]], 1)
+        if cfg.translation == "world":
+            self.t0 = b[:, :3].clone()
+            self.params["translation"] = torch.zeros(n, 3)
+        else:
+            T = torch.tensor(primary_T, dtype=torch.float32)  # (n, 4, 4) world -> primary camera
+            self.R_cw = T[:, :3, :3].transpose(1, 2)
+            self.c_w = -(self.R_cw @ T[:, :3, 3:])[..., 0]
+            pc = (T[:, :3, :3] @ b[:, :3, None])[..., 0] + T[:, :3, 3]
+            self.z0 = pc[:, 2]
+            self.uv0 = pc[:, :2] / self.z0[:, None]
+            self.params["translation"] = torch.zeros(n, 2)
+            self.params["depth"] = torch.zeros(n)
+        for p in self.params.values():
+            p.requires_grad_(False)
+
+    def pose(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        p = self.params
+        R = yaw_matrix(p["rotation"]) if self.cfg.rotation == "yaw" else so3_exp(p["rotation"])
+        if self.cfg.translation == "world":
+            t = self.t0 + p["translation"]
+        else:
+            z = self.z0 * torch.exp(p["depth"])
+            xy = z[:, None] * (self.uv0 + p["translation"] / self.z0[:, None])
+            pc = torch.cat([xy, z[:, None]], 1)
+            t = (self.R_cw @ pc[..., None])[..., 0] + self.c_w
+        s = self.s0 * torch.exp(p["scale"])
+        return R, t, s
+
+    def yaw(self) -> torch.Tensor:
+        r = self.params["rotation"]
+        if self.cfg.rotation == "yaw":
+            return r
+        R = so3_exp(r)
+        return torch.atan2(R[:, 1, 0], R[:, 0, 0])
+
+
+def _metric_target(metric, photo: torch.Tensor, layers, cache: dict):
+    if not hasattr(metric, "target"):
+        return photo
+    key = tuple(layers)
+    if key not in cache:
+        with torch.no_grad():
+            cache[key] = metric.target(photo, layers)
+    return cache[key]
+
+
+def _generate(G, objs: _Objects, step, cache: dict):
+    """G.generate, reusing the extracted geometry while w_S is frozen (texture-only steps)."""
+    ws, wt = objs.params["shape"], objs.params["texture"]
+    if step is None or "shape" in step.groups or not (hasattr(G, "geometry") and hasattr(G, "colors_at")):
+        cache.pop("geometry", None)
+        return G.generate(ws, wt)
+    geo = cache.get("geometry")
+    if geo is None or not torch.equal(cache["geometry_ws"], ws.detach()):
+        with torch.no_grad():
+            geo = G.geometry(ws)
+        cache["geometry"], cache["geometry_ws"] = geo, ws.detach().clone()
+    import copy
+
+    m = copy.copy(geo)
+    m.colors = G.colors_at(geo.verts, geo.vert_object, ws, wt)
+    return m
+
+
+def _losses(G, objs: _Objects, vs: ViewSet, metric, step, cfg: FitConfig, cache: dict, obj_of_view: torch.Tensor, n: int):
+    """Per-object total loss (n,) and the per-object terms."""
+    mesh = _generate(G, objs, step, cache)
+    R, t, s = objs.pose()
+    bg = {"plate": vs.plate, "photo": vs.photo}.get(cfg.background)
+    out = render_views(mesh, R, t, s, vs, background=bg, shading=cfg.shading)
+    perc = metric(out.rgb, _metric_target(metric, vs.photo, step.layers, cache), layers=step.layers, valid=vs.valid)
+    rgb = masked_rgb_l2(out.rgb, vs.photo, out.alpha, vs.valid) if step.rgb else torch.zeros_like(perc)
+    per_view = cfg.w_rgb * rgb + cfg.w_perc * perc
+    nviews = torch.bincount(obj_of_view, minlength=n).clamp_min(1).float()
+    data = torch.zeros(n).index_add(0, obj_of_view, per_view) / nviews
+    emb_s = embedding_regulariser(objs.params["shape"], torch.as_tensor(G.w_avg_shape).float().reshape(-1), cfg.alpha)
+    emb_t = embedding_regulariser(objs.params["texture"], torch.as_tensor(G.w_avg_texture).float().reshape(-1), cfg.alpha)
+    emb = cfg.w_embed_shape * emb_s + cfg.w_embed_texture * emb_t
+    terms = {
+        "rgb": torch.zeros(n).index_add(0, obj_of_view, rgb.detach()) / nviews,
+        "perceptual": torch.zeros(n).index_add(0, obj_of_view, perc.detach()) / nviews,
+        "embed": emb.detach(),
+    }
+    return data + emb, terms, out, mesh
+
+
+def fit_frame(
+    frame: Frame,
+    detections: list[Detection],
+    images: dict[str, np.ndarray] | None = None,
+    config: FitConfig | None = None,
+    prior=None,
+) -> list[FitResult]:
+    """Fit every detection of ``frame`` by inverse rendering; one :class:`FitResult` per detection,
+    in order (``fitted`` False with a ``skip_reason`` for those not optimised: other labels, bad
+    boxes, outside every camera).
+
+    ``images``: camera name -> RGB (H, W, 3) float in [0, 1] (or uint8); cameras missing from it are
+    loaded from their ``image_path`` (FitInputError naming the file if missing or corrupt).
+    ``prior``: the generator (default ``blinr.prior.load_prior()``). Seeded and deterministic."""
+    cfg = config or FitConfig()
+    torch.manual_seed(cfg.seed)
+    results: list[FitResult] = []
+    todo: list[int] = []
+    for i, d in enumerate(detections):
+        why = _check_detection(i, d)
+        box = np.asarray(d.box, dtype=float).reshape(-1)
+        r = FitResult(detection_index=i, box_init=box.copy(), box=box.copy(), label=d.label, score=float(d.score))
+        if not why and cfg.labels and d.label not in cfg.labels:
+            why = f"label {d.label!r} is not fitted (FitConfig.labels = {cfg.labels})"
+        if why:
+            r.fitted, r.skip_reason = False, why
+            log.info("frame %d: skip %s", frame.index, why)
+        else:
+            todo.append(i)
+        results.append(r)
+    if not todo:
+        return results
+
+    cams = list(frame.cameras)
+    imgs: dict[str, torch.Tensor] = {}
+    for cam in cams:
+        if images is not None and cam.name in images:
+            imgs[cam.name] = _check_image(cam.name, images[cam.name], cam)
+    boxes = [np.asarray(detections[i].box, dtype=float) for i in todo]
+    # only cameras that could see something need their image
+    need = set()
+    from blinr.fit.render import visibility
+
+    for c, cam in enumerate(cams):
+        if cam.name in imgs:
+            continue
+        if any(visibility(cam, b, cfg.min_px)[0] is not None for b in boxes):
+            need.add(c)
+    for c in sorted(need):
+        cam = cams[c]
+        if cam.image_path is None:
+            raise FitInputError(f"frame {frame.index}: camera {cam.name!r} has no image_path and no image was given")
+        imgs[cam.name] = _check_image(cam.name, load_image(cam.image_path), cam)
+
+    vs, no_view = build_views(cams, boxes, imgs, cfg.patch_size, cfg.pad_frac, cfg.pad_image_frac, cfg.min_px)
+    keep = [k for k in range(len(todo)) if k not in no_view]
+    for k, why in no_view.items():
+        r = results[todo[k]]
+        r.fitted, r.skip_reason = False, f"outside every camera ({why})"
+        log.info("frame %d: skip detection %d: %s", frame.index, todo[k], r.skip_reason)
+    if not keep:
+        return results
+    # re-index views to the kept objects
+    remap = {k: j for j, k in enumerate(keep)}
+    for v in vs.views:
+        v.obj = remap[v.obj]
+        v.draw = [remap[j] for j in v.draw]
+    vs.pairs = [(remap[o], c) for o, c in vs.pairs]
+    n = len(keep)
+    obj_of_view = torch.tensor([v.obj for v in vs.views], dtype=torch.long)
+    primary = {}
+    for vi, v in enumerate(vs.views):
+        if v.obj not in primary or v.visible_px > vs.views[primary[v.obj]].visible_px:
+            primary[v.obj] = vi
+    primary_T = np.stack([cams[vs.views[primary[j]].cam].T_world_to_cam for j in range(n)])
+
+    G = prior
+    if G is None:
+        from blinr.prior import load_prior
+
+        G = load_prior(device=cfg.device)
+    ws, wt = initial_latents(G, n, cfg.latent_init)
+    kept_boxes = np.stack([boxes[k] for k in keep])
+    objs = _Objects(kept_boxes, primary_T, ws, wt, cfg)
+    sched = make_schedule(cfg.preset, repeat=cfg.repeat, steps=cfg.steps, lr=cfg.lr)
+    metric = make_perceptual(cfg.perceptual, cfg.vgg_weights, seed=cfg.seed)
+    cache: dict = {}
+    groups = [g for g in GROUPS if g in objs.params]
+    opt = torch.optim.Adam([{"params": [objs.params[g]], "lr": sched.lr.get(g, 0.0), "name": g} for g in groups])
+
+    if cfg.flip_test:
+        _flip_test(G, objs, vs, metric, sched.steps[0] if sched.steps else None, cfg, cache, obj_of_view, n)
+
+    hist: list[torch.Tensor] = []
+    terms_hist: dict[str, list[torch.Tensor]] = {"rgb": [], "perceptual": [], "embed": []}
+    for step in sched.steps:
+        for g in groups:
+            objs.params[g].requires_grad_(g in step.groups)
+            objs.params[g].grad = None
+        loss, terms, _, _ = _losses(G, objs, vs, metric, step, cfg, cache, obj_of_view, n)
+        hist.append(loss.detach())
+        for k, v in terms.items():
+            terms_hist[k].append(v)
+        opt.zero_grad(set_to_none=True)
+        loss.sum().backward()
+        opt.step()
+    for g in groups:
+        objs.params[g].requires_grad_(False)
+
+    # final evaluation: losses after the last step, and the patches (render over black)
+    with torch.no_grad():
+        last = sched.steps[-1] if sched.steps else make_schedule("none", steps=1).steps[0]
+        loss, terms, _, mesh = _losses(G, objs, vs, metric, last, cfg, cache, obj_of_view, n)
+        hist.append(loss)
+        for k, v in terms.items():
+            terms_hist[k].append(v)
+        R, t, s = objs.pose()
+        out = render_views(mesh, R, t, s, vs, background=None, shading=cfg.shading)
+        yaw = objs.yaw()
+        extent = _mesh_extent(mesh, n) if cfg.size_from == "mesh" else None
+
+    H = torch.stack(hist, 1).numpy()
+    TH = {k: torch.stack(v, 1).numpy() for k, v in terms_hist.items()}
+    for j, k in enumerate(keep):
+        r = results[todo[k]]
+        b = r.box_init.copy()
+        b[:3] = t[j].numpy()
+        b[6] = wrap_angle(float(yaw[j]))
+        if extent is not None:
+            b[3:6] = extent[j] * float(s[j])
+        else:
+            b[3:6] = r.box_init[3:6] * float(s[j] / objs.s0[j])
+        r.box = b
+        r.scale = float(s[j])
+        r.w_shape = objs.params["shape"][j].numpy().copy()
+        r.w_texture = objs.params["texture"][j].numpy().copy()
+        r.embedding = np.concatenate([r.w_shape, r.w_texture]).astype(np.float32)
+        r.losses = [float(x) for x in H[j]]
+        r.loss_terms = {key: [float(x) for x in TH[key][j]] for key in TH}
+        vi = primary[j]
+        v = vs.views[vi]
+        r.camera = cams[v.cam].name
+        r.cameras = sorted({cams[w.cam].name for w in vs.views if w.obj == j})
+        r.patch_box = v.box.copy()
+        r.patch_render = out.rgb[vi].permute(1, 2, 0).numpy().copy()
+        r.patch_mask = out.own[vi].numpy().copy()
+        r.patch_photo = vs.photo[vi].permute(1, 2, 0).numpy().copy()
+        if cfg.patch_dir:
+            r.patch_paths = _write_patches(Path(cfg.patch_dir), frame.index, r)
+    return results
+
+
+def _mesh_extent(mesh, n: int) -> np.ndarray:
+    """(n, 3) canonical bounding-box extent of each object's generated mesh."""
+    out = np.zeros((n, 3))
+    v = mesh.verts.detach()
+    vo = mesh.vert_object.long()
+    for j in range(n):
+        pts = v[vo == j]
+        if len(pts):
+            out[j] = (pts.amax(0) - pts.amin(0)).numpy()
+    return out
+
+
+@torch.no_grad()
+def _flip_test(G, objs: _Objects, vs, metric, step, cfg, cache, obj_of_view, n) -> None:
+    """Evaluate yaw and yaw + pi; keep the better per object."""
+    if step is None:
+        return
+    from blinr.fit.schedule import Step
+
+    probe = Step(frozenset(), layers=(0, 1, 2, 3, 4), rgb=True)
+    rot = objs.params["rotation"]
+    base, _, _, _ = _losses(G, objs, vs, metric, probe, cfg, cache, obj_of_view, n)
+    orig = rot.clone()
+    if cfg.rotation == "yaw":
+        rot.add_(math.pi)
+    else:
+        rot[:, 2].add_(math.pi)
+    flipped, _, _, _ = _losses(G, objs, vs, metric, probe, cfg, cache, obj_of_view, n)
+    better = flipped < base
+    rot.copy_(torch.where(better.view(-1, *([1] * (rot.dim() - 1))), rot, orig))
+    if better.any():
+        log.info("flip test: %d of %d objects turned by pi", int(better.sum()), n)
+
+
+def _write_patches(folder: Path, frame_index: int, r: FitResult) -> dict[str, str]:
+    from PIL import Image
+
+    folder.mkdir(parents=True, exist_ok=True)
+    stem = f"{frame_index:06d}_det{r.detection_index:03d}"
+    paths = {}
+    for key, arr in (("render", r.patch_render), ("photo", r.patch_photo), ("mask", r.patch_mask)):
+        a = np.asarray(arr, dtype=np.float32)
+        img = (np.clip(a, 0, 1) * 255 + 0.5).astype(np.uint8)
+        p = folder / f"{stem}_{key}.png"
+        Image.fromarray(img).save(p)
+        paths[key] = str(p)
+    return paths

@@ -1,0 +1,369 @@
+"""Scene rendering for fitting: every object of a frame, in every camera, in ONE batched
+diffrender call.
+
+A *view* is one (object, camera) pair: an object-centred crop window of that camera's image
+(the object's projected box, padded), rendered at the working resolution (``patch_size``)
+through ``diffrender.crop_intrinsics``. Every view draws all objects visible in its camera
+whose projected boxes overlap its window, so occlusions between objects are resolved by the
+renderer's shared depth test (Eq. 2: each pixel goes to the nearest object covering it). The
+photo patch is the same window of the photo (``diffrender.crop_image`` on an image pyramid
+level chosen so that the resampling does not alias).
+
+Transforms (Eq. 1, :meth:`blinr.scene.SceneObject.canonical_to_camera` in torch): a canonical
+vertex v of object p goes to camera c as ``T_wc (R_p (s_p v) + t_p)``.
+
+:func:`render_views` is the differentiable core used by the fitter; :func:`render_camera`
+renders the composite of a whole camera image (any size) for inspection.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+import diffrender as dr
+from blinr.frames import box7_corners, transform_points
+from blinr.scene import Camera
+
+NEAR = 0.3  # metres: objects with a box corner closer than this to a camera are not fitted in it
+
+
+@dataclass
+class View:
+    """One object-centred patch: object ``obj`` (index into the fitted objects) in camera ``cam``
+    (index into the frame's cameras), window ``box`` = (x0, y0, x1, y1) outer edges in source
+    pixels, ``draw`` = objects rendered into it (``obj`` first), ``visible_px`` = area of the
+    projected box inside the image (source pixels)."""
+
+    obj: int
+    cam: int
+    box: np.ndarray
+    draw: list[int]
+    visible_px: float = 0.0
+
+
+@dataclass
+class ViewSet:
+    """All views of a frame with their fixed tensors (intrinsics, photo patches, validity)."""
+
+    views: list[View]
+    size: tuple[int, int]  # (H, W) of every patch
+    K: torch.Tensor  # (B, 3, 3) crop intrinsics
+    T_wc: torch.Tensor  # (C, 4, 4) world -> camera of every camera
+    photo: torch.Tensor  # (B, 3, S, S)
+    valid: torch.Tensor  # (B, 1, S, S)
+    cam_of_view: torch.Tensor  # (B,)
+    plate: torch.Tensor | None = None  # (B, 3, S, S) background estimate (see background_plate)
+    pairs: list[tuple[int, int]] = field(default_factory=list)  # distinct (obj, cam) drawn
+    view_pairs: list[list[int]] = field(default_factory=list)  # per view: pair indices drawn
+
+
+def project_box(camera: Camera, box7: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel bounding box (x0, y0, x1, y1) of a BOX7's corners and their depths (8,)."""
+    corners = box7_corners(np.asarray(box7, float)[None])[0]
+    pc = transform_points(camera.T_world_to_cam, corners)
+    z = pc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = (pc @ camera.K.T)[:, :2] / z[:, None]
+    return np.array([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()]), z
+
+
+def visibility(camera: Camera, box7: np.ndarray, min_px: float = 6.0) -> tuple[np.ndarray | None, float, str]:
+    """Projected box clipped to the image, its visible area, and why it is not usable ("" if it is)."""
+    bb, z = project_box(camera, box7)
+    if not (z > NEAR).all():
+        return None, 0.0, "behind the camera" if (z <= NEAR).all() else "crosses the camera plane"
+    W, H = camera.width, camera.height
+    x0, y0 = max(bb[0], -0.5), max(bb[1], -0.5)
+    x1, y1 = min(bb[2], W - 0.5), min(bb[3], H - 0.5)
+    if x1 - x0 < min_px or y1 - y0 < min_px:
+        return None, 0.0, "outside the image" if (x1 <= x0 or y1 <= y0) else "too small in the image"
+    return bb, float((x1 - x0) * (y1 - y0)), ""
+
+
+def crop_window(camera: Camera, bb: np.ndarray, pad_frac: float, pad_image_frac: float) -> np.ndarray:
+    """Square window around a projected box: padded by ``pad_frac`` of its larger side plus
+    ``pad_image_frac`` of the image width (REFERENCE section 2), then clipped to the image."""
+    cx, cy = 0.5 * (bb[0] + bb[2]), 0.5 * (bb[1] + bb[3])
+    half = 0.5 * max(bb[2] - bb[0], bb[3] - bb[1]) * (1.0 + 2.0 * pad_frac) + pad_image_frac * camera.width
+    W, H = camera.width, camera.height
+    x0, y0 = max(cx - half, -0.5), max(cy - half, -0.5)
+    x1, y1 = min(cx + half, W - 0.5), min(cy + half, H - 0.5)
+    return np.array([x0, y0, x1, y1], dtype=float)
+
+
+def image_pyramid(image: torch.Tensor, levels: int) -> list[torch.Tensor]:
+    """(H, W, 3) -> list of (1, 3, H/2^l, W/2^l) area-downsampled levels."""
+    x = image.permute(2, 0, 1)[None]
+    out = [x]
+    for _ in range(levels - 1):
+        if min(out[-1].shape[-2:]) < 4:
+            break
+        out.append(F.avg_pool2d(out[-1], 2, ceil_mode=True))
+    return out
+
+
+def crop_photo(pyramid: list[torch.Tensor], box: np.ndarray, size: int) -> torch.Tensor:
+    """Photo patch (3, S, S) of window ``box`` (source px), sampled from the pyramid level whose
+    pixels are 1-2 patch pixels wide (no aliasing), same convention as crop_intrinsics."""
+    ratio = max(box[2] - box[0], box[3] - box[1]) / size
+    level = min(int(math.floor(math.log2(ratio))) if ratio >= 2.0 else 0, len(pyramid) - 1)
+    f = 2.0**level
+    b = torch.tensor((np.asarray(box) + 0.5) / f - 0.5, dtype=pyramid[0].dtype)
+    img = pyramid[level].permute(0, 2, 3, 1)
+    return dr.crop_image(img, b[None], (size, size))[0].permute(2, 0, 1)
+
+
+def background_plate(photo: torch.Tensor, known: torch.Tensor, levels: int = 6) -> torch.Tensor:
+    """Smooth background estimate (B, 3, H, W) of each patch from its ``known`` pixels (B, 1, H, W)
+    (those outside the object's projected box), filled inwards by pull-push interpolation.
+
+    Rendered objects are composited over this plate: a render smaller than the photographed car
+    then leaves plate (not car) pixels and a render larger than it covers background, so neither
+    shrinking nor growing is free (compositing over the photo itself makes shrinking free)."""
+    xs, ws = [photo * known], [known]
+    for _ in range(levels):
+        if min(xs[-1].shape[-2:]) <= 2:
+            break
+        xs.append(F.avg_pool2d(xs[-1], 2, ceil_mode=True))
+        ws.append(F.avg_pool2d(ws[-1], 2, ceil_mode=True))
+    w_top = ws[-1].sum(dim=(2, 3), keepdim=True)
+    est = torch.where(w_top > 0, xs[-1].sum(dim=(2, 3), keepdim=True) / w_top.clamp_min(1e-6), photo.mean(dim=(2, 3), keepdim=True))
+    est = est.expand_as(xs[-1])
+    for x, w in zip(reversed(xs), reversed(ws), strict=True):
+        up = F.interpolate(est, size=x.shape[-2:], mode="bilinear", align_corners=False)
+        a = (4.0 * w).clamp(0.0, 1.0)
+        est = a * (x / w.clamp_min(1e-6)) + (1.0 - a) * up
+    return est
+
+
+def build_views(
+    cameras: list[Camera],
+    boxes: list[np.ndarray],
+    images: dict[str, torch.Tensor],
+    size: int,
+    pad_frac: float = 0.15,
+    pad_image_frac: float = 0.005,
+    min_px: float = 6.0,
+    cameras_of: list[list[int]] | None = None,
+) -> tuple[ViewSet, dict[int, str]]:
+    """Views of every object in every camera that sees it. ``images`` maps camera name -> (H, W, 3)
+    float tensor in [0, 1] (a camera without an image is not used). ``cameras_of`` optionally
+    restricts the cameras each object may be fitted in. Returns the view set and, for objects
+    with no view, the reason."""
+    vis: dict[tuple[int, int], tuple[np.ndarray, float]] = {}
+    reasons: dict[int, list[str]] = {i: [] for i in range(len(boxes))}
+    for c, cam in enumerate(cameras):
+        if cam.name not in images:
+            continue
+        for i, b in enumerate(boxes):
+            if cameras_of is not None and c not in cameras_of[i]:
+                continue
+            bb, area, why = visibility(cam, b, min_px)
+            if bb is None:
+                reasons[i].append(f"{cam.name}: {why}")
+            else:
+                vis[(i, c)] = (bb, area)
+    views: list[View] = []
+    for (i, c), (bb, area) in sorted(vis.items()):
+        win = crop_window(cameras[c], bb, pad_frac, pad_image_frac)
+        draw = [i]
+        for (j, c2), (bb2, _) in sorted(vis.items()):
+            if c2 == c and j != i and bb2[0] < win[2] and bb2[2] > win[0] and bb2[1] < win[3] and bb2[3] > win[1]:
+                draw.append(j)
+        views.append(View(obj=i, cam=c, box=win, draw=draw, visible_px=area))
+    no_view = {i: ("; ".join(r) if r else "no camera image") for i, r in reasons.items() if not any(v.obj == i for v in views)}
+    pyramids = {name: image_pyramid(img, 6) for name, img in images.items()}
+    dtype = torch.float32
+    if views:
+        K = torch.stack([torch.as_tensor(cameras[v.cam].K, dtype=dtype) for v in views])
+        boxes_t = torch.tensor(np.stack([v.box for v in views]), dtype=dtype)
+        Kc = dr.crop_intrinsics(K, boxes_t, (size, size))
+        photo = torch.stack([crop_photo(pyramids[cameras[v.cam].name], v.box, size) for v in views]).to(dtype)
+    else:
+        Kc = torch.zeros(0, 3, 3, dtype=dtype)
+        photo = torch.zeros(0, 3, size, size, dtype=dtype)
+    valid = torch.ones(len(views), 1, size, size, dtype=dtype)
+    # pixels outside the object's own projected box (grown by 5 %) are the plate's known pixels
+    known = torch.ones(len(views), 1, size, size, dtype=dtype)
+    for k, v in enumerate(views):
+        bb = vis[(v.obj, v.cam)][0]
+        gx, gy = 0.05 * (bb[2] - bb[0]), 0.05 * (bb[3] - bb[1])
+        sx, sy = size / (v.box[2] - v.box[0]), size / (v.box[3] - v.box[1])
+        x0 = int(np.clip(math.floor((bb[0] - gx - v.box[0]) * sx), 0, size))
+        x1 = int(np.clip(math.ceil((bb[2] + gx - v.box[0]) * sx), 0, size))
+        y0 = int(np.clip(math.floor((bb[1] - gy - v.box[1]) * sy), 0, size))
+        y1 = int(np.clip(math.ceil((bb[3] + gy - v.box[1]) * sy), 0, size))
+        known[k, :, y0:y1, x0:x1] = 0.0
+    plate = background_plate(photo, known) if views else photo.clone()
+    T_wc = torch.tensor(np.stack([c.T_world_to_cam for c in cameras]) if cameras else np.zeros((0, 4, 4)), dtype=dtype)
+    pairs: list[tuple[int, int]] = []
+    index: dict[tuple[int, int], int] = {}
+    view_pairs = []
+    for v in views:
+        row = []
+        for j in v.draw:
+            key = (j, v.cam)
+            if key not in index:
+                index[key] = len(pairs)
+                pairs.append(key)
+            row.append(index[key])
+        view_pairs.append(row)
+    vs = ViewSet(
+        views=views, size=(size, size), K=Kc, T_wc=T_wc, photo=photo, valid=valid, plate=plate,
+        cam_of_view=torch.tensor([v.cam for v in views], dtype=torch.long), pairs=pairs, view_pairs=view_pairs,
+    )
+    return vs, no_view
+
+
+def yaw_matrix(yaw: torch.Tensor) -> torch.Tensor:
+    """(N,) -> (N, 3, 3) rotations about +z."""
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    z, o = torch.zeros_like(yaw), torch.ones_like(yaw)
+    return torch.stack([c, -s, z, s, c, z, z, z, o], -1).view(-1, 3, 3)
+
+
+def so3_exp(w: torch.Tensor) -> torch.Tensor:
+    """(N, 3) axis-angle -> (N, 3, 3) (Rodrigues, stable near 0)."""
+    theta2 = (w * w).sum(-1, keepdim=True)
+    theta = torch.sqrt(theta2 + 1e-12)
+    K = torch.zeros(w.shape[0], 3, 3, dtype=w.dtype, device=w.device)
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 0] = -w[:, 2], w[:, 1], w[:, 2]
+    K[:, 1, 2], K[:, 2, 0], K[:, 2, 1] = -w[:, 0], -w[:, 1], w[:, 0]
+    small = theta2 < 1e-8
+    a = torch.where(small, 1.0 - theta2 / 6.0, torch.sin(theta) / theta)[..., None]
+    b = torch.where(small, 0.5 - theta2 / 24.0, (1.0 - torch.cos(theta)) / (theta2 + 1e-12))[..., None]
+    eye = torch.eye(3, dtype=w.dtype, device=w.device).expand_as(K)
+    return eye + a * K + b * (K @ K)
+
+
+@dataclass
+class Rendered:
+    """Output of :func:`render_views` (B views, H x W): ``rgb`` (B, 3, S, S) composited over
+    ``background``; ``alpha`` (B, 1, S, S) soft union of all object masks; ``instance`` (B, S, S)
+    long index of the object seen at each pixel (-1 = none), ``own`` (B, S, S) bool: the view's
+    own object; ``depth`` (B, S, S)."""
+
+    rgb: torch.Tensor
+    alpha: torch.Tensor
+    instance: torch.Tensor
+    own: torch.Tensor
+    depth: torch.Tensor
+
+
+def _object_ranges(index: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Sort order, counts and starts of a per-element object index (V,) over n objects."""
+    order = torch.argsort(index, stable=True)
+    counts = torch.bincount(index, minlength=n)
+    starts = torch.cumsum(counts, 0) - counts
+    return order, counts, starts
+
+
+def render_views(
+    mesh,
+    R: torch.Tensor,
+    t: torch.Tensor,
+    s: torch.Tensor,
+    vs: ViewSet,
+    background: torch.Tensor | None = None,
+    shading: float = 0.0,
+    light_dir=(0.3, -1.0, -0.4),
+) -> Rendered:
+    """Render every view in one rasterize call.
+
+    ``mesh``: the prior's packed output (``verts`` (V, 3) canonical, ``faces`` (F, 3) global,
+    ``vert_object`` (V,), ``face_object`` (F,), ``colors`` (V, 3)); ``R`` (N, 3, 3), ``t`` (N, 3)
+    world, ``s`` (N,) per object; ``background`` (B, 3, S, S) drawn where no object is (default
+    black). ``shading`` in [0, 1] blends Lambertian shading (camera-space light ``light_dir``)
+    into the albedo."""
+    Hs, Ws = vs.size
+    B = len(vs.views)
+    dev, dtype = R.device, R.dtype
+    if background is None:
+        background = torch.zeros(B, 3, Hs, Ws, dtype=dtype, device=dev)
+    n_obj = R.shape[0]
+    vobj = mesh.vert_object.long()
+    fobj = mesh.face_object.long()
+    v_order, v_count, v_start = _object_ranges(vobj, n_obj)
+    f_order, f_count, f_start = _object_ranges(fobj, n_obj)
+    # local vertex index of every vertex within its object (after sorting)
+    rank = torch.empty_like(v_order)
+    rank[v_order] = torch.arange(v_order.numel(), device=dev)
+    local = rank - v_start[vobj]  # (V,)
+    faces_local = local[mesh.faces.long()]  # (F, 3), sorted-object-local indices
+    verts_sorted = mesh.verts[v_order]
+    colors_sorted = mesh.colors[v_order]
+
+    pairs = vs.pairs
+    p_obj = torch.tensor([p[0] for p in pairs], dtype=torch.long, device=dev)
+    p_cam = torch.tensor([p[1] for p in pairs], dtype=torch.long, device=dev)
+    # vertices of every (object, camera) pair
+    pv_count = v_count[p_obj]
+    pv_start = torch.cumsum(pv_count, 0) - pv_count
+    pair_of_v = torch.repeat_interleave(torch.arange(len(pairs), device=dev), pv_count)
+    src_v = v_start[p_obj][pair_of_v] + (torch.arange(pair_of_v.numel(), device=dev) - pv_start[pair_of_v])
+    T = vs.T_wc.to(dev, dtype)
+    A = T[p_cam, :3, :3] @ R[p_obj] * s[p_obj, None, None]  # (P, 3, 3)
+    b = (T[p_cam, :3, :3] @ t[p_obj, :, None])[..., 0] + T[p_cam, :3, 3]  # (P, 3)
+    verts_cam = torch.einsum("vij,vj->vi", A[pair_of_v], verts_sorted[src_v]) + b[pair_of_v]
+    colors = colors_sorted[src_v]
+
+    # faces of every (view, drawn pair)
+    vp_view = torch.tensor([vi for vi, row in enumerate(vs.view_pairs) for _ in row], dtype=torch.long, device=dev)
+    vp_pair = torch.tensor([k for row in vs.view_pairs for k in row], dtype=torch.long, device=dev)
+    vp_fcount = f_count[p_obj[vp_pair]]
+    vp_fstart = torch.cumsum(vp_fcount, 0) - vp_fcount
+    owner = torch.repeat_interleave(torch.arange(vp_pair.numel(), device=dev), vp_fcount)
+    fsrc = f_order[f_start[p_obj[vp_pair]][owner] + (torch.arange(owner.numel(), device=dev) - vp_fstart[owner])]
+    faces = faces_local[fsrc] + pv_start[vp_pair][owner, None]
+    face_image = vp_view[owner]
+    face_object = p_obj[vp_pair][owner]
+
+    rast = dr.rasterize(verts_cam, faces, face_image, face_object, vs.K.to(dev, dtype), size=(Hs, Ws), num_images=B)
+    attr = colors
+    if shading > 0:
+        attr = torch.cat([colors, _vertex_normals(verts_cam, faces)], -1)
+    col = dr.interpolate(torch.cat([attr, torch.ones_like(attr[:, :1])], -1), rast, faces)  # (B, S, S, C+1)
+    rgb = col[..., :3]
+    if shading > 0:
+        n = F.normalize(col[..., 3:6], dim=-1)
+        ld = F.normalize(torch.tensor(light_dir, dtype=dtype, device=dev), dim=0)
+        lam = (n * -ld).sum(-1, keepdim=True).abs()
+        rgb = rgb * (1.0 - shading + shading * lam)
+    cov = col[..., -1:]
+    bg = background.permute(0, 2, 3, 1)
+    img = torch.cat([rgb + (1.0 - cov) * bg, cov], -1)  # background where uncovered
+    bg4 = torch.cat([bg, torch.zeros_like(bg[..., :1])], -1)
+    if hasattr(dr, "antialias"):
+        img = dr.antialias(img, rast, verts_cam, faces, vs.K.to(dev, dtype), bg4)
+    img = img.permute(0, 3, 1, 2)
+    own = rast.object == torch.tensor([v.obj for v in vs.views], device=dev)[:, None, None]
+    return Rendered(rgb=img[:, :3], alpha=img[:, 3:4], instance=rast.object, own=own & rast.mask, depth=rast.depth)
+
+
+def _vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    tri = verts[faces]
+    fn = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    vn = torch.zeros_like(verts).index_add_(0, faces.reshape(-1), fn.repeat_interleave(3, 0))
+    return F.normalize(vn, dim=-1)
+
+
+@torch.no_grad()
+def render_camera(mesh, R, t, s, camera: Camera, objects: list[int], size: tuple[int, int] | None = None):
+    """Composite RGB (H, W, 3), instance mask (H, W) (object index, -1 background) of a whole camera
+    image at ``size`` = (H, W) (default: the camera's size) with the given objects."""
+    H, W = size or (camera.height, camera.width)
+    box = np.array([-0.5, -0.5, camera.width - 0.5, camera.height - 0.5])
+    K = dr.crop_intrinsics(torch.as_tensor(camera.K, dtype=torch.float32)[None], torch.tensor(box, dtype=torch.float32)[None], (H, W))
+    vs = ViewSet(
+        views=[View(obj=objects[0] if objects else 0, cam=0, box=box, draw=list(objects))], size=(H, W), K=K,
+        T_wc=torch.tensor(camera.T_world_to_cam, dtype=torch.float32)[None], photo=torch.zeros(1, 3, H, W),
+        valid=torch.ones(1, 1, H, W), cam_of_view=torch.zeros(1, dtype=torch.long), pairs=[(j, 0) for j in objects],
+        view_pairs=[list(range(len(objects)))],
+    )
+    out = render_views(mesh, R, t, s, vs)
+    return out.rgb[0].permute(1, 2, 0).numpy(), out.instance[0].numpy()

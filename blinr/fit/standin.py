@@ -1,0 +1,66 @@
+"""A stand-in for the generative prior, for tests and benchmarks that must not depend on trained
+weights: one fixed procedural car mesh (:mod:`blinr.prior.procedural`) in the normalised frame.
+It is NOT a generator: ``w_S`` only stretches the template along its three axes (up to +-15 %) and
+``w_T`` tints its per-part colours. It has the Prior API that the fitter uses (``map_shape``,
+``map_texture``, ``truncate``, ``w_avg_shape``, ``w_avg_texture``, ``config['z_dim']``,
+``generate(w_s, w_t)`` -> packed mesh)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+
+@dataclass
+class PackedMesh:
+    verts: torch.Tensor
+    faces: torch.Tensor
+    vert_object: torch.Tensor
+    face_object: torch.Tensor
+    colors: torch.Tensor | None = None
+
+
+class TemplatePrior(nn.Module):
+    def __init__(self, seed: int = 3, resolution: float = 0.15, ws_dim: int = 8, wt_dim: int = 8, z_dim: int = 8):
+        super().__init__()
+        from blinr.prior.procedural import generate_car
+
+        m = generate_car(seed, resolution=resolution).normalised_mesh()
+        self.register_buffer("template", torch.as_tensor(m.vertices, dtype=torch.float32))
+        self.register_buffer("template_faces", torch.as_tensor(m.faces, dtype=torch.long))
+        self.register_buffer("template_colors", torch.as_tensor(m.vertex_colors, dtype=torch.float32))
+        self.config = {"z_dim": z_dim, "ws_dim": ws_dim, "wt_dim": wt_dim}
+        g = torch.Generator().manual_seed(0)
+        self.map_shape = nn.Linear(z_dim, ws_dim)
+        self.map_texture = nn.Linear(z_dim, wt_dim)
+        with torch.no_grad():
+            for lin in (self.map_shape, self.map_texture):
+                lin.weight.copy_(torch.randn(lin.weight.shape, generator=g) * 0.3)
+                lin.bias.zero_()
+        self.register_buffer("w_avg_shape", torch.zeros(ws_dim))
+        self.register_buffer("w_avg_texture", torch.zeros(wt_dim))
+        for p in self.parameters():
+            p.requires_grad_(False)
+
+    def truncate(self, w, psi: float = 0.7, kind: str | None = None):
+        avg = self.w_avg_shape if (kind == "shape" or (kind is None and w.shape[-1] == self.config["ws_dim"])) else self.w_avg_texture
+        return avg + psi * (w - avg)
+
+    def generate(self, w_s: torch.Tensor, w_t: torch.Tensor | None = None) -> PackedMesh:
+        if w_s.dim() == 1:
+            w_s = w_s[None]
+        n, nv, nf = len(w_s), len(self.template), len(self.template_faces)
+        stretch = 1.0 + 0.15 * torch.tanh(w_s[:, :3])  # (n, 3)
+        verts = (self.template[None] * stretch[:, None]).reshape(-1, 3)
+        faces = (self.template_faces[None] + nv * torch.arange(n)[:, None, None]).reshape(-1, 3)
+        vobj = torch.arange(n).repeat_interleave(nv)
+        fobj = torch.arange(n).repeat_interleave(nf)
+        colors = None
+        if w_t is not None:
+            if w_t.dim() == 1:
+                w_t = w_t[None]
+            tint = 2.0 * torch.sigmoid(w_t[:, :3])  # 1 at w_t = 0
+            colors = (self.template_colors[None] * tint[:, None]).clamp(0, 1).reshape(-1, 3)
+        return PackedMesh(verts, faces, vobj, fobj, colors)
