@@ -128,7 +128,7 @@ def box_mesh(name: str = "box", size=(1.0, 1.0, 1.0)) -> TexturedMesh:
     v = np.array([[x, y, z] for z in (-sz, sz) for y in (-sy, sy) for x in (-sx, sx)], np.float32)
     f = np.array([[0, 2, 3], [0, 3, 1], [4, 5, 7], [4, 7, 6], [0, 1, 5], [0, 5, 4],
                   [2, 6, 7], [2, 7, 3], [0, 4, 6], [0, 6, 2], [1, 3, 7], [1, 7, 5]], np.int32)
-    return TexturedMesh(v, f, name=name)
+    return TexturedMesh(v, f, vertex_colors=np.full((8, 3), 0.6, np.float32), name=name)
 
 
 def wireframe_box_object(name: str, *, collection=None, parent=None, thickness: float = 0.04, material=None):

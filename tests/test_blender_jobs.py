@@ -1,0 +1,101 @@
+"""Blender jobs: tracking replays and the synthetic benchmark, as functions and as headless scripts
+(``blender -b --python SCRIPT -- ARGS`` is emulated by running the script file with ``--``)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.blender
+bpy = pytest.importorskip("bpy")
+
+from blinr.blender.testing import write_demo_run  # noqa: E402
+from blinr.blender.util import reset_blender  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(autouse=True)
+def fresh_blender():
+    reset_blender()
+    yield
+    reset_blender()
+
+
+def test_replay_over_photos(tmp_path):
+    from blinr.blender.replay import render_replay
+
+    run = write_demo_run(tmp_path / "run", frames=3, width=48, height=32, image_dir=tmp_path / "img")
+    out = render_replay(run, tmp_path / "replay", samples=2, photos=True)
+    assert [p.name for p in out["frames"]] == ["000000.png", "000001.png", "000002.png"]
+    assert out["mp4"].stat().st_size > 0 and out["blend"].is_file()
+    import cv2
+
+    img = cv2.imread(str(out["frames"][0]))[:, :, ::-1]
+    assert img.shape == (32, 48, 3)
+    # the photo shows through where nothing was rendered (bottom rows: grey road of the photo)
+    assert np.abs(img[-2, 2].astype(int) - 60).max() < 30
+    # labels and box wireframes exist and are keyframed with the tracks
+    assert "track_0001_label" in bpy.data.objects and "track_0002_box" in bpy.data.objects
+
+
+def test_replay_script_and_bad_input(tmp_path):
+    run = write_demo_run(tmp_path / "run", frames=2, width=32, height=24, meshes=False)
+    script = REPO / "blinr" / "blender" / "replay.py"
+    out = subprocess.run([sys.executable, str(script), "--", str(run), "--out", str(tmp_path / "r"), "--samples", "1"],
+                         capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert (tmp_path / "r" / "replay.mp4").is_file()
+    bad = subprocess.run([sys.executable, "-m", "blinr.blender.replay", str(tmp_path / "nope"), "--out", str(tmp_path / "x")],
+                         capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert bad.returncode == 2 and "run folder not found" in bad.stderr
+
+
+def _strip_times(doc: dict) -> dict:
+    doc = dict(doc)
+    doc.pop("seconds")
+    doc["render"] = {k: v for k, v in doc["render"].items() if k != "seconds_total"}
+    return doc
+
+
+def test_synth_is_deterministic_and_readable(tmp_path):
+    from blinr.blender.synth import CAR_SEED_BASE, render_sequence
+    from blinr.blender.synth_format import read_mask, read_sequence
+
+    kw = dict(width=48, height=32, samples=2, max_cars=3, layout="road")
+    a = render_sequence(7, 2, tmp_path / "a", **kw)
+    reset_blender()
+    b = render_sequence(7, 2, tmp_path / "b", **kw)
+    da, db = json.loads(a.read_text()), json.loads(b.read_text())
+    assert _strip_times(da) == _strip_times(db)
+    for rel in ("images/front/000001.png", "masks/front/000001.png"):
+        assert (tmp_path / "a" / rel).read_bytes() == (tmp_path / "b" / rel).read_bytes()
+    assert all(i["car_seed"] >= CAR_SEED_BASE for i in da["instances"])
+    seq = read_sequence(tmp_path / "a")
+    assert len(seq.frames) == 2 and seq.frames[1].timestamp == pytest.approx(0.25)
+    f0 = da["frames"][0]
+    mask = read_mask(tmp_path / "a", f0, "front")
+    assert mask.dtype == np.uint16 and mask.shape == (32, 48)
+    for ann in f0["annotations"]:
+        assert (mask == ann["mask_id"]).sum() == ann["mask_pixels"]
+    assert {a.instance_id for a in seq.frames[0].annotations} <= {i["instance_id"] for i in da["instances"]}
+    assert seq.frames[0].cameras[0].image_path.is_file()
+    # another seed is another sequence
+    reset_blender()
+    c = render_sequence(8, 1, tmp_path / "c", **kw)
+    assert json.loads(c.read_text())["instances"] != da["instances"]
+
+
+def test_synth_refuses_to_overwrite(tmp_path, capsys):
+    from blinr.blender.synth import main
+    from blinr.blender.util import run_job
+
+    (tmp_path / "s").mkdir()
+    (tmp_path / "s" / "sequence.json").write_text("{}")
+    rc = run_job(main, ["synth", "--seed", "1", "--frames", "1", "--out", str(tmp_path / "s")])
+    assert rc == 2 and "exists" in capsys.readouterr().err
