@@ -148,9 +148,12 @@ def _match(total: np.ndarray, valid: np.ndarray, accept: float) -> list[tuple[in
 
     if total.size == 0:
         return []
-    cost = np.where(valid, -total, 1e6)
-    rows, cols = linear_sum_assignment(cost)
-    return [(int(r), int(c)) for r, c in zip(rows, cols, strict=True) if valid[r, c] and total[r, c] >= accept]
+    # maximise the summed affinity of acceptable pairs only: a pair below ``accept`` (or gated)
+    # is worth nothing, exactly like leaving both sides unmatched
+    ok = valid & (total >= accept)
+    gain = np.where(ok, total, 0.0)
+    rows, cols = linear_sum_assignment(-gain)
+    return [(int(r), int(c)) for r, c in zip(rows, cols, strict=True) if ok[r, c]]
 
 
 def filter_observations(

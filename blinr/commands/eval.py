@@ -1,0 +1,53 @@
+"""``blinr eval``: score tracking results with the benchmark's own code.
+
+- ``blinr eval nuscenes --dataroot DIR --version v1.0-mini --results FILE [--json] [--class car]``:
+  nuscenes-devkit ``TrackingEvaluation`` (``blinr.metrics.nuscenes``); with ``--json`` the last
+  stdout line is a JSON object with ``amota, amotp, mota, recall, ids, fp, fn``.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+KEYS = ("amota", "amotp", "mota", "recall", "ids", "fp", "fn")
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("eval", help="evaluate tracking results (nuScenes devkit)", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="eval_command", metavar="DATASET")
+    n = sub.add_parser("nuscenes", help="nuScenes tracking metrics (AMOTA, AMOTP, MOTA, recall, IDS, FP, FN)")
+    n.add_argument("--dataroot", type=Path, required=True)
+    n.add_argument("--version", default="v1.0-mini")
+    n.add_argument("--results", type=Path, required=True, help="tracking results JSON (official submission format)")
+    n.add_argument("--class", dest="class_name", default="car")
+    n.add_argument("--json", action="store_true", help="print the metrics as one JSON object on the last line")
+    n.add_argument("--out", type=Path, default=None, help="also write all metrics to this JSON file")
+    n.set_defaults(func=_nuscenes)
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+
+
+def _nuscenes(args) -> int:
+    from blinr.datasets.nuscenes import load_nuscenes
+    from blinr.io import atomic_write_json
+    from blinr.metrics.nuscenes import evaluate_tracking, load_results
+
+    try:
+        results = load_results(args.results)
+        nusc = load_nuscenes(args.dataroot, args.version)
+        m = evaluate_tracking(nusc, results, class_name=args.class_name, source=str(args.results))
+    except (OSError, ValueError, KeyError) as exc:
+        print(f"blinr: error: {exc}", file=sys.stderr)
+        return 2
+    if args.out is not None:
+        atomic_write_json(args.out, m, indent=2)
+    summary = {k: m.get(k) for k in KEYS}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"nuScenes tracking, class {m['class']}, scenes {', '.join(m['scenes'])}")
+        for k in KEYS:
+            v = m.get(k)
+            print(f"  {k:7s} {v:.4f}" if isinstance(v, float) else f"  {k:7s} {v}")
+    return 0

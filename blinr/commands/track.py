@@ -1,0 +1,254 @@
+"""``blinr track``: track a sequence into a run folder (docs/run_format.md).
+
+- ``blinr track nuscenes --dataroot DIR --version v1.0-mini --scene SCENE --detections FILE
+  --method inr|ab3dmot [--cameras CAM_FRONT,...|all] --out OUTDIR [--preset P] [--seed N] [--eval]``
+- ``blinr track kitti --root DIR --seq 0001 [--detections FILE] --method ab3dmot --out OUTDIR``
+- ``blinr track sequence --path SEQDIR [--detections FILE] --method ab3dmot --out OUTDIR``
+
+Re-running the same command on the same ``--out`` resumes an interrupted run.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "track", help="track a sequence (INR tracker or AB3DMOT) into a run folder", description=__doc__.splitlines()[0]
+    )
+    sub = p.add_subparsers(dest="track_command", metavar="DATASET")
+
+    def common(q, methods=("inr", "ab3dmot")):
+        q.add_argument("--method", choices=methods, required=True)
+        q.add_argument(
+            "--preset", default=None, help="inr: paper | reference (default); ab3dmot: nuscenes | kitti (default per dataset)"
+        )
+        q.add_argument("--out", type=Path, required=True, help="run folder (created; resumed if it holds the same run)")
+        q.add_argument("--seed", type=int, default=0, help="seed passed to the fitter (the trackers are deterministic)")
+        q.add_argument(
+            "--fit",
+            choices=("full", "none"),
+            default="full",
+            help="inr only: 'none' tracks the raw detection boxes without fitting (no latents; an ablation/check)",
+        )
+        q.add_argument(
+            "--prior",
+            choices=("shipped", "standin"),
+            default="shipped",
+            help="inr: the generative prior (standin: a template car, no weights)",
+        )
+        q.add_argument("--progress", action="store_true", help="show a progress bar")
+
+    n = sub.add_parser("nuscenes", help="a nuScenes scene with detection-results JSON")
+    n.add_argument("--dataroot", type=Path, required=True)
+    n.add_argument("--version", default="v1.0-mini")
+    n.add_argument("--scene", required=True)
+    n.add_argument("--detections", type=Path, required=True, help="nuScenes detection-results JSON")
+    n.add_argument("--cameras", default="all", help="CAM_FRONT,CAM_BACK,... or all")
+    n.add_argument("--eval", action="store_true", help="also evaluate (car) and write metrics.json")
+    common(n)
+    n.set_defaults(func=_nuscenes)
+
+    k = sub.add_parser("kitti", help="a KITTI tracking sequence (label_02 / calib layout)")
+    k.add_argument("--root", type=Path, required=True, help="folder with training/label_02, training/calib")
+    k.add_argument("--seq", required=True, help="sequence number, e.g. 0001")
+    k.add_argument(
+        "--detections",
+        type=Path,
+        default=None,
+        help="AB3DMOT-style detections (default: ROOT/detections/pointrcnn_Car_val/SEQ.txt)",
+    )
+    common(k)
+    k.set_defaults(func=_kitti)
+
+    s = sub.add_parser("sequence", help="a blinr sequence folder (docs/sequence_format.md)")
+    s.add_argument("--path", type=Path, required=True)
+    s.add_argument(
+        "--detections", type=Path, default=None, help="detection-results JSON (default: the sequence's own detections)"
+    )
+    s.add_argument("--cameras", default=None, help="comma-separated camera names (default all of the sequence)")
+    common(s)
+    s.set_defaults(func=_sequence)
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+
+
+def _fit_fn(args, run=None):
+    from blinr.track.pipeline import load_fitter
+
+    if args.method != "inr":
+        return None
+    if args.fit == "none":
+
+        def identity(frame, dets, cameras):
+            return [{"detection_index": i, "box": d.box, "camera": d.camera} for i, d in enumerate(dets)]
+
+        return identity
+    return load_fitter({"seed": args.seed}, patch_dir=None if run is None else run.patches_dir, prior=args.prior)
+
+
+def _config(args, **extra) -> dict:
+    cfg = {
+        "method": args.method,
+        "preset": args.preset,
+        "seed": args.seed,
+        "fit": args.fit if args.method == "inr" else None,
+        "prior": args.prior if args.method == "inr" and args.fit == "full" else None,
+    }
+    cfg.update(extra)
+    return cfg
+
+
+def _errors():
+    from blinr.detections.io import DetectionFileError
+    from blinr.io import OutputExistsError
+    from blinr.run import RunFolderMismatch
+    from blinr.track.pipeline import FitterUnavailable
+
+    return (OSError, ValueError, KeyError, DetectionFileError, OutputExistsError, RunFolderMismatch, FitterUnavailable)
+
+
+def _nuscenes(args) -> int:
+    errors = _errors()
+    try:
+        from blinr.datasets.nuscenes import load_nuscenes, parse_cameras, read_scene
+        from blinr.detections.io import read_detection_results
+        from blinr.run import RunFolder
+        from blinr.track.pipeline import default_preset, nuscenes_results, run_tracking
+
+        cams = parse_cameras(args.cameras)
+        preset = args.preset or default_preset(args.method, "nuscenes")
+        seq = read_scene(args.dataroot, args.scene, args.version, cameras=cams)
+        nusc = load_nuscenes(args.dataroot, args.version)
+        sample_index = nusc._token2ind["sample"]
+        dets, meta = read_detection_results(args.detections, seq, known_token=lambda t: t in sample_index)
+        fit_fn = _fit_fn(args)  # fails early if the fitter is missing
+        rf = RunFolder.create(
+            args.out,
+            command="track nuscenes",
+            config=_config(
+                args,
+                preset=preset,
+                dataroot=str(args.dataroot.resolve()),
+                version=args.version,
+                scene=seq.name,
+                detections=str(args.detections.resolve()),
+                cameras=cams,
+            ),
+            dataset="nuscenes",
+            sequence=seq.name,
+            method=args.method,
+            preset=preset,
+            cameras=cams,
+        )
+        if args.method == "inr" and args.fit == "full":
+            fit_fn = _fit_fn(args, rf)
+        all_cams = len(cams) == 6
+        run = run_tracking(
+            seq,
+            dets,
+            method=args.method,
+            preset=preset,
+            cameras=cams,
+            use_cameras_for_removal=(args.method == "inr") or not all_cams,
+            run=rf,
+            fit_fn=fit_fn,
+            progress=args.progress,
+        )
+        det_meta = {k: bool(meta.get(k, False)) for k in ("use_camera", "use_lidar", "use_radar", "use_map", "use_external")}
+        if args.method == "inr":
+            det_meta["use_camera"] = True
+        results = nuscenes_results(seq, run.reported, det_meta)
+        path = rf.write_json("tracking_results.json", results)
+        print(f"{len(seq.frames)} frames ({run.frames_resumed} resumed) tracked in {run.seconds:.2f} s -> {path}")
+        if args.eval:
+            from blinr.metrics.nuscenes import evaluate_tracking
+
+            m = evaluate_tracking(nusc, results, source=str(path))
+            rf.write_json("metrics.json", m, indent=2)
+            print(json.dumps({k: m.get(k) for k in ("amota", "amotp", "mota", "recall", "ids", "fp", "fn")}))
+    except errors as exc:
+        print(f"blinr: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def _kitti(args) -> int:
+    errors = _errors()
+    try:
+        from blinr.datasets.kitti import read_kitti_detections, read_kitti_sequence, write_kitti_tracking
+        from blinr.run import RunFolder
+        from blinr.track.pipeline import default_preset, run_tracking
+
+        preset = args.preset or default_preset(args.method, "kitti")
+        seq = read_kitti_sequence(args.root, args.seq)
+        det_path = args.detections or Path(args.root) / "detections" / "pointrcnn_Car_val" / f"{args.seq}.txt"
+        dets = read_kitti_detections(det_path, seq)
+        rf = RunFolder.create(
+            args.out,
+            command="track kitti",
+            config=_config(
+                args, preset=preset, root=str(Path(args.root).resolve()), seq=args.seq, detections=str(Path(det_path).resolve())
+            ),
+            dataset="kitti",
+            sequence=args.seq,
+            method=args.method,
+            preset=preset,
+            cameras=["image_02"],
+        )
+        run = run_tracking(
+            seq, dets, method=args.method, preset=preset, run=rf, fit_fn=_fit_fn(args, rf), use_cameras_for_removal=False
+        )
+        path = write_kitti_tracking(rf.path / "tracking_results.txt", seq, run.reported)
+        print(f"{len(seq.frames)} frames ({run.frames_resumed} resumed) tracked in {run.seconds:.2f} s -> {path}")
+    except errors as exc:
+        print(f"blinr: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def _sequence(args) -> int:
+    errors = _errors()
+    try:
+        from blinr.datasets.sequence import read_sequence
+        from blinr.detections.io import read_detection_results
+        from blinr.run import RunFolder
+        from blinr.track.pipeline import default_preset, nuscenes_results, run_tracking
+
+        preset = args.preset or default_preset(args.method, "blinr")
+        seq, own = read_sequence(args.path)
+        if args.detections is not None:
+            dets, _ = read_detection_results(args.detections, seq)
+        elif own is not None:
+            dets = own
+        else:
+            raise ValueError(f"{args.path}: the sequence has no detections; pass --detections FILE")
+        cams = None if args.cameras is None else [c.strip() for c in args.cameras.split(",") if c.strip()]
+        rf = RunFolder.create(
+            args.out,
+            command="track sequence",
+            config=_config(
+                args,
+                preset=preset,
+                path=str(Path(args.path).resolve()),
+                detections=None if args.detections is None else str(args.detections.resolve()),
+                cameras=cams,
+            ),
+            dataset="blinr",
+            sequence=seq.name,
+            method=args.method,
+            preset=preset,
+            cameras=cams,
+        )
+        run = run_tracking(seq, dets, method=args.method, preset=preset, cameras=cams, run=rf, fit_fn=_fit_fn(args, rf))
+        path = rf.write_json("tracking_results.json", nuscenes_results(seq, run.reported))
+        print(f"{len(seq.frames)} frames ({run.frames_resumed} resumed) tracked in {run.seconds:.2f} s -> {path}")
+    except errors as exc:
+        print(f"blinr: error: {exc}", file=sys.stderr)
+        return 2
+    return 0

@@ -1,0 +1,372 @@
+"""Tracking a sequence end to end: detections -> (fit) -> observations -> tracker -> run folder.
+
+``run_tracking`` is what ``blinr track`` calls. For ``method="inr"`` every frame goes through
+one function boundary, :func:`fit_frame_observations`, which calls the fitter
+(``blinr.fit.fit_frame``) and turns its per-object results into tracker observations (refined box
+and ``[w_S, w_T]`` embedding). ``method="ab3dmot"`` tracks the raw detections.
+
+Resume: frames that already have a record in the run folder are not fitted again; the tracker is
+replayed over the observations stored in their records (deterministic) before continuing.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from blinr.datasets.types import Detection, Frame
+from blinr.datasets.types import Sequence as Seq
+from blinr.run import RunFolder
+from blinr.scene import Camera
+from blinr.track.ab3dmot import AB3DMOT_PRESETS, Ab3dmot
+from blinr.track.affinity import best_camera
+from blinr.track.tracker import PRESETS, InrTracker, TrackOutput
+from blinr.track.types import Observation
+
+log = logging.getLogger(__name__)
+
+METHODS = ("inr", "ab3dmot")
+
+
+class FitterUnavailable(RuntimeError):
+    """``--method inr`` without a usable fitter (``blinr.fit.fit_frame``)."""
+
+
+def make_tracker(method: str, preset: str | None):
+    if method == "inr":
+        return InrTracker(preset or "reference")
+    if method == "ab3dmot":
+        if preset is not None and preset not in AB3DMOT_PRESETS:
+            raise ValueError(f"AB3DMOT preset {preset!r} unknown; choose from {', '.join(AB3DMOT_PRESETS)}")
+        return Ab3dmot(preset or "nuscenes")
+    raise ValueError(f"unknown tracking method {method!r}; choose from {', '.join(METHODS)}")
+
+
+def default_preset(method: str, dataset: str) -> str:
+    if method == "inr":
+        return "reference"
+    return "kitti" if dataset == "kitti" else "nuscenes"
+
+
+def camera_record(cam: Camera) -> dict[str, Any]:
+    return {
+        "name": cam.name,
+        "K": cam.K.tolist(),
+        "T_world_to_cam": cam.T_world_to_cam.tolist(),
+        "width": cam.width,
+        "height": cam.height,
+        "image_path": None if cam.image_path is None else str(cam.image_path),
+    }
+
+
+def detection_record(d: Detection) -> dict[str, Any]:
+    rec = {"box": [float(v) for v in d.box], "score": float(d.score), "label": d.label}
+    if d.camera is not None:
+        rec["camera"] = d.camera
+    return rec
+
+
+def observations_from_detections(dets: Sequence[Detection]) -> list[Observation]:
+    return [Observation(box=d.box, score=d.score, label=d.label, camera=d.camera, detection_index=i) for i, d in enumerate(dets)]
+
+
+# ----------------------------------------------------------------------------- the fitter boundary
+
+
+def _get(res: Any, key: str, default: Any = None) -> Any:
+    if isinstance(res, dict):
+        return res.get(key, default)
+    return getattr(res, key, default)
+
+
+def _losses_record(res: Any) -> list[dict[str, Any]]:
+    losses = list(_get(res, "losses", []) or [])
+    terms = dict(_get(res, "loss_terms", {}) or {})
+    out = []
+    for k, v in enumerate(losses):
+        if isinstance(v, dict):
+            out.append({"step": k, **v})
+            continue
+        rec = {"step": k, "total": float(v)}
+        for name, vals in terms.items():
+            if k < len(vals):
+                rec[name] = float(vals[k])
+        out.append(rec)
+    return out
+
+
+def _rel(path: Any, root: Path | None) -> str | None:
+    if path is None:
+        return None
+    p = Path(path)
+    if root is not None:
+        try:
+            return str(p.resolve().relative_to(root.resolve()))
+        except ValueError:
+            pass
+    return str(p)
+
+
+def fit_records_from_results(
+    results: Sequence[Any], index_map: Sequence[int], dets: Sequence[Detection], run_root: Path | None = None
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """Normalise the fitter's per-object results (``blinr.fit.FitResult`` or dicts with the same
+    fields) into run-folder ``fits`` records, plus ``skipped`` entries for results with
+    ``fitted`` False. ``index_map[k]`` is the frame's detection index of the k-th detection passed
+    to the fitter."""
+    fits, skipped = [], []
+    for k, res in enumerate(results):
+        local = _get(res, "detection_index", k)
+        if local is None or not 0 <= int(local) < len(index_map):
+            raise ValueError(f"fitter result {k}: detection_index {local!r} is not an index of the detections passed in")
+        di = int(index_map[int(local)])
+        if not _get(res, "fitted", True):
+            skipped.append({"detection_index": di, "reason": f"not fitted: {_get(res, 'skip_reason', '') or 'unknown'}"})
+            continue
+        box = np.asarray(_get(res, "box"), dtype=float).reshape(-1)
+        if box.shape != (7,) or not np.isfinite(box).all():
+            raise ValueError(f"fitter result {k} (detection {di}): box must be 7 finite numbers, got {box.tolist()}")
+        w_s = _get(res, "w_shape")
+        w_t = _get(res, "w_texture")
+        box_init = _get(res, "box_init")
+        paths = dict(_get(res, "patch_paths", {}) or {})
+        rec = {
+            "object_id": int(_get(res, "object_id", len(fits))),
+            "detection_index": di,
+            "camera": _get(res, "camera"),
+            "cameras": list(_get(res, "cameras", []) or []),
+            "box_init": [float(v) for v in (dets[di].box if box_init is None else box_init)],
+            "box": box.tolist(),
+            "scale": None if _get(res, "scale") is None else float(_get(res, "scale")),
+            "w_shape": None if w_s is None else np.asarray(w_s, dtype=float).reshape(-1).tolist(),
+            "w_texture": None if w_t is None else np.asarray(w_t, dtype=float).reshape(-1).tolist(),
+            "losses": _losses_record(res),
+            "patch_box": None if _get(res, "patch_box") is None else np.asarray(_get(res, "patch_box"), dtype=float).tolist(),
+            "patch_render": _rel(paths.get("render"), run_root),
+            "patch_photo": _rel(paths.get("photo"), run_root),
+            "mask": _rel(paths.get("mask"), run_root),
+            "mesh": _rel(_get(res, "mesh_path"), run_root),
+        }
+        fits.append(rec)
+    return fits, skipped
+
+
+def observations_from_fits(fits: Sequence[dict[str, Any]], dets: Sequence[Detection]) -> list[Observation]:
+    obs = []
+    for f in fits:
+        d = dets[f["detection_index"]]
+        parts = [np.asarray(f[k], dtype=float) for k in ("w_shape", "w_texture") if f.get(k) is not None]
+        emb = np.concatenate(parts) if parts else None
+        box = np.asarray(f["box"], dtype=float)
+        if (box[3:6] <= 0).any():
+            box = np.asarray(f["box_init"], dtype=float)  # a degenerate fit: keep the detection's box
+        obs.append(
+            Observation(
+                box=box, score=d.score, label=d.label, embedding=emb, camera=f.get("camera"), detection_index=f["detection_index"]
+            )
+        )
+    return obs
+
+
+FitFn = Callable[[Frame, list[Detection], list[Camera]], list[Any]]
+
+
+def load_fitter(options: dict[str, Any] | None = None, patch_dir: str | Path | None = None, prior: Any = "shipped") -> FitFn:
+    """The fitter as a function ``(frame, detections, cameras) -> results``.
+
+    Calls ``blinr.fit.fit_frame(frame_with_those_cameras, detections, config=FitConfig(**options),
+    prior=G)`` with the prior loaded once: ``prior="shipped"`` (``blinr.prior.load_prior()``),
+    ``"standin"`` (``blinr.fit.standin.TemplatePrior``, no trained weights) or a prior object.
+    Raises :class:`FitterUnavailable` if ``blinr.fit`` cannot be imported or the shipped prior
+    weights are missing."""
+    try:
+        from blinr.fit import FitConfig, fit_frame  # type: ignore[attr-defined]
+    except ImportError as exc:
+        raise FitterUnavailable(
+            f"fitter not available: --method inr needs blinr.fit.fit_frame ({exc}); use --method ab3dmot meanwhile"
+        ) from exc
+    import dataclasses
+
+    known = {f.name for f in dataclasses.fields(FitConfig)}
+    opts = {k: v for k, v in dict(options or {}).items() if k in known}
+    if patch_dir is not None and "patch_dir" in known:
+        opts["patch_dir"] = str(patch_dir)
+    cfg = FitConfig(**opts)
+    state: dict[str, Any] = {}
+    if prior == "standin":
+        from blinr.fit.standin import TemplatePrior
+
+        state["prior"] = TemplatePrior()
+    elif prior == "shipped":
+        from blinr.prior import load_prior
+
+        try:
+            state["prior"] = load_prior(device=getattr(cfg, "device", "cpu"))
+        except FileNotFoundError as exc:
+            raise FitterUnavailable(f"fitter not available: {exc} (or pass --prior standin)") from exc
+    elif prior is not None:
+        state["prior"] = prior
+    else:
+        raise ValueError("prior must be 'shipped', 'standin' or a prior object")
+
+    def fn(frame: Frame, dets: list[Detection], cameras: list[Camera]) -> list[Any]:
+        sub = dataclasses.replace(frame, cameras=list(cameras))
+        return fit_frame(sub, dets, config=cfg, prior=state["prior"])
+
+    return fn
+
+
+def fit_frame_observations(
+    fit_fn: FitFn,
+    frame: Frame,
+    dets: Sequence[Detection],
+    cameras: list[Camera],
+    wanted: Sequence[int],
+    run_root: Path | None = None,
+) -> tuple[list[dict[str, Any]], list[Observation], list[dict[str, Any]]]:
+    """THE fitter boundary: fit the detections ``wanted`` (frame indices) of one frame; returns the
+    ``fits`` records, the tracker observations built from them and the skipped detections."""
+    sub = [dets[i] for i in wanted]
+    results = fit_fn(frame, sub, cameras) if sub else []
+    fits, skipped = fit_records_from_results(results, list(wanted), dets, run_root)
+    return fits, observations_from_fits(fits, dets), skipped
+
+
+# ----------------------------------------------------------------------------- the run
+
+
+@dataclass
+class TrackingRun:
+    reported: list[list[TrackOutput]]  # per frame, the tracks in the results
+    seconds: float
+    frames_resumed: int
+
+
+def _wanted(tracker, dets: Sequence[Detection]) -> list[int]:
+    cfg = tracker.config
+    return [i for i, d in enumerate(dets) if (cfg.labels is None or d.label in cfg.labels) and d.score >= cfg.min_score]
+
+
+def run_tracking(
+    sequence: Seq,
+    detections: list[list[Detection]],
+    *,
+    method: str,
+    preset: str | None = None,
+    cameras: list[str] | None = None,
+    use_cameras_for_removal: bool | None = None,
+    run: RunFolder | None = None,
+    fit_fn: FitFn | None = None,
+    progress: bool = False,
+) -> TrackingRun:
+    """Track ``sequence`` with per-frame ``detections``; writes one record per frame to ``run``."""
+    t0 = time.perf_counter()
+    if len(detections) != len(sequence.frames):
+        raise ValueError(f"{len(detections)} frames of detections for {len(sequence.frames)} frames")
+    tracker = make_tracker(method, preset)
+    if method == "inr" and fit_fn is None:
+        fit_fn = load_fitter(patch_dir=None if run is None else run.patches_dir)
+    if use_cameras_for_removal is None:
+        use_cameras_for_removal = method == "inr"
+    done = set(run.completed_frames()) if run is not None else set()
+    tracker_fov_tolerance = getattr(tracker.config, "fov_tolerance_deg", 15.0)
+    reported: list[list[TrackOutput]] = []
+    resumed = 0
+    it = sequence.frames
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc=f"track {method}", unit="frame")
+    for frame, dets in zip(it, detections, strict=True):
+        cams = [c for c in frame.cameras if cameras is None or c.name in cameras]
+        rec = None
+        if frame.index in done:
+            rec = run.read_frame(frame.index)
+            if rec.get("token") != frame.token:
+                raise ValueError(
+                    f"{run.frame_path(frame.index)}: token {rec.get('token')!r} is not frame {frame.index}'s {frame.token!r}; "
+                    "the run folder belongs to other input"
+                )
+        fit_skipped: list[dict[str, Any]] = []
+        if method == "inr":
+            if rec is not None:
+                fits = rec["fits"]
+                obs = observations_from_fits(fits, dets)
+            else:
+                fits, obs, fit_skipped = fit_frame_observations(
+                    fit_fn, frame, dets, cams, _wanted(tracker, dets), None if run is None else run.path
+                )
+        else:
+            fits, obs = [], observations_from_detections(dets)
+            if use_cameras_for_removal and cams:  # AB3DMOT has no cameras: keep what the cameras see
+                obs = [o for o in obs if best_camera(o.box[:3], cams, tracker_fov_tolerance)[1] >= 0]
+        result = tracker.step(obs, cams if use_cameras_for_removal else None)
+        reported.append(result.reported)
+        if rec is not None:
+            resumed += 1
+            continue
+        if run is not None:
+            run.write_frame(
+                {
+                    "frame_index": frame.index,
+                    "timestamp": frame.timestamp,
+                    "token": frame.token,
+                    "cameras": [camera_record(c) for c in cams],
+                    "detections": [detection_record(d) for d in dets],
+                    "fits": fits,
+                    "tracks": [t.to_record() for t in result.tracks],
+                    "skipped": fit_skipped + result.skipped,
+                }
+            )
+    return TrackingRun(reported=reported, seconds=time.perf_counter() - t0, frames_resumed=resumed)
+
+
+def frame_dt(sequence: Seq) -> list[float]:
+    """Seconds from the previous frame (the first frame: the next gap)."""
+    ts = [f.timestamp for f in sequence.frames]
+    if len(ts) < 2:
+        return [1.0] * len(ts)
+    gaps = np.diff(ts)
+    return [float(gaps[0])] + [float(g) for g in gaps]
+
+
+def nuscenes_results(sequence: Seq, reported: list[list[TrackOutput]], meta: dict | None = None) -> dict[str, Any]:
+    """The official tracking submission of a run (velocity from the Kalman state, m/s)."""
+    from blinr.datasets.nuscenes import tracking_box_json, tracking_results_json
+
+    dts = frame_dt(sequence)
+    per = []
+    for frame, tracks, dt in zip(sequence.frames, reported, dts, strict=True):
+        per.append(
+            [
+                tracking_box_json(
+                    frame.token,
+                    t.box,
+                    t.track_id,
+                    t.score,
+                    t.label,
+                    None if t.velocity is None else (np.asarray(t.velocity[:2]) / max(dt, 1e-6)),
+                )
+                for t in tracks
+            ]
+        )
+    return tracking_results_json(sequence, per, meta)
+
+
+__all__ = [
+    "METHODS",
+    "PRESETS",
+    "FitterUnavailable",
+    "TrackingRun",
+    "fit_frame_observations",
+    "load_fitter",
+    "make_tracker",
+    "nuscenes_results",
+    "run_tracking",
+]
