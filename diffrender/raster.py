@@ -47,6 +47,11 @@ class Raster:
         return self.face.shape[0]
 
 
+def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``x[idx]`` along dim 0 via index_select (a faster backward on CPU than advanced indexing)."""
+    return x.index_select(0, idx.reshape(-1)).view(*idx.shape, *x.shape[1:])
+
+
 def _as_batched_K(K: torch.Tensor, num_images: int | None, face_image: torch.Tensor) -> torch.Tensor:
     if K.dim() == 3:
         if num_images is not None and K.shape[0] != num_images:
@@ -91,17 +96,11 @@ def _validate(verts: torch.Tensor, faces: torch.Tensor, face_image: torch.Tensor
         raise ValueError(f"rasterize: verts_cam has non-finite values ({int(bad.sum())} vertices, e.g. {idx})")
 
 
-def clipped_bbox(tri: torch.Tensor, K: torch.Tensor, near: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Screen bbox (lo (N, 2), hi (N, 2)) of the part of each triangle/segment (N, k, 3) with z >= near.
-
-    K (N, 3, 3). Also returns ``any_front`` (N,) bool. Points behind are replaced by the near-plane
-    intersections of the edges that cross it.
-    """
-    k = tri.shape[1]
+def _clipped_bbox_slow(tri: torch.Tensor, K: torch.Tensor, near: float) -> tuple[torch.Tensor, torch.Tensor]:
     z = tri[..., 2]
     front = z >= near
     pts, ok = [tri], [front]
-    pairs = [(0, 1)] if k == 2 else [(0, 1), (1, 2), (2, 0)]
+    pairs = [(0, 1)] if tri.shape[1] == 2 else [(0, 1), (1, 2), (2, 0)]
     for i, j in pairs:
         zi, zj = z[:, i], z[:, j]
         cross = front[:, i] != front[:, j]
@@ -111,12 +110,51 @@ def clipped_bbox(tri: torch.Tensor, K: torch.Tensor, near: float) -> tuple[torch
     pts = torch.cat(pts, 1)
     ok = torch.cat(ok, 1)
     uvw = pts @ K.transpose(-1, -2)
-    zz = uvw[..., 2:3].clamp_min(near * 0.5)
-    uv = uvw[..., :2] / zz
+    uv = uvw[..., :2] / uvw[..., 2:3].clamp_min(near * 0.5)
     big = torch.finfo(uv.dtype).max
-    lo = torch.where(ok[..., None], uv, big).amin(1)
-    hi = torch.where(ok[..., None], uv, -big).amax(1)
+    return torch.where(ok[..., None], uv, big).amin(1), torch.where(ok[..., None], uv, -big).amax(1)
+
+
+def clipped_bbox(tri: torch.Tensor, K: torch.Tensor, near: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Screen bbox (lo (N, 2), hi (N, 2)) of the part of each triangle/segment (N, k, 3) with z >= near.
+
+    K (N, 3, 3). Also returns ``any_front`` (N,) bool. Points behind are replaced by the near-plane
+    intersections of the edges that cross it (only computed for the primitives that cross it).
+    """
+    z = tri[..., 2]
+    front = z >= near
+    uvw = tri @ K.transpose(-1, -2)
+    uv = uvw[..., :2] / uvw[..., 2:3].clamp_min(near * 0.5)
+    lo, hi = uv.amin(1), uv.amax(1)
+    crossing = torch.nonzero(front.any(1) & ~front.all(1)).flatten()
+    if crossing.numel():
+        clo, chi = _clipped_bbox_slow(tri[crossing], K[crossing], near)
+        lo, hi = lo.index_put((crossing,), clo), hi.index_put((crossing,), chi)
     return lo, hi, front.any(1)
+
+
+def expand(counts: torch.Tensor, chunk: int):
+    """Yield (ids, local) enumerating ``local`` in [0, counts[id]) for every id, about ``chunk`` items at a time."""
+    nz = torch.nonzero(counts > 0).flatten()
+    if nz.numel() == 0:
+        return
+    counts = counts[nz]
+    csum = torch.cumsum(counts, 0)
+    total = int(csum[-1])
+    if total <= chunk:
+        bounds = [(0, nz.numel(), total)]
+    else:
+        cuts = torch.searchsorted(csum, torch.arange(chunk, total, chunk, device=csum.device), right=True).tolist()
+        edges = sorted({0, nz.numel(), *[c for c in cuts if 0 < c < nz.numel()]})
+        bounds = [(a, b, None) for a, b in zip(edges[:-1], edges[1:], strict=False)]
+    for a, b, n in bounds:
+        cnt = counts[a:b]
+        if n is None:
+            n = int(cnt.sum())
+        start = torch.cumsum(cnt, 0) - cnt
+        ids = torch.repeat_interleave(nz[a:b], cnt, output_size=n)
+        local = torch.arange(n, device=cnt.device) - torch.repeat_interleave(start, cnt, output_size=n)
+        yield ids, local
 
 
 def enumerate_boxes(x0: torch.Tensor, y0: torch.Tensor, x1: torch.Tensor, y1: torch.Tensor, chunk: int):
@@ -126,31 +164,13 @@ def enumerate_boxes(x0: torch.Tensor, y0: torch.Tensor, x1: torch.Tensor, y1: to
     """
     bw = (x1 - x0 + 1).clamp_min(0)
     bh = (y1 - y0 + 1).clamp_min(0)
-    counts = bw * bh
-    nz = torch.nonzero(counts > 0).flatten()
-    if nz.numel() == 0:
-        return
-    counts = counts[nz]
-    csum = torch.cumsum(counts, 0)
-    total = int(csum[-1])
-    if total <= chunk:
-        bounds = [(0, nz.numel())]
-    else:
-        cuts = torch.searchsorted(csum, torch.arange(chunk, total, chunk, device=csum.device), right=True).tolist()
-        edges = sorted(set([0] + [c for c in cuts if 0 < c < nz.numel()] + [nz.numel()]))
-        bounds = list(zip(edges[:-1], edges[1:], strict=False))
-    for s, e in bounds:
-        ids = nz[s:e]
-        cnt = counts[s:e]
-        rep = torch.repeat_interleave(torch.arange(e - s, device=ids.device), cnt)
-        start = torch.cumsum(cnt, 0) - cnt
-        local = torch.arange(rep.numel(), device=ids.device) - start[rep]
-        w = bw[ids][rep]
-        yield ids[rep], x0[ids][rep] + local % w, y0[ids][rep] + local // w
+    for ids, local in expand(bw * bh, chunk):
+        w = bw[ids]
+        yield ids, x0[ids] + local % w, y0[ids] + local // w
 
 
-def _face_planes(tri: torch.Tensor, Kinv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per face: G (F, 3, 3) with rows (t1, t2, tn) as linear functions of the pixel (u, v, 1), and n.V0 (F,).
+def _face_planes(tri: torch.Tensor, Kinv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per face: G (F, 3, 3) with rows (t1, t2, tn) as linear functions of the pixel (u, v, 1), n.V0 (F,), n (F, 3).
 
     For the ray d = Kinv (u, v, 1): b1 = t1 / tn, b2 = t2 / tn, b0 = 1 - b1 - b2 (perspective-correct,
     exact 3D barycentrics of the ray/plane hit) and depth = nV0 / tn.
@@ -162,7 +182,7 @@ def _face_planes(tri: torch.Tensor, Kinv: torch.Tensor) -> tuple[torch.Tensor, t
     n = torch.linalg.cross(e1, e2)
     C = torch.stack([c1, c2, n], 1)  # (F, 3, 3): rows are 3D vectors
     G = C @ Kinv  # row r: (Kinv^T c_r)^T, i.e. t_r = c_r . (Kinv p) = (c_r^T Kinv) p
-    return G, (n * v0).sum(-1)
+    return G, (n * v0).sum(-1), n
 
 
 def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Tensor, face_object: torch.Tensor,
@@ -192,34 +212,59 @@ def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Te
     with torch.no_grad():
         buf = torch.full((npix,), _KEY_EMPTY, dtype=torch.long, device=device)
         if faces.shape[0]:
-            tri = verts_cam.detach()[faces]
-            Kf = K[face_image]
-            G, nv0 = _face_planes(tri, Kinv[face_image])
-            n = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-            area = n.norm(dim=-1)
-            scale = (tri - tri.mean(1, keepdim=True)).norm(dim=-1).amax(1)
-            lo, hi, any_front = clipped_bbox(tri, Kf, near)
-            ok = any_front & (area > 1e-10 * scale.square().clamp_min(1e-30))
-            x0 = torch.ceil(lo[:, 0]).clamp(0, w).long()
+            tri = gather(verts_cam.detach(), faces)
+            G, nv0, n = _face_planes(tri, gather(Kinv, face_image))
+            lo, hi, any_front = clipped_bbox(tri, gather(K, face_image), near)
+            sgn = torch.sign(nv0)
+            # skip zero-area faces (|n| = 2 area, relative to the squared edge length) and faces seen edge-on
+            size2 = (tri[:, 1] - tri[:, 0]).square().sum(-1) + (tri[:, 2] - tri[:, 0]).square().sum(-1)
+            ok = any_front & (n.square().sum(-1) > 1e-14 * size2.square()) & (sgn != 0)
             y0 = torch.ceil(lo[:, 1]).clamp(0, h).long()
-            x1 = torch.floor(hi[:, 0]).clamp(-1, w - 1).long()
             y1 = torch.floor(hi[:, 1]).clamp(-1, h - 1).long()
-            x1 = torch.where(ok, x1, x0 - 1)
-            for fid, px, py in enumerate_boxes(x0, y0, x1, y1, chunk):
-                g = G[fid]
-                pu, pv = px.to(dtype), py.to(dtype)
-                t = g[:, :, 0] * pu[:, None] + g[:, :, 1] * pv[:, None] + g[:, :, 2]
-                tn = t[:, 2]
-                tn_safe = torch.where(tn == 0, torch.ones_like(tn), tn)
-                b1, b2 = t[:, 0] / tn_safe, t[:, 1] / tn_safe
-                z = nv0[fid] / tn_safe
-                inside = (tn != 0) & (b1 >= 0) & (b2 >= 0) & (b1 + b2 <= 1) & (z >= near) & torch.isfinite(z)
-                if not bool(inside.any()):
-                    continue
-                fid, px, py, z = fid[inside], px[inside], py[inside], z[inside]
-                key = (z.float().view(torch.int32).long() << 32) | fid
-                lin = face_image[fid] * (h * w) + py * w + px
-                buf.scatter_reduce_(0, lin, key, reduce="amin", include_self=True)
+            y1 = torch.where(ok, y1, y0 - 1)
+            xlo, xhi = lo[:, 0].clamp(-1, w), hi[:, 0].clamp(-1, w)
+            # the part of a face with z > 0 is {p : E p >= 0} for its 3 sign-normalised homogeneous edge
+            # functions of the pixel p = (u, v, 1); per row that is a span u in [lower, upper]:
+            # E_k = a u + b v + c >= 0 gives u >= -(b v + c) / a if a > 0, u <= ... if a < 0
+            g1, g2, gn = G[:, 0], G[:, 1], G[:, 2]
+            E = torch.stack([g1, g2, gn - g1 - g2], 1) * sgn[:, None, None]
+            a_ = E[:, :, 0]
+            flat_edge = a_.abs() <= 1e-7 * E[:, :, :2].abs().amax(-1)  # horizontal edges: a row is in or out
+            a_safe = torch.where(flat_edge, torch.ones_like(a_), a_)
+            coef = torch.stack([-E[:, :, 1] / a_safe, -E[:, :, 2] / a_safe], 1)  # u_k(v) = coef0 v + coef1
+            is_lower = (a_ > 0) & ~flat_edge
+            is_upper = (a_ < 0) & ~flat_edge
+            has_flat = torch.nonzero(flat_edge.any(1)).flatten()
+            inv_z = gn / torch.where(sgn != 0, nv0, torch.ones_like(nv0))[:, None]  # 1 / depth = inv_z . p
+            zinv_max = 1.0 / near
+            rows = (y1 - y0 + 1).clamp_min(0)
+            inf = float("inf")
+            for fid, dy in expand(rows, 1 << 62):
+                yy = (y0[fid] + dy).to(dtype)
+                c = gather(coef, fid)
+                q = c[:, 0] * yy[:, None] + c[:, 1]
+                lower = torch.where(gather(is_lower, fid), q, -inf).amax(1)
+                upper = torch.where(gather(is_upper, fid), q, inf).amin(1)
+                lower = torch.maximum(lower, gather(xlo, fid))
+                upper = torch.minimum(upper, gather(xhi, fid))
+                if has_flat.numel():  # rows outside a horizontal edge's half-plane are empty
+                    e_ = gather(E, fid)
+                    bad = (flat_edge[fid] & (e_[:, :, 1] * yy[:, None] + e_[:, :, 2] < 0)).any(1)
+                    upper = torch.where(bad, -inf, upper)
+                xl = torch.ceil(lower - 1e-4).clamp_min(0).long()
+                xr = torch.floor(upper + 1e-4).clamp_max(w - 1).long()
+                span = (xr - xl + 1).clamp_min(0)
+                iz = inv_z[fid]
+                z_row = iz[:, 0] * xl.to(dtype) + iz[:, 1] * yy + iz[:, 2]  # 1/depth at the span start, slope iz_x
+                base = face_image[fid] * (h * w) + yy.long() * w + xl
+                for pid, dx in expand(span, chunk):
+                    zinv = z_row[pid] + iz[pid, 0] * dx.to(dtype)
+                    f_, lin = fid[pid], base[pid] + dx
+                    good = (zinv > 0) & (zinv <= zinv_max)
+                    if not bool(good.all()):
+                        f_, lin, zinv = f_[good], lin[good], zinv[good]
+                    key = ((1.0 / zinv).float().view(torch.int32).long() << 32) | f_
+                    buf.scatter_reduce_(0, lin, key, reduce="amin", include_self=True)
         covered = buf != _KEY_EMPTY
         pix = torch.nonzero(covered).flatten()
         pix_face = buf[pix] & 0xFFFFFFFF
@@ -230,21 +275,21 @@ def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Te
 
     # differentiable part: only covered pixels
     if pix.numel():
-        tri = verts_cam[faces]
-        G, nv0 = _face_planes(tri, Kinv[face_image])
+        tri = gather(verts_cam, faces)
+        G, nv0, _ = _face_planes(tri, gather(Kinv, face_image))
         rem = pix % (h * w)
         p = torch.stack([(rem % w).to(dtype), (rem // w).to(dtype), torch.ones(pix.numel(), dtype=dtype, device=device)], -1)
-        t = (G[pix_face] * p[:, None, :]).sum(-1)
+        t = (gather(G, pix_face) * p[:, None, :]).sum(-1)
         tn = t[:, 2]
         b1, b2 = t[:, 0] / tn, t[:, 1] / tn
         pix_bary = torch.stack([1 - b1 - b2, b1, b2], -1)
-        pix_depth = nv0[pix_face] / tn
+        pix_depth = gather(nv0, pix_face) / tn
     else:
         zero = verts_cam.sum() * 0 if verts_cam.numel() else verts_cam.new_zeros(())
         pix_bary = verts_cam.new_zeros((0, 3)) + zero
         pix_depth = verts_cam.new_zeros((0,)) + zero
-    bary = pix_bary.new_zeros((npix, 3)).index_copy(0, pix, pix_bary)
-    depth = pix_depth.new_zeros((npix,)).index_copy(0, pix, pix_depth)
+    bary = pix_bary.new_zeros((npix, 3)).index_put((pix,), pix_bary)
+    depth = pix_depth.new_zeros((npix,)).index_put((pix,), pix_depth)
     return Raster(face=face.view(nb, h, w), object=obj.view(nb, h, w), bary=bary.view(nb, h, w, 3),
                   depth=depth.view(nb, h, w), mask=covered.view(nb, h, w), pix=pix, pix_face=pix_face,
                   pix_bary=pix_bary, K=K, face_image=face_image, face_object=face_object, size=(h, w), near=near)
@@ -259,7 +304,7 @@ def interpolate(attr: torch.Tensor, rast: Raster, faces: torch.Tensor) -> torch.
         attr = attr[:, None]
     nb, (h, w) = rast.num_images, rast.size
     faces = faces.to(device=attr.device, dtype=torch.long)
-    a = attr[faces[rast.pix_face]]  # (M, 3, C)
+    a = gather(attr, gather(faces, rast.pix_face))  # (M, 3, C)
     vals = (a * rast.pix_bary[:, :, None].to(attr.dtype)).sum(1)
-    out = vals.new_zeros((nb * h * w, attr.shape[-1])).index_copy(0, rast.pix, vals)
+    out = vals.new_zeros((nb * h * w, attr.shape[-1])).index_put((rast.pix,), vals)
     return out.view(nb, h, w, attr.shape[-1])

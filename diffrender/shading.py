@@ -45,7 +45,7 @@ def texture(images: torch.Tensor, uv: torch.Tensor, image_index: torch.Tensor | 
     base = image_index * (ht * wt)
 
     def tap(yy, xx):
-        return flat[(base + yy * wt + xx).reshape(-1)].view(b, h, w, c)
+        return flat.index_select(0, (base + yy * wt + xx).reshape(-1)).view(b, h, w, c)
 
     top = tap(ya, xa) * (1 - fx) + tap(ya, xb) * fx
     bot = tap(yb, xa) * (1 - fx) + tap(yb, xb) * fx
@@ -77,7 +77,7 @@ def composite(color: torch.Tensor, mask: torch.Tensor, background) -> torch.Tens
 
 def face_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     """Unnormalised face normals (F, 3) = (v1 - v0) x (v2 - v0) (length = 2 x area)."""
-    tri = verts[faces]
+    tri = verts.index_select(0, faces.reshape(-1)).view(-1, 3, 3)
     return torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
 
 

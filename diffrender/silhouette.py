@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .raster import _KEY_EMPTY, Raster, enumerate_boxes
+from .raster import _KEY_EMPTY, Raster, enumerate_boxes, gather
 from .shading import composite
 
 __all__ = ["EdgeTopology", "edge_topology", "antialias"]
@@ -39,15 +39,17 @@ def edge_topology(faces: torch.Tensor) -> EdgeTopology:
     faces = faces.long()
     nf = faces.shape[0]
     e = faces[:, [0, 1, 1, 2, 2, 0]].view(nf * 3, 2)
-    e, _ = e.sort(-1)
     nv = int(faces.max()) + 1 if nf else 1
-    key = e[:, 0] * nv + e[:, 1]
-    uniq, inv, counts = torch.unique(key, return_inverse=True, return_counts=True)
-    order = torch.argsort(inv, stable=True)
-    start = torch.cumsum(counts, 0) - counts
+    key = torch.minimum(e[:, 0], e[:, 1]) * nv + torch.maximum(e[:, 0], e[:, 1])
+    skey, order = torch.sort(key)
+    first = torch.ones_like(skey, dtype=torch.bool)
+    first[1:] = skey[1:] != skey[:-1]
+    start = torch.nonzero(first).flatten()
+    uniq = skey[start]
+    nxt = (start + 1).clamp_max(max(skey.numel() - 1, 0))
+    two = (skey[nxt] == uniq) & (nxt > start)
     face_a = order[start] // 3
-    second = order[(start + 1).clamp_max(order.numel() - 1)] // 3
-    face_b = torch.where(counts >= 2, second, -1)
+    face_b = torch.where(two, order[nxt] // 3, -1)
     return EdgeTopology(torch.stack([uniq // nv, uniq % nv], -1), face_a, face_b)
 
 
@@ -176,14 +178,14 @@ def antialias(color: torch.Tensor, rast: Raster, verts_cam: torch.Tensor, faces:
         sel_edges = eid[e]
 
     # differentiable signed distance for the winners
-    seg_g = verts_cam[topo.verts[sel_edges]]
+    seg_g = gather(verts_cam, gather(topo.verts, sel_edges))
     ab_g, _ = _clip_project(seg_g, Kb[img[e]], near)
     a_g, d_g = ab_g[:, 0], ab_g[:, 1] - ab_g[:, 0]
     q_g = torch.stack([px, py], -1).to(verts_cam.dtype) - a_g
     dist = (d_g[:, 0] * q_g[:, 1] - d_g[:, 1] * q_g[:, 0]) / d_g.norm(dim=-1) * sgn[e]
     cov = (0.5 + dist).clamp(0, 1)[:, None].to(flat.dtype)
-    new = cov * flat[p_in] + (1 - cov) * flat[p_out]
-    return flat.index_copy(0, pix, new).view(nb, h, w, c_dim)
+    new = cov * gather(flat, p_in) + (1 - cov) * gather(flat, p_out)
+    return flat.index_put((pix,), new).view(nb, h, w, c_dim)
 
 
 def _filter(keep: torch.Tensor, *ts: torch.Tensor):
