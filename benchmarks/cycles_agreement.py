@@ -1,6 +1,7 @@
 """Cycles vs diffrender on the same scene: procedural cars (unseen seeds >= 1_000_000) in a parking
-row and on a road, seen by two cameras; object masks from Cycles' object-index pass and from
-diffrender's ``rast.object``; depth compared on pixels both cover.
+row and on a road (half in metres, half as normalised canonical meshes with a scale, as fits are),
+seen by two cameras with an off-centre principal point; object masks from Cycles' object-index pass
+and from diffrender's ``rast.object``; depth compared on pixels both cover.
 
 Usage: python benchmarks/cycles_agreement.py [--width 320 --height 240 --samples 16 --cars 5 --seed 0]
 Last stdout line: JSON with mask_iou_mean, mask_iou_min, centroid_err_px (mean), centroid_err_px_max,
@@ -49,7 +50,10 @@ def make_scene(n_cars: int, width: int, height: int, seed: int, resolution: floa
             x, y, yaw = -6.0 + 3.0 * i + rng.uniform(-0.3, 0.3), 4.0, np.pi / 2 + rng.uniform(-0.15, 0.15)
         else:  # road lane
             x, y, yaw = -6.0 + 3.0 * i + rng.uniform(-1, 1), -1.5, rng.uniform(-0.2, 0.2)
-        objs.append(SceneObject(i, [x, y, h / 2, l, w, h, yaw], scale=1.0, mesh=car.mesh))
+        if i % 2:  # as the fitter leaves them: the prior's normalised canonical mesh and a scale
+            objs.append(SceneObject(i, [x, y, h / 2, l, w, h, yaw], scale=1.0 / car.scale, mesh=car.normalised_mesh()))
+        else:  # metres
+            objs.append(SceneObject(i, [x, y, h / 2, l, w, h, yaw], scale=1.0, mesh=car.mesh))
     f = 0.9 * width
     K = np.array([[f, 0, (width - 1) / 2 + 3.2], [0, f * 1.0, (height - 1) / 2 - 2.1], [0, 0, 1]])
     cams = [Camera("front", K, look_at((0.5, -14.0, 3.0), (0.0, 1.0, 0.5)), width, height),

@@ -170,3 +170,25 @@ def test_run_scene_keyframes_tracks():
 def test_script_args():
     assert script_args(["blender", "-b", "--python", "x.py", "--", "--a", "1"]) == ["--a", "1"]
     assert script_args(["x.py", "--a", "1"]) == ["--a", "1"]
+
+
+def test_cycles_agrees_with_diffrender_and_the_check_is_sensitive():
+    pytest.importorskip("torch")
+    pytest.importorskip("diffrender")
+    from blinr.blender.agreement import diffrender_object_map, mask_agreement
+
+    sc = _box_scene()
+    build_scene(sc)
+    r = render_passes(samples=1, seed=0)
+    cam = sc.cameras[0]
+    obj, depth = diffrender_object_map(sc, cam)
+    per = mask_agreement(r.object_index, obj, [1, 2])
+    assert min(v["iou"] for v in per.values()) >= 0.97
+    assert max(v["centroid_err_px"] for v in per.values()) <= 0.5
+    both = (r.object_index > 0) & (obj == r.object_index)
+    assert np.abs(r.depth[both] - depth[both]).max() < 1e-3
+    # a principal point off by one pixel is seen by the same check
+    shifted = Camera(cam.name, cam.K + np.array([[0, 0, 1.0], [0, 0, 0], [0, 0, 0]]), cam.T_world_to_cam, cam.width, cam.height)
+    obj2, _ = diffrender_object_map(sc, shifted)
+    per2 = mask_agreement(r.object_index, obj2, [1, 2])
+    assert all(abs(v["centroid_err_px"] - 1.0) < 0.3 for v in per2.values())

@@ -153,6 +153,13 @@ def plan_sequence(
     }
 
 
+def visibility_level(fraction: float | None) -> int:
+    """nuScenes visibility level of a visible fraction (1: 0-40 %, 2: 40-60 %, 3: 60-80 %, 4: 80-100 %; -1 unknown)."""
+    if fraction is None:
+        return -1
+    return 1 if fraction < 0.4 else 2 if fraction < 0.6 else 3 if fraction < 0.8 else 4
+
+
 def ego_pose(plan: dict, t: float) -> np.ndarray:
     e = plan["ego"]
     yaw = e["yaw_amp"] * math.sin(0.7 * t)
@@ -373,7 +380,7 @@ def render_sequence(
                     "mask_pixels": px,
                     "unoccluded_pixels": full,
                     "visible_fraction": vis_frac,
-                    "visibility": -1 if vis_frac is None else int(min(4, 1 + vis_frac * 4)),
+                    "visibility": visibility_level(vis_frac),
                     "speed": p.speed,
                 }
             )

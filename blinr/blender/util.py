@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
 
 class BlenderInputError(ValueError):
@@ -18,13 +17,6 @@ def script_args(argv: list[str] | None = None) -> list[str]:
     if "--" in argv:
         return argv[argv.index("--") + 1 :]
     return argv[1:]
-
-
-def ensure_repo_on_path() -> None:
-    """Inside a Blender binary, make ``import blinr`` work when the script is run from a checkout."""
-    root = Path(__file__).resolve().parents[2]
-    if str(root) not in sys.path:
-        sys.path.insert(0, str(root))
 
 
 def reset_blender() -> None:
