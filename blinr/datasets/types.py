@@ -15,8 +15,9 @@ class Annotation:
     """A ground-truth box: BOX7 in the world, class label, instance (track) id, lidar+radar
     point count (-1 if unknown) and a visibility level (dataset-specific, -1 if unknown).
 
-    ``label`` is the benchmark class (nuScenes detection/tracking name such as ``"car"``, KITTI
-    type such as ``"Car"``); ``category`` the dataset's full category (``"vehicle.car"``), or ""."""
+    ``label`` is the benchmark class (nuScenes detection/tracking name such as ``"car"``; KITTI
+    types lower-cased, ``"car"``); ``category`` the dataset's full category (``"vehicle.car"``), or "";
+    ``extra``: dataset-specific fields kept for writing back (KITTI: truncated, alpha, bbox)."""
 
     box: np.ndarray
     label: str
@@ -24,6 +25,7 @@ class Annotation:
     num_pts: int = -1
     visibility: int = -1
     category: str = ""
+    extra: dict = field(default_factory=dict)
 
 
 @dataclass

@@ -1,0 +1,209 @@
+"""blinr's own sequence format (synthetic data, fabricated tests): reader and writer.
+
+Layout and fields: ``docs/sequence_format.md``. One folder::
+
+    SEQ/
+      sequence.json            # format "blinr-sequence", format_version 1, name, frames[...]
+      images/<camera>/NNNNNN.png   (optional; paths in sequence.json are relative to SEQ/)
+
+Each frame: ``index``, ``timestamp`` (s), ``token``, ``T_ego_to_world`` (4x4), ``cameras``
+(``name, K, T_world_to_cam, width, height, image_path``), ``annotations`` (``box`` BOX7,
+``label``, ``instance_id``, ``num_pts``, ``visibility``) and optionally ``detections`` (``box``,
+``score``, ``label``, ``camera``). Extra keys anywhere are kept by producers and ignored here, so
+the synthetic job's ``blinr-synth`` folders (same frame layout plus masks) read as well.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from blinr.datasets.types import Annotation, Detection, Frame, Sequence
+from blinr.io import atomic_write_json, check_new_output
+from blinr.scene import Camera
+
+FORMAT = "blinr-sequence"
+FORMAT_VERSION = 1
+ACCEPTED_FORMATS = (FORMAT, "blinr-synth")
+
+
+class SequenceFormatError(ValueError):
+    pass
+
+
+def _arr(path, where: str, field: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise SequenceFormatError(f"{path}: {where}: field '{field}' must be numbers") from None
+    if a.shape != shape:
+        raise SequenceFormatError(f"{path}: {where}: field '{field}' must have shape {shape}, got {a.shape}")
+    if not np.isfinite(a).all():
+        raise SequenceFormatError(f"{path}: {where}: field '{field}' is not finite")
+    return a
+
+
+def _box(path, where: str, value: Any) -> np.ndarray:
+    b = _arr(path, where, "box", value, (7,))
+    if (b[3:6] <= 0).any():
+        raise SequenceFormatError(f"{path}: {where}: field 'box' has a non-positive size {b[3:6].tolist()}")
+    return b
+
+
+def read_sequence(folder: str | os.PathLike) -> tuple[Sequence, list[list[Detection]] | None]:
+    """Read a sequence folder; returns the sequence and its detections (None if it has none)."""
+    folder = Path(folder)
+    path = folder / "sequence.json" if folder.is_dir() or not folder.suffix else folder
+    folder = path.parent
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: missing (not a blinr sequence folder)") from None
+    except json.JSONDecodeError as exc:
+        raise SequenceFormatError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(doc, dict) or doc.get("format") not in ACCEPTED_FORMATS:
+        got = doc.get("format") if isinstance(doc, dict) else None
+        raise SequenceFormatError(f"{path}: field 'format' must be one of {ACCEPTED_FORMATS}, got {got!r}")
+    if int(doc.get("format_version", 1)) > FORMAT_VERSION:
+        raise SequenceFormatError(
+            f"{path}: format_version {doc.get('format_version')} is newer than this blinr ({FORMAT_VERSION})"
+        )
+    if not isinstance(doc.get("frames"), list):
+        raise SequenceFormatError(f"{path}: field 'frames' missing or not a list")
+    frames, dets_all, any_dets = [], [], False
+    for k, f in enumerate(doc["frames"]):
+        where = f"frames[{k}]"
+        for key in ("index", "timestamp", "token"):
+            if key not in f:
+                raise SequenceFormatError(f"{path}: {where}: field '{key}' missing")
+        ts = float(f["timestamp"])
+        if not math.isfinite(ts):
+            raise SequenceFormatError(f"{path}: {where}: field 'timestamp' is not finite")
+        cams = []
+        for j, c in enumerate(f.get("cameras", [])):
+            w = f"{where}.cameras[{j}]"
+            img = c.get("image_path")
+            try:
+                cams.append(
+                    Camera(
+                        str(c["name"]),
+                        _arr(path, w, "K", c["K"], (3, 3)),
+                        _arr(path, w, "T_world_to_cam", c["T_world_to_cam"], (4, 4)),
+                        int(c["width"]),
+                        int(c["height"]),
+                        (folder / img) if img else None,
+                    )
+                )
+            except KeyError as exc:
+                raise SequenceFormatError(f"{path}: {w}: field {exc} missing") from None
+            except ValueError as exc:
+                raise SequenceFormatError(f"{path}: {w}: {exc}") from None
+        anns = []
+        for j, a in enumerate(f.get("annotations", [])):
+            w = f"{where}.annotations[{j}]"
+            if "label" not in a or "instance_id" not in a:
+                raise SequenceFormatError(f"{path}: {w}: fields 'label' and 'instance_id' are required")
+            anns.append(
+                Annotation(
+                    _box(path, w, a.get("box")),
+                    str(a["label"]),
+                    str(a["instance_id"]),
+                    int(a.get("num_pts", -1)),
+                    int(a.get("visibility", -1) if a.get("visibility") is not None else -1),
+                    str(a.get("category", "")),
+                )
+            )
+        dets = None
+        if f.get("detections") is not None:
+            any_dets = True
+            dets = []
+            for j, d in enumerate(f["detections"]):
+                w = f"{where}.detections[{j}]"
+                score = float(d.get("score", float("nan")))
+                if not math.isfinite(score):
+                    raise SequenceFormatError(f"{path}: {w}: field 'score' missing or not finite")
+                dets.append(Detection(_box(path, w, d.get("box")), score, str(d.get("label", "car")), camera=d.get("camera")))
+        dets_all.append(dets or [])
+        t_ego = _arr(path, where, "T_ego_to_world", f.get("T_ego_to_world", np.eye(4).tolist()), (4, 4))
+        frames.append(Frame(int(f["index"]), ts, str(f["token"]), cams, t_ego, anns))
+    tokens = [f.token for f in frames]
+    if len(set(tokens)) != len(tokens):
+        dup = next(t for t in tokens if tokens.count(t) > 1)
+        raise SequenceFormatError(f"{path}: field 'token': duplicate token {dup!r}")
+    try:
+        seq = Sequence(str(doc.get("name", folder.name)), frames)
+    except ValueError as exc:
+        raise SequenceFormatError(f"{path}: {exc}") from None
+    return seq, (dets_all if any_dets else None)
+
+
+def _rel(p: Path | None, folder: Path) -> str | None:
+    if p is None:
+        return None
+    try:
+        return str(Path(p).resolve().relative_to(folder.resolve()))
+    except ValueError:
+        return str(Path(p).resolve())
+
+
+def write_sequence(
+    folder: str | os.PathLike,
+    sequence: Sequence,
+    detections: list[list[Detection]] | None = None,
+    extra: dict[str, Any] | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Write ``folder/sequence.json`` (images are not copied: image paths inside the folder are
+    stored relative to it, others absolute)."""
+    folder = Path(folder)
+    check_new_output(folder / "sequence.json", overwrite)
+    if detections is not None and len(detections) != len(sequence.frames):
+        raise ValueError(f"{len(detections)} frames of detections for {len(sequence.frames)} frames")
+    frames = []
+    for i, f in enumerate(sequence.frames):
+        rec = {
+            "index": f.index,
+            "timestamp": f.timestamp,
+            "token": f.token,
+            "T_ego_to_world": np.asarray(f.T_ego_to_world).tolist(),
+            "cameras": [
+                {
+                    "name": c.name,
+                    "K": c.K.tolist(),
+                    "T_world_to_cam": c.T_world_to_cam.tolist(),
+                    "width": c.width,
+                    "height": c.height,
+                    "image_path": _rel(c.image_path, folder),
+                }
+                for c in f.cameras
+            ],
+            "annotations": [
+                {
+                    "box": [float(v) for v in a.box],
+                    "label": a.label,
+                    "instance_id": a.instance_id,
+                    "num_pts": a.num_pts,
+                    "visibility": a.visibility,
+                    **({"category": a.category} if a.category else {}),
+                }
+                for a in f.annotations
+            ],
+        }
+        if detections is not None:
+            rec["detections"] = [
+                {
+                    "box": [float(v) for v in d.box],
+                    "score": float(d.score),
+                    "label": d.label,
+                    **({"camera": d.camera} if d.camera else {}),
+                }
+                for d in detections[i]
+            ]
+        frames.append(rec)
+    doc = {"format": FORMAT, "format_version": FORMAT_VERSION, "name": sequence.name, **(extra or {}), "frames": frames}
+    return atomic_write_json(folder / "sequence.json", doc, indent=1)
