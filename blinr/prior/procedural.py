@@ -54,10 +54,28 @@ _TYPE_SPECS = {
 
 # continuous shape parameters (all documented in ``ProceduralCar.params``)
 SHAPE_PARAMS = (
-    "length", "width", "height", "wheelbase_frac", "front_overhang_frac", "wheel_radius", "tyre_width",
-    "track_inset", "ground_clearance", "belt_frac", "nose_frac", "hood_len_frac", "windshield_run",
-    "roof_len_frac", "rear_window_run", "deck_frac", "tail_frac", "corner_radius", "cabin_taper",
-    "rim_frac", "light_height", "bed_depth",
+    "length",
+    "width",
+    "height",
+    "wheelbase_frac",
+    "front_overhang_frac",
+    "wheel_radius",
+    "tyre_width",
+    "track_inset",
+    "ground_clearance",
+    "belt_frac",
+    "nose_frac",
+    "hood_len_frac",
+    "windshield_run",
+    "roof_len_frac",
+    "rear_window_run",
+    "deck_frac",
+    "tail_frac",
+    "corner_radius",
+    "cabin_taper",
+    "rim_frac",
+    "light_height",
+    "bed_depth",
 )
 
 
@@ -160,26 +178,48 @@ def sample_params(rng: np.random.Generator, body_type: str | None = None) -> tup
         )
     elif body_type == "suv":
         p.update(
-            wheel_radius=u(0.34, 0.40), ground_clearance=u(0.19, 0.25), belt_frac=u(0.55, 0.62), nose_frac=u(0.48, 0.56),
-            roof_len_frac=u(0.40, 0.48), rear_window_run=u(0.10, 0.25), windshield_run=u(0.50, 0.70),
+            wheel_radius=u(0.34, 0.40),
+            ground_clearance=u(0.19, 0.25),
+            belt_frac=u(0.55, 0.62),
+            nose_frac=u(0.48, 0.56),
+            roof_len_frac=u(0.40, 0.48),
+            rear_window_run=u(0.10, 0.25),
+            windshield_run=u(0.50, 0.70),
         )
     elif body_type == "van":
         p.update(
-            hood_len_frac=u(0.10, 0.16), windshield_run=u(0.55, 0.80), roof_len_frac=u(0.58, 0.66), rear_window_run=u(0.04, 0.12),
-            belt_frac=u(0.48, 0.55), nose_frac=u(0.40, 0.48), wheel_radius=u(0.31, 0.36), wheelbase_frac=u(0.58, 0.64),
+            hood_len_frac=u(0.10, 0.16),
+            windshield_run=u(0.55, 0.80),
+            roof_len_frac=u(0.58, 0.66),
+            rear_window_run=u(0.04, 0.12),
+            belt_frac=u(0.48, 0.55),
+            nose_frac=u(0.40, 0.48),
+            wheel_radius=u(0.31, 0.36),
+            wheelbase_frac=u(0.58, 0.64),
         )
     elif body_type == "pickup":
         p.update(
-            wheel_radius=u(0.36, 0.41), ground_clearance=u(0.21, 0.27), hood_len_frac=u(0.24, 0.30), roof_len_frac=u(0.16, 0.22),
-            windshield_run=u(0.50, 0.70), rear_window_run=u(0.04, 0.10), belt_frac=u(0.56, 0.62), nose_frac=u(0.52, 0.58),
+            wheel_radius=u(0.36, 0.41),
+            ground_clearance=u(0.21, 0.27),
+            hood_len_frac=u(0.24, 0.30),
+            roof_len_frac=u(0.16, 0.22),
+            windshield_run=u(0.50, 0.70),
+            rear_window_run=u(0.04, 0.10),
+            belt_frac=u(0.56, 0.62),
+            nose_frac=u(0.52, 0.58),
             bed_depth=u(0.35, 0.50),
         )
     elif body_type == "wagon":
         p.update(roof_len_frac=u(0.44, 0.52), rear_window_run=u(0.12, 0.25))
     elif body_type == "coupe":
         p.update(
-            hood_len_frac=u(0.27, 0.34), windshield_run=u(0.80, 1.05), roof_len_frac=u(0.16, 0.22), rear_window_run=u(0.80, 1.10),
-            belt_frac=u(0.55, 0.62), deck_frac=u(0.58, 0.64), cabin_taper=u(0.14, 0.24),
+            hood_len_frac=u(0.27, 0.34),
+            windshield_run=u(0.80, 1.05),
+            roof_len_frac=u(0.16, 0.22),
+            rear_window_run=u(0.80, 1.10),
+            belt_frac=u(0.55, 0.62),
+            deck_frac=u(0.58, 0.64),
+            cabin_taper=u(0.14, 0.24),
         )
     return body_type, {k: float(v) for k, v in p.items()}
 
@@ -233,11 +273,30 @@ def _geometry(body_type: str, p: dict) -> dict:
         poly += [(xr + r + 0.10, z_deck - r), (xr + r, z_tail - r)]
     tyre_outer = W / 2 - p["track_inset"]
     g = dict(
-        body_type=body_type, L=L, W=W, H=H, r=r, zc=zc, z_belt=z_belt, z_nose=z_nose, z_deck=z_deck, z_tail=z_tail,
-        x_ws_base=x_ws_base, x_ws_top=x_ws_top, x_rf_rear=x_rf_rear, x_rw_base=x_rw_base,
-        poly=np.asarray(poly, dtype=np.float64), hw=W / 2 - r, taper=p["cabin_taper"],
-        wheels_x=(x_wf, x_wr), wr=p["wheel_radius"], tw=p["tyre_width"], wy=tyre_outer - p["tyre_width"] / 2,
-        rim_frac=p["rim_frac"], light_h=p["light_height"], bed_depth=p["bed_depth"],
+        body_type=body_type,
+        L=L,
+        W=W,
+        H=H,
+        r=r,
+        zc=zc,
+        z_belt=z_belt,
+        z_nose=z_nose,
+        z_deck=z_deck,
+        z_tail=z_tail,
+        x_ws_base=x_ws_base,
+        x_ws_top=x_ws_top,
+        x_rf_rear=x_rf_rear,
+        x_rw_base=x_rw_base,
+        poly=np.asarray(poly, dtype=np.float64),
+        hw=W / 2 - r,
+        taper=p["cabin_taper"],
+        wheels_x=(x_wf, x_wr),
+        wr=p["wheel_radius"],
+        tw=p["tyre_width"],
+        wy=tyre_outer - p["tyre_width"] / 2,
+        rim_frac=p["rim_frac"],
+        light_h=p["light_height"],
+        bed_depth=p["bed_depth"],
         cladding=body_type in ("suv", "pickup") and p["rim_frac"] < 0.63,
         centre=np.array([0.0, 0.0, H / 2]),
     )
@@ -389,8 +448,15 @@ def make_car(seed: int, body_type: str | None = None, resolution: float | None =
     g = _geometry(body_type, params)
     size = (g["L"], g["W"], g["H"])
     car = ProceduralCar(
-        seed=int(seed), body_type=body_type, params=params, paint_name=paint_name, paint_rgb=tuple(float(c) for c in paint),
-        palette=palette, size_lwh=size, scale=NORMALISED_HALF_EXTENT / (max(size) / 2), _geom=g,
+        seed=int(seed),
+        body_type=body_type,
+        params=params,
+        paint_name=paint_name,
+        paint_rgb=tuple(float(c) for c in paint),
+        palette=palette,
+        size_lwh=size,
+        scale=NORMALISED_HALF_EXTENT / (max(size) / 2),
+        _geom=g,
     )
     if resolution is not None:
         _mesh(car, resolution)
@@ -424,14 +490,18 @@ def _mesh(car: ProceduralCar, res: float) -> None:
     car.vertex_labels = labels
     car.face_labels = face_labels
     ext = verts.max(0) - verts.min(0)
-    car.size_lwh = tuple(float(e) for e in ext)
-    car.scale = NORMALISED_HALF_EXTENT / (float(ext.max()) / 2)
+    car.size_lwh = tuple(float(e) for e in ext)  # the analytic size (and ``scale``) agree to about a cell
 
 
 def dataset_record(car: ProceduralCar) -> dict:
     """JSON-able description of a car (what ``blinr prior dataset`` writes next to each mesh)."""
     return {
-        "seed": car.seed, "body_type": car.body_type, "params": car.params, "paint_name": car.paint_name,
-        "paint_rgb": list(car.paint_rgb), "palette": {k: car.palette[i].tolist() for i, k in enumerate(PARTS)},
-        "size_lwh": list(car.size_lwh), "scale": car.scale,
+        "seed": car.seed,
+        "body_type": car.body_type,
+        "params": car.params,
+        "paint_name": car.paint_name,
+        "paint_rgb": list(car.paint_rgb),
+        "palette": {k: car.palette[i].tolist() for i, k in enumerate(PARTS)},
+        "size_lwh": list(car.size_lwh),
+        "scale": car.scale,
     }

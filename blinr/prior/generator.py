@@ -1,0 +1,222 @@
+"""Generator G: GET3D in miniature, fast enough for fitting on a CPU.
+
+- Two mapping networks ``z -> w`` (shape, texture), ``w_avg`` for both, truncation.
+- Geometry from ``w_S`` only: an MLP maps ``w_S`` to coefficients of a learned linear SDF basis over
+  the vertices of a tet grid (initialised from a PCA of the training SDFs) and of a learned
+  deformation basis; the deformation is bounded, ``tanh(d) / grid_res``. DMTet extracts the surface.
+- Texture field at the extracted surface points: a part field (position encoding modulated by
+  ``w_S``, i.e. GET3D's geometry features) gives soft part weights, and ``w_T`` gives one colour
+  per part; RGB = weights @ colours. Changing ``w_T`` never moves a vertex; changing ``w_S`` at a
+  fixed ``w_T`` keeps the paint colour.
+
+SDF sign: negative inside. Canonical normalised frame (x forward, y left, z up, largest
+half-extent about 0.45); the grid spans x in [-0.5, 0.5], y and z in [-0.25, 0.25].
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from blinr.prior.dmtet import MarchingTets, PackedMesh
+from blinr.prior.tetgrid import kuhn_tet_grid
+
+WEIGHTS_PATH = Path(__file__).parent / "weights" / "prior.pt"
+
+DEFAULT_CONFIG = dict(
+    z_dim=32,
+    ws_dim=64,
+    wt_dim=32,
+    map_hidden=128,
+    map_layers=4,
+    head_hidden=256,
+    n_basis=128,
+    n_deform=24,
+    cells=(32, 16, 16),
+    lo=(-0.5, -0.25, -0.25),
+    hi=(0.5, 0.25, 0.25),
+    trunc=0.05,
+    n_parts=7,
+    pe_freqs=6,
+    seg_hidden=64,
+)
+
+
+def mlp(dims, last_act=False) -> nn.Sequential:
+    layers = []
+    for i in range(len(dims) - 1):
+        layers.append(nn.Linear(dims[i], dims[i + 1]))
+        if i < len(dims) - 2 or last_act:
+            layers.append(nn.LeakyReLU(0.2))
+    return nn.Sequential(*layers)
+
+
+def posenc(p: torch.Tensor, n_freqs: int) -> torch.Tensor:
+    freqs = (2.0 ** torch.arange(n_freqs, dtype=p.dtype, device=p.device)) * math.pi
+    x = p.unsqueeze(-1) * freqs  # (N, 3, F)
+    return torch.cat([p, torch.sin(x).flatten(1), torch.cos(x).flatten(1)], 1)
+
+
+def _onehot(obj: torch.Tensor, n: int, dtype) -> torch.Tensor:
+    return (obj.unsqueeze(1) == torch.arange(n, device=obj.device)).to(dtype)
+
+
+class Generator(nn.Module):
+    def __init__(self, config: dict | None = None):
+        super().__init__()
+        cfg = dict(DEFAULT_CONFIG)
+        cfg.update(config or {})
+        cfg["cells"], cfg["lo"], cfg["hi"] = tuple(cfg["cells"]), tuple(cfg["lo"]), tuple(cfg["hi"])
+        self.config = cfg
+        zd, ws, wt, h = cfg["z_dim"], cfg["ws_dim"], cfg["wt_dim"], cfg["map_hidden"]
+        self.map_shape = mlp([zd] + [h] * (cfg["map_layers"] - 1) + [ws])
+        self.map_texture = mlp([zd] + [h] * (cfg["map_layers"] - 1) + [wt])
+        self.register_buffer("w_avg_shape", torch.zeros(ws))
+        self.register_buffer("w_avg_texture", torch.zeros(wt))
+        self.grid = kuhn_tet_grid(cfg["cells"], cfg["lo"], cfg["hi"])
+        V = len(self.grid.verts)
+        self.register_buffer("grid_verts", torch.as_tensor(self.grid.verts))
+        self.register_buffer("boundary", torch.as_tensor(self.grid.boundary))
+        K, Kd = cfg["n_basis"], cfg["n_deform"]
+        self.shape_head = mlp([ws, cfg["head_hidden"], cfg["head_hidden"], K + Kd])
+        self.sdf_mean = nn.Parameter(torch.full((V,), cfg["trunc"]))
+        self.sdf_basis = nn.Parameter(torch.randn(K, V) * 1e-3)
+        self.deform_basis = nn.Parameter(torch.zeros(Kd, V * 3))
+        self.deform_scale = 1.0 / cfg["cells"][0]  # tanh(d) / grid_res
+        sh, P = cfg["seg_hidden"], cfg["n_parts"]
+        pe_dim = 3 + 6 * cfg["pe_freqs"]
+        self.seg_in = nn.Linear(pe_dim, sh)
+        self.seg_film = mlp([ws, 128, 3 * sh])
+        self.seg_mid = nn.Linear(sh, sh)
+        self.seg_out = nn.Linear(sh, P)
+        self.palette_head = mlp([wt, 128, 128, P * 3])
+        self.act = nn.LeakyReLU(0.2)
+        self.mt = MarchingTets(self.grid)
+
+    # ------------------------------------------------------------------ plumbing
+    def _apply(self, fn, *args, **kwargs):
+        out = super()._apply(fn, *args, **kwargs)
+        self.mt.to(self.grid_verts.device)
+        return out
+
+    @property
+    def device(self):
+        return self.grid_verts.device
+
+    @property
+    def ws_dim(self) -> int:
+        return self.config["ws_dim"]
+
+    @property
+    def wt_dim(self) -> int:
+        return self.config["wt_dim"]
+
+    def truncate(self, w: torch.Tensor, psi: float = 0.7, kind: str | None = None) -> torch.Tensor:
+        """``lerp(w_avg, w, psi)``; ``kind`` is 'shape' or 'texture' (default: from the last dim)."""
+        if kind is None:
+            if self.ws_dim == self.wt_dim:
+                raise ValueError("truncate: pass kind='shape' or 'texture'")
+            kind = "shape" if w.shape[-1] == self.ws_dim else "texture"
+        avg = self.w_avg_shape if kind == "shape" else self.w_avg_texture
+        return avg + psi * (w - avg)
+
+    def sample_w(self, n: int, psi: float = 0.7, generator: torch.Generator | None = None):
+        """Random (w_S, w_T) from z ~ N(0, I), truncated."""
+        zd = self.config["z_dim"]
+        zs = torch.randn(n, zd, generator=generator).to(self.device)
+        zt = torch.randn(n, zd, generator=generator).to(self.device)
+        return self.truncate(self.map_shape(zs), psi, "shape"), self.truncate(self.map_texture(zt), psi, "texture")
+
+    @torch.no_grad()
+    def update_w_avg(self, n: int = 10000, seed: int = 0) -> None:
+        g = torch.Generator().manual_seed(seed)
+        zd = self.config["z_dim"]
+        self.w_avg_shape.copy_(self.map_shape(torch.randn(n, zd, generator=g).to(self.device)).mean(0))
+        self.w_avg_texture.copy_(self.map_texture(torch.randn(n, zd, generator=g).to(self.device)).mean(0))
+
+    # ------------------------------------------------------------------ geometry (w_S only)
+    def shape_coeffs(self, w_s: torch.Tensor):
+        c = self.shape_head(w_s)
+        K = self.config["n_basis"]
+        return c[:, :K], c[:, K:]
+
+    def sdf_grid(self, w_s: torch.Tensor, coeffs=None) -> torch.Tensor:
+        """SDF (B, V) at the tet grid vertices (normalised units, negative inside)."""
+        c, _ = coeffs if coeffs is not None else self.shape_coeffs(w_s)
+        return self.sdf_mean + c @ self.sdf_basis
+
+    def grid_positions(self, w_s: torch.Tensor, coeffs=None) -> torch.Tensor:
+        """Deformed grid vertex positions (B, V, 3)."""
+        _, d = coeffs if coeffs is not None else self.shape_coeffs(w_s)
+        off = torch.tanh(d @ self.deform_basis).view(len(w_s), -1, 3) * self.deform_scale
+        return self.grid_verts + off
+
+    def geometry(self, w_s: torch.Tensor) -> PackedMesh:
+        coeffs = self.shape_coeffs(w_s)
+        sdf = self.sdf_grid(w_s, coeffs)
+        sdf = torch.where(self.boundary, sdf.detach().abs().clamp(min=1e-3), sdf)  # closed: outside at the box
+        return self.mt(self.grid_positions(w_s, coeffs), sdf)
+
+    # ------------------------------------------------------------------ texture field
+    def part_logits(self, points: torch.Tensor, obj: torch.Tensor, w_s: torch.Tensor) -> torch.Tensor:
+        """Part logits (N, P) at points (N, 3) of objects ``obj`` (N,) given their w_S (B, Ds)."""
+        sh = self.config["seg_hidden"]
+        film = self.seg_film(w_s)  # (B, 3 sh)
+        b1, s2, b2 = film[:, :sh], film[:, sh : 2 * sh], film[:, 2 * sh :]
+        onehot = _onehot(obj, len(w_s), points.dtype)  # per-object gathers as matmuls (fast backward on CPU)
+        h = self.act(self.seg_in(posenc(points, self.config["pe_freqs"])) + onehot @ b1)
+        h = self.act(self.seg_mid(h) * (1 + onehot @ s2) + onehot @ b2)
+        return self.seg_out(h)
+
+    def palette(self, w_t: torch.Tensor) -> torch.Tensor:
+        """One RGB per part (B, P, 3) in [0, 1], from w_T only."""
+        return torch.sigmoid(self.palette_head(w_t)).view(len(w_t), self.config["n_parts"], 3)
+
+    def colors_at(self, points, obj, w_s, w_t) -> torch.Tensor:
+        weights = torch.softmax(self.part_logits(points, obj, w_s), -1)  # (N, P)
+        pal = self.palette(w_t)  # (B, P, 3)
+        onehot = _onehot(obj, len(w_t), points.dtype)
+        # sum_p weights[n, p] * pal[obj[n], p, :] as one matmul over (object, part) pairs
+        return (onehot.unsqueeze(2) * weights.unsqueeze(1)).flatten(1) @ pal.flatten(0, 1)
+
+    # ------------------------------------------------------------------ everything
+    def generate(self, w_s: torch.Tensor, w_t: torch.Tensor | None = None) -> PackedMesh:
+        """Packed textured meshes of the objects (B = len(w_s)); differentiable w.r.t. w_s and w_t."""
+        if w_s.dim() == 1:
+            w_s = w_s.unsqueeze(0)
+        if w_t is not None and w_t.dim() == 1:
+            w_t = w_t.unsqueeze(0)
+        m = self.geometry(w_s)
+        if w_t is not None:
+            m.colors = self.colors_at(m.verts, m.vert_object, w_s, w_t)
+        return m
+
+
+def save_weights(G: Generator, path, meta: dict | None = None) -> Path:
+    """Weights in float16 (the package ships them), with the config and a metadata dict."""
+    import io
+
+    from blinr.io import atomic_write_bytes
+
+    state = {k: (v.half() if v.is_floating_point() and k not in ("grid_verts",) else v) for k, v in G.state_dict().items()}
+    state = {k: v for k, v in state.items() if k not in ("grid_verts", "boundary")}  # rebuilt from the config
+    buf = io.BytesIO()
+    torch.save({"config": G.config, "state": state, "meta": meta or {}}, buf)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def load_prior(device="cpu", path=None) -> Generator:
+    path = Path(path) if path is not None else WEIGHTS_PATH
+    if not path.exists():
+        raise FileNotFoundError(f"no prior weights at {path}; train them with `blinr prior train`")
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    G = Generator(ck["config"])
+    missing, unexpected = G.load_state_dict({k: v.float() for k, v in ck["state"].items()}, strict=False)
+    missing = [k for k in missing if k not in ("grid_verts", "boundary")]
+    if missing or unexpected:
+        raise RuntimeError(f"prior weights {path}: missing {missing}, unexpected {unexpected}")
+    G.meta = ck.get("meta", {})
+    return G.to(device).eval().requires_grad_(False)

@@ -1,0 +1,318 @@
+"""Training of the generator G on procedural cars only (``blinr prior train``).
+
+Recipe (a VAE over the procedural parameters, decoded by G):
+1. Data: ``n_train`` procedural cars (seeds ``seed_offset .. seed_offset + n_train - 1``; held-out
+   seeds start at ``HELDOUT_SEED``). Per car: the exact SDF at the tet-grid vertices (normalised
+   frame, truncated at ``trunc``), and surface points with part labels and colours from the zero
+   crossings of the SDF on a 1.5x finer tet grid.
+2. The SDF basis is initialised from a PCA of the training SDFs.
+3. Encoders (training only) map the shape parameters (body type one-hot + continuous params) and the
+   part palette to Gaussians over z_S and z_T; ``w = mapping(z)``; G decodes. Losses: truncated L1 on
+   the grid SDF, part cross-entropy and colour L1 at surface points, palette L1, KL to N(0, I) (so
+   z ~ N(0, I) gives cars), and from ``chamfer_from`` of the steps on, a Chamfer loss between the
+   DMTet surface and the surface points that also trains the bounded deformation.
+Checkpoints every ``ckpt_every`` steps (and on Ctrl-C); rerunning resumes.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from blinr.prior.generator import Generator, mlp, save_weights
+from blinr.prior.procedural import PARTS, SHAPE_PARAMS, make_car
+from blinr.prior.tetgrid import kuhn_tet_grid
+
+log = logging.getLogger(__name__)
+HELDOUT_SEED = 10_000_000  # procedural seeds >= this are never used for training
+
+
+@dataclass
+class TrainConfig:
+    n_train: int = 4000
+    seed_offset: int = 0
+    seed: int = 0
+    steps: int = 12000
+    batch: int = 64
+    lr: float = 2e-3
+    n_pts: int = 256
+    n_surface: int = 2048
+    beta_shape: float = 2e-3
+    beta_texture: float = 2e-3
+    chamfer_from: float = 0.7
+    chamfer_batch: int = 8
+    chamfer_weight: float = 20.0
+    pca_cars: int = 1500
+    ckpt_every: int = 500
+    threads: int = 1  # one intra-op thread: far faster than two on a shared, loaded 2-core machine
+
+
+def car_targets(seed: int, grid_verts: np.ndarray, fine, mt_fine, trunc: float, n_surface: int, rng: np.random.Generator):
+    """(sdf at grid verts, surface points, labels, shape vector, palette) of one procedural car."""
+    car = make_car(seed, resolution=None)
+    sdf = np.clip(car.sdf(grid_verts, normalised=True), -trunc, trunc).astype(np.float32)
+    fs = torch.as_tensor(car.sdf(fine.verts, normalised=True), dtype=torch.float32)[None]
+    pts = mt_fine(torch.as_tensor(fine.verts), fs).verts.numpy()
+    pts = pts[rng.choice(len(pts), n_surface, replace=len(pts) < n_surface)]
+    labels = car.labels_at(pts, normalised=True)
+    return sdf, pts.astype(np.float32), labels.astype(np.int8), car.shape_vector(), car.palette.astype(np.float32)
+
+
+def build_data(cfg: TrainConfig, G: Generator, cache: Path | None = None, progress: bool = True) -> dict:
+    if cache is not None and cache.exists():
+        d = dict(np.load(cache))
+        if len(d["sdf"]) == cfg.n_train:
+            return d
+    from tqdm import tqdm
+
+    from blinr.prior.dmtet import MarchingTets
+
+    c = G.config
+    fine = kuhn_tet_grid(tuple(int(1.5 * n) for n in c["cells"]), c["lo"], c["hi"])
+    mt_fine = MarchingTets(fine)
+    gv = G.grid_verts.cpu().numpy()
+    rng = np.random.default_rng(cfg.seed + 7)
+    out = {k: [] for k in ("sdf", "pts", "labels", "shape", "palette")}
+    seeds = range(cfg.seed_offset, cfg.seed_offset + cfg.n_train)
+    for s in tqdm(seeds, desc="procedural cars", disable=not progress, mininterval=2.0):
+        for k, v in zip(out, car_targets(s, gv, fine, mt_fine, c["trunc"], cfg.n_surface, rng), strict=True):
+            out[k].append(v)
+    d = {k: np.stack(v) for k, v in out.items()}
+    d["sdf"] = d["sdf"].astype(np.float16)
+    d["pts"] = d["pts"].astype(np.float16)
+    if cache is not None:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        tmp = cache.with_suffix(".tmp.npz")
+        np.savez(tmp, **d)
+        tmp.replace(cache)
+    return d
+
+
+class Encoders(nn.Module):
+    """Training-only amortised posteriors q(z_S | shape params), q(z_T | palette)."""
+
+    def __init__(self, shape_dim: int, tex_dim: int, z_dim: int):
+        super().__init__()
+        self.shape = mlp([shape_dim, 256, 256, 2 * z_dim])
+        self.texture = mlp([tex_dim, 128, 128, 2 * z_dim])
+        self.register_buffer("shape_mean", torch.zeros(shape_dim))
+        self.register_buffer("shape_std", torch.ones(shape_dim))
+
+    def encode_shape(self, x):
+        mu, lv = self.shape((x - self.shape_mean) / self.shape_std).chunk(2, -1)
+        return mu, lv.clamp(-10, 4)
+
+    def encode_texture(self, pal):
+        mu, lv = self.texture(pal.flatten(1) * 2 - 1).chunk(2, -1)
+        return mu, lv.clamp(-10, 4)
+
+
+def _kl(mu, lv):
+    return (-0.5 * (1 + lv - mu.square() - lv.exp()).sum(-1)).mean()
+
+
+def pca_init(G: Generator, sdf: np.ndarray, n: int, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    x = torch.as_tensor(sdf[rng.choice(len(sdf), min(n, len(sdf)), replace=False)], dtype=torch.float32)
+    mean = x.mean(0)
+    K = min(G.config["n_basis"], len(x) - 1)
+    _, S, Vt = torch.svd_lowrank(x - mean, q=min(K + 8, len(x)), niter=4)
+    with torch.no_grad():
+        G.sdf_mean.copy_(mean)
+        G.sdf_basis[:K].copy_(Vt[:, :K].T * (S[:K, None] / math.sqrt(len(x))))
+
+
+def chamfer_loss(verts: torch.Tensor, vert_object: torch.Tensor, targets: list[np.ndarray]) -> torch.Tensor:
+    """Symmetric Chamfer (mean distances) between packed vertices and per-object target points."""
+    from scipy.spatial import cKDTree
+
+    losses = []
+    vo = vert_object.cpu().numpy()
+    for i, tgt in enumerate(targets):
+        idx = np.nonzero(vo == i)[0]
+        if len(idx) == 0:
+            continue
+        v = verts[torch.as_tensor(idx, device=verts.device)]
+        vn = v.detach().cpu().numpy()
+        _, nn_t = cKDTree(tgt).query(vn)
+        _, nn_v = cKDTree(vn).query(tgt)
+        t = torch.as_tensor(tgt, device=verts.device)
+        d1 = (v - t[torch.as_tensor(nn_t, device=verts.device)]).norm(dim=1).mean()
+        d2 = (t - v[torch.as_tensor(nn_v, device=verts.device)]).norm(dim=1).mean()
+        losses.append(d1 + d2)
+    return torch.stack(losses).mean() if losses else verts.sum() * 0
+
+
+def train(
+    out_dir,
+    cfg: TrainConfig | None = None,
+    resume: bool = True,
+    progress: bool = True,
+    weights_out=None,
+    device="cpu",
+    max_minutes: float | None = None,
+) -> Generator:
+    """Train G; returns it (eval mode). Writes ``out_dir/checkpoint.pt``, ``out_dir/prior.pt``, ``out_dir/train_log.jsonl``."""
+    from tqdm import tqdm
+
+    cfg = cfg or TrainConfig()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    G = Generator().to(device)
+    t_start = time.time()
+    data = build_data(cfg, G, out / f"data_{cfg.n_train}_{cfg.seed_offset}.npz", progress)
+    data_minutes = (time.time() - t_start) / 60
+    enc = Encoders(data["shape"].shape[1], len(PARTS) * 3, G.config["z_dim"]).to(device)
+    enc.shape_mean.copy_(torch.as_tensor(data["shape"].mean(0)))
+    enc.shape_std.copy_(torch.as_tensor(data["shape"].std(0) + 1e-3))
+    params = list(G.parameters()) + list(enc.parameters())
+    opt = torch.optim.Adam(params, lr=cfg.lr)
+    ckpt_path = out / "checkpoint.pt"
+    step, elapsed = 0, 0.0
+    rng = np.random.default_rng(cfg.seed)
+    if resume and ckpt_path.exists():
+        ck = torch.load(ckpt_path, map_location=device, weights_only=False)
+        G.load_state_dict(ck["G"])
+        enc.load_state_dict(ck["enc"])
+        opt.load_state_dict(ck["opt"])
+        step, elapsed = ck["step"], ck.get("elapsed", 0.0)
+        rng.bit_generator.state = ck["rng"]
+        torch.set_rng_state(ck["torch_rng"])
+        log.info("resumed from %s at step %d", ckpt_path, step)
+    else:
+        pca_init(G, data["sdf"].astype(np.float32), cfg.pca_cars, cfg.seed)
+
+    def save_ckpt():
+        import io
+
+        from blinr.io import atomic_write_bytes
+
+        buf = io.BytesIO()
+        torch.save(
+            {
+                "G": G.state_dict(),
+                "enc": enc.state_dict(),
+                "opt": opt.state_dict(),
+                "step": step,
+                "elapsed": elapsed + time.time() - t0,
+                "rng": rng.bit_generator.state,
+                "torch_rng": torch.get_rng_state(),
+                "config": asdict(cfg),
+            },
+            buf,
+        )
+        atomic_write_bytes(ckpt_path, buf.getvalue())
+
+    sdf_all = torch.as_tensor(data["sdf"])
+    pts_all = torch.as_tensor(data["pts"])
+    lab_all = torch.as_tensor(data["labels"].astype(np.int64))
+    shape_all = torch.as_tensor(data["shape"])
+    pal_all = torch.as_tensor(data["palette"])
+    trunc = G.config["trunc"]
+    cell = float(G.grid.cell_size.min())
+    ch_start = int(cfg.chamfer_from * cfg.steps)
+    logf = open(out / "train_log.jsonl", "a")
+    t0 = time.time()
+    bar = tqdm(total=cfg.steps, initial=step, desc="train prior", disable=not progress, mininterval=2.0)
+    G.train()
+    try:
+        while step < cfg.steps:
+            if max_minutes is not None and (time.time() - t0) / 60 > max_minutes:
+                log.info("stopping at the time limit (%.1f min)", max_minutes)
+                break
+            lr = cfg.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * step / cfg.steps)))
+            for gparam in opt.param_groups:
+                gparam["lr"] = lr
+            idx = torch.as_tensor(rng.choice(len(sdf_all), cfg.batch, replace=False))
+            B = len(idx)
+            mu_s, lv_s = enc.encode_shape(shape_all[idx].to(device))
+            mu_t, lv_t = enc.encode_texture(pal_all[idx].to(device))
+            z_s = mu_s + torch.randn_like(mu_s) * (0.5 * lv_s).exp()
+            z_t = mu_t + torch.randn_like(mu_t) * (0.5 * lv_t).exp()
+            w_s, w_t = G.map_shape(z_s), G.map_texture(z_t)
+            coeffs = G.shape_coeffs(w_s)
+            gt = sdf_all[idx].to(device).float()
+            pred = G.sdf_grid(w_s, coeffs).clamp(-trunc, trunc)
+            wgt = 1 + 4 * (gt.abs() < 1.5 * cell).float()
+            l_sdf = ((pred - gt).abs() * wgt).mean() / trunc
+            pi = torch.as_tensor(rng.integers(0, pts_all.shape[1], (B, cfg.n_pts)))
+            pts = torch.gather(pts_all[idx], 1, pi.unsqueeze(-1).expand(-1, -1, 3)).to(device).float().reshape(-1, 3)
+            lab = torch.gather(lab_all[idx], 1, pi).to(device).reshape(-1)
+            obj = torch.arange(B, device=device).repeat_interleave(cfg.n_pts)
+            logits = G.part_logits(pts, obj, w_s)
+            l_seg = nn.functional.cross_entropy(logits, lab)
+            pal = G.palette(w_t)
+            gt_pal = pal_all[idx].to(device)
+            l_pal = (pal - gt_pal).abs().mean()
+            col = (torch.softmax(logits, -1).unsqueeze(-1) * pal[obj]).sum(1)
+            l_col = (col - gt_pal[obj, lab]).abs().mean()
+            l_kl = cfg.beta_shape * _kl(mu_s, lv_s) + cfg.beta_texture * _kl(mu_t, lv_t)
+            loss = l_sdf + 0.5 * l_seg + l_pal + l_col + l_kl
+            l_ch = torch.zeros(())
+            if step >= ch_start:
+                nb = cfg.chamfer_batch
+                ws_c = w_s[:nb]
+                m = G.geometry(ws_c)
+                tg = [pts_all[i].float().numpy() for i in idx[:nb].tolist()]
+                l_ch = chamfer_loss(m.verts, m.vert_object, tg)
+                loss = loss + cfg.chamfer_weight * l_ch
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, 5.0)
+            opt.step()
+            step += 1
+            bar.update(1)
+            if step % 50 == 0 or step == cfg.steps:
+                rec = dict(
+                    step=step,
+                    loss=loss.item(),
+                    sdf=l_sdf.item(),
+                    seg=l_seg.item(),
+                    pal=l_pal.item(),
+                    col=l_col.item(),
+                    kl=l_kl.item(),
+                    chamfer=l_ch.item(),
+                    lr=lr,
+                    minutes=(elapsed + time.time() - t0) / 60,
+                )
+                bar.set_postfix(
+                    sdf=f"{rec['sdf']:.4f}", seg=f"{rec['seg']:.3f}", col=f"{rec['col']:.3f}", ch=f"{rec['chamfer']:.4f}"
+                )
+                logf.write(json.dumps(rec) + "\n")
+                logf.flush()
+            if step % cfg.ckpt_every == 0:
+                save_ckpt()
+    except KeyboardInterrupt:
+        save_ckpt()
+        bar.close()
+        logf.close()
+        raise
+    bar.close()
+    save_ckpt()
+    logf.close()
+    G.eval()
+    G.update_w_avg()
+    train_minutes = (elapsed + time.time() - t0) / 60 + data_minutes
+    meta = dict(
+        train_config=asdict(cfg),
+        steps_done=step,
+        train_minutes=round(train_minutes, 2),
+        data_minutes=round(data_minutes, 2),
+        shape_params=list(SHAPE_PARAMS),
+        parts=list(PARTS),
+        heldout_seed=HELDOUT_SEED,
+    )
+    save_weights(G, weights_out or out / "prior.pt", meta)
+    G.meta = meta
+    return G.requires_grad_(False)
