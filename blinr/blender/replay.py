@@ -63,6 +63,34 @@ def _add_labels(built, run, scene, camera_obj):
     return labels
 
 
+def _style_states(built, run, labels) -> None:
+    """Make each frame's track state visible: a lost track (a prediction, no detection matched) is
+    drawn with a thin box and a small label, a tracked/new one with a thick box."""
+    import bpy
+
+    prefs = bpy.context.preferences.edit
+    old = prefs.keyframe_new_interpolation_type
+    prefs.keyframe_new_interpolation_type = "CONSTANT"
+    try:
+        for fi, rec in run.records.items():
+            for t in rec["tracks"]:
+                tid = int(t["track_id"])
+                lost = t.get("state") in ("lost", "removed")
+                box = built.boxes.get(tid)
+                if box is not None and box.modifiers.get("wire") is not None:
+                    mod = box.modifiers["wire"]
+                    if "blinr_thickness" not in box:
+                        box["blinr_thickness"] = mod.thickness
+                    mod.thickness = box["blinr_thickness"] * (0.35 if lost else 1.0)
+                    box.keyframe_insert('modifiers["wire"].thickness', frame=fi)
+                lab = labels.get(tid)
+                if lab is not None:
+                    lab.scale = (0.6,) * 3 if lost else (1.0,) * 3
+                    lab.keyframe_insert("scale", frame=fi)
+    finally:
+        prefs.keyframe_new_interpolation_type = old
+
+
 def _photo(cam, width, height):
     import cv2
 
@@ -126,8 +154,8 @@ def render_replay(run_path, out_dir, *, camera: str | None = None, samples: int 
     add_lighting(scene)
     if ground if ground is not None else not photos:
         add_ground_plane(scene, z=_ground_z(run))
-    if labels:
-        _add_labels(built, run, scene, scene.camera)
+    label_objs = _add_labels(built, run, scene, scene.camera) if labels else {}
+    _style_states(built, run, label_objs)
     if photos:
         _camera_backgrounds(scene.camera, run, cam_name)
     scene.render.resolution_percentage = int(resolution_percentage)
@@ -148,8 +176,9 @@ def render_replay(run_path, out_dir, *, camera: str | None = None, samples: int 
                 run.problems.append(f"frame {s.frame_index}: no photo for camera {cam_name!r}")
             a = img[:, :, 3:4].astype(np.float32) / 255.0 if img.shape[2] == 4 else 1.0
             rgb = (rgb.astype(np.float32) * a + bg.astype(np.float32) * (1 - a) + 0.5).astype(np.uint8)
-        n_tracks = len([o for o in s.objects if o.track_id is not None])
-        rgb = _hud(rgb, f"frame {s.frame_index}  tracks {n_tracks}")
+        states = [t.get("state", "") for t in run.records[s.frame_index]["tracks"]]
+        n_ok = sum(st in ("tracked", "new") for st in states)
+        rgb = _hud(rgb, f"frame {s.frame_index}  tracks {n_ok}  lost {len(states) - n_ok}")
         cv2.imwrite(str(p), rgb[:, :, ::-1])
         pngs.append(p)
         images.append(rgb)
