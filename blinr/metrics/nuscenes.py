@@ -78,9 +78,7 @@ def evaluate_tracking(
     from nuscenes.eval.detection.utils import category_to_detection_name
 
     cfg = config_factory("tracking_nips_2019")  # first: sets tracking_names in the devkit
-    from nuscenes.eval.tracking.algo import TrackingEvaluation
-    from nuscenes.eval.tracking.data_classes import TrackingBox, TrackingMetricData
-    from nuscenes.eval.tracking.loaders import interpolate_tracks
+    from nuscenes.eval.tracking.data_classes import TrackingBox
 
     if class_name not in cfg.tracking_names:
         raise ValueError(f"class {class_name!r} is not a nuScenes tracking class ({', '.join(cfg.tracking_names)})")
@@ -173,6 +171,35 @@ def evaluate_tracking(
                         tracking_score=score,
                     )
                 )
+        tracks_gt[sc] = gt_sc
+        tracks_pred[sc] = pr_sc
+    if n_missing:
+        log.warning("%s: %d sample(s) of the evaluated scene(s) have no entry; counted as empty", source, n_missing)
+
+    out = evaluate_track_boxes(tracks_gt, tracks_pred, class_name, verbose=verbose)
+    out["scenes"] = [nusc.get("scene", s)["name"] for s in scene_tokens]
+    return out
+
+
+def evaluate_track_boxes(
+    tracks_gt: dict[str, dict[int, list]], tracks_pred: dict[str, dict[int, list]], class_name: str = "car", verbose: bool = False
+) -> dict[str, Any]:
+    """Run the devkit's ``TrackingEvaluation`` on already filtered ``TrackingBox`` tracks
+    (``{scene: {timestamp_us: [TrackingBox]}}``, every timestamp of a scene present, possibly
+    empty). Gives each predicted box its track's mean score, interpolates both sides over missing
+    frames, then computes AMOTA/AMOTP and the CLEAR metrics at the best-MOTA threshold."""
+    from nuscenes.eval.common.config import config_factory
+
+    cfg = config_factory("tracking_nips_2019")
+    from nuscenes.eval.tracking.algo import TrackingEvaluation
+    from nuscenes.eval.tracking.data_classes import TrackingMetricData
+    from nuscenes.eval.tracking.loaders import interpolate_tracks
+
+    gt_all, pred_all = {}, {}
+    for sc in tracks_gt:
+        pr_sc = defaultdict(list, {ts: list(b) for ts, b in tracks_pred.get(sc, {}).items()})
+        for ts in tracks_gt[sc]:
+            pr_sc.setdefault(ts, [])
         # track mean score (before interpolation, as the devkit)
         scores = defaultdict(list)
         for bxs in pr_sc.values():
@@ -182,10 +209,9 @@ def evaluate_tracking(
         for bxs in pr_sc.values():
             for b in bxs:
                 b.tracking_score = mean[b.tracking_id]
-        tracks_gt[sc] = interpolate_tracks(gt_sc)
-        tracks_pred[sc] = defaultdict(list, sorted(interpolate_tracks(pr_sc).items(), key=lambda kv: kv[0]))
-    if n_missing:
-        log.warning("%s: %d sample(s) of the evaluated scene(s) have no entry; counted as empty", source, n_missing)
+        gt_all[sc] = interpolate_tracks(defaultdict(list, sorted(tracks_gt[sc].items())))
+        pred_all[sc] = defaultdict(list, sorted(interpolate_tracks(pr_sc).items(), key=lambda kv: kv[0]))
+    tracks_gt, tracks_pred = gt_all, pred_all
 
     TrackingMetricData.set_nelem(cfg.num_thresholds)
     ev = TrackingEvaluation(
@@ -202,7 +228,7 @@ def evaluate_tracking(
     sink = io.StringIO()
     with contextlib.redirect_stdout(sink):
         md = ev.accumulate()
-    out: dict[str, Any] = {"class": class_name, "scenes": [nusc.get("scene", s)["name"] for s in scene_tokens]}
+    out: dict[str, Any] = {"class": class_name}
     n_gt = sum(1 for sc in tracks_gt.values() for bxs in sc.values() for b in bxs if b.tracking_name == class_name)
     out["gt_boxes"] = n_gt
     mota = np.asarray(md.mota, dtype=float)

@@ -52,6 +52,7 @@ def bev_intersection_area(ca: np.ndarray, cb: np.ndarray) -> np.ndarray:
         t = (qp[..., 0] * s[..., 1] - qp[..., 1] * s[..., 0]) / denom
         u = (qp[..., 0] * r[..., 1] - qp[..., 1] * r[..., 0]) / denom
     ok = (np.abs(denom) > 1e-12) & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
+    t = np.where(ok, t, 0.0)
     xpts = a0[:, :, None, :] + t[..., None] * r  # (P,4,4,2)
     pts = np.concatenate([ca, cb, xpts.reshape(p, 16, 2)], axis=1)  # (P,24,2)
     valid = np.concatenate([in_b, in_a, ok.reshape(p, 16)], axis=1)

@@ -1,0 +1,139 @@
+"""The whole CLI path: detections -> blinr track -> blinr eval (in-process)."""
+
+import json
+import sys
+
+import numpy as np
+import pytest
+
+from blinr.cli import main
+
+
+@pytest.fixture(scope="module")
+def gt_file(nuscenes_scene_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("gt") / "gt.json"
+    assert main(["detections", "gt", "--dataroot", str(nuscenes_scene_dir), "--scene", "scene-0916", "--out", str(out)]) == 0
+    return out
+
+
+def _track(root, dets, out, *extra):
+    return main(
+        [
+            "track",
+            "nuscenes",
+            "--dataroot",
+            str(root),
+            "--scene",
+            "scene-0916",
+            "--detections",
+            str(dets),
+            "--out",
+            str(out),
+            *extra,
+        ]
+    )
+
+
+def _eval(root, results, capsys):
+    capsys.readouterr()
+    assert main(["eval", "nuscenes", "--dataroot", str(root), "--results", str(results), "--json"]) == 0
+    return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+
+
+def test_gt_as_detections_scores_one(nuscenes_scene_dir, gt_file, tmp_path, capsys):
+    out = tmp_path / "inr"
+    assert _track(nuscenes_scene_dir, gt_file, out, "--method", "inr", "--fit", "none") == 0
+    m = _eval(nuscenes_scene_dir, out / "tracking_results.json", capsys)
+    assert set(m) == {"amota", "amotp", "mota", "recall", "ids", "fp", "fn"}
+    assert m["amota"] >= 0.99 and m["ids"] == 0
+    # AB3DMOT reports each ended track's prediction for one more frame (max_age 2): a few FPs
+    out = tmp_path / "ab"
+    assert _track(nuscenes_scene_dir, gt_file, out, "--method", "ab3dmot") == 0
+    m = _eval(nuscenes_scene_dir, out / "tracking_results.json", capsys)
+    assert m["amota"] >= 0.97 and m["ids"] == 0 and m["fn"] == 0
+    run = json.loads((out / "run.json").read_text())
+    assert run["command"] == "track nuscenes" and run["method"] == "ab3dmot" and run["preset"] == "nuscenes"
+    rec = json.loads((out / "frames" / "000005.json").read_text())
+    assert rec["frame_index"] == 5 and rec["fits"] == [] and len(rec["cameras"]) == 6
+    assert {"track_id", "box", "score", "state", "affinity"} <= set(rec["tracks"][0])
+
+
+def test_resume_and_refuse(nuscenes_scene_dir, tmp_path, capsys):
+    dets = nuscenes_scene_dir / "detections" / "centerpoint_val.json"
+    out = tmp_path / "run"
+    assert _track(nuscenes_scene_dir, dets, out, "--method", "ab3dmot") == 0
+    full = json.loads((out / "tracking_results.json").read_text())
+    for i in range(20, 41):  # as if interrupted after frame 19
+        (out / "frames" / f"{i:06d}.json").unlink()
+    (out / "tracking_results.json").unlink()
+    capsys.readouterr()
+    assert _track(nuscenes_scene_dir, dets, out, "--method", "ab3dmot") == 0
+    assert "(20 resumed)" in capsys.readouterr().out
+    assert json.loads((out / "tracking_results.json").read_text()) == full
+    assert _track(nuscenes_scene_dir, dets, out, "--method", "ab3dmot", "--preset", "kitti") == 2
+    assert "different run" in capsys.readouterr().err
+
+
+def test_bad_detections_file(nuscenes_scene_dir, tmp_path, capsys):
+    wrong = tmp_path / "other_scene.json"
+    wrong.write_text(json.dumps({"results": {"a" * 32: [], "b" * 32: []}}))
+    assert _track(nuscenes_scene_dir, wrong, tmp_path / "r", "--method", "ab3dmot") == 2
+    err = capsys.readouterr().err
+    assert "other_scene.json" in err and "another scene" in err
+
+
+def test_inr_without_fitter(nuscenes_scene_dir, gt_file, tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "blinr.fit", None)  # import blinr.fit -> ImportError
+    assert _track(nuscenes_scene_dir, gt_file, tmp_path / "r", "--method", "inr") == 2
+    assert "fitter not available" in capsys.readouterr().err
+
+
+def test_simulate_cli(nuscenes_scene_dir, tmp_path, capsys):
+    out = tmp_path / "sim.json"
+    args = [
+        "detections",
+        "simulate",
+        "--dataroot",
+        str(nuscenes_scene_dir),
+        "--scene",
+        "scene-0916",
+        "--seed",
+        "4",
+        "--out",
+        str(out),
+    ]
+    assert main(args) == 0
+    doc = json.loads(out.read_text())
+    assert doc["meta"]["use_camera"] is True and doc["meta"]["blinr_simulator"]["seed"] == 4
+    assert len(doc["results"]) == 41
+    assert main(args) == 2  # no overwrite
+    assert "exists" in capsys.readouterr().err
+
+
+def test_track_kitti_cli(kitti_mini_dir, tmp_path, capsys):
+    out = tmp_path / "k"
+    assert main(["track", "kitti", "--root", str(kitti_mini_dir), "--seq", "0016", "--method", "ab3dmot", "--out", str(out)]) == 0
+    lines = (out / "tracking_results.txt").read_text().splitlines()
+    assert len(lines) > 100
+    f = lines[0].split()
+    assert len(f) == 18 and f[2] == "Car"
+    assert json.loads((out / "run.json").read_text())["preset"] == "kitti"
+
+
+def test_track_sequence_cli(tmp_path):
+    from blinr.datasets.sequence import write_sequence
+    from blinr.datasets.types import Annotation, Detection, Frame, Sequence
+    from blinr.scene import Camera
+
+    cam = Camera("front", [[100.0, 0, 63.5], [0, 100.0, 47.5], [0, 0, 1]], np.eye(4), 128, 96)
+    frames, dets = [], []
+    for i in range(5):
+        box = np.array([0.5 * i, 0, 10 + i, 4, 2, 1.5, 0])
+        frames.append(Frame(i, 0.25 * i, f"t{i}", [cam], np.eye(4), [Annotation(box, "car", "car_001")]))
+        dets.append([Detection(box, 0.9, "car", camera="front")])
+    write_sequence(tmp_path / "seq", Sequence("fab", frames), dets)
+    out = tmp_path / "run"
+    assert main(["track", "sequence", "--path", str(tmp_path / "seq"), "--method", "ab3dmot", "--out", str(out)]) == 0
+    res = json.loads((out / "tracking_results.json").read_text())["results"]
+    assert [len(res[f"t{i}"]) for i in range(5)] == [1] * 5
+    assert {b["tracking_id"] for r in res.values() for b in r} == {"1"}

@@ -1,0 +1,193 @@
+"""INR tracker on small fabricated sequences; 3D IoU against shapely."""
+
+import math
+
+import numpy as np
+import pytest
+
+from blinr.scene import Camera
+from blinr.track.affinity import fov_margin
+from blinr.track.iou import bev_corners, giou_3d, iou_3d
+from blinr.track.kalman import BoxKalman
+from blinr.track.tracker import InrTracker, preset
+from blinr.track.types import Observation
+
+PRESETS = ["reference", "paper"]
+
+
+def car(x, y, yaw=0.0, z=0.8):
+    return np.array([x, y, z, 4.5, 1.8, 1.6, yaw])
+
+
+def run(tracker, frames, cameras=None):
+    """frames: list of [(box, name, embedding)] -> {name: [track id per frame seen]} and the results."""
+    ids, results = {}, []
+    for fr in frames:
+        obs = [Observation(b, 0.9, "car", embedding=e, detection_index=i) for i, (b, _, e) in enumerate(fr)]
+        res = tracker.step(obs, cameras)
+        results.append(res)
+        for t in res.reported:
+            ids.setdefault(fr[t.detection_index][1], []).append(t.track_id)
+    return ids, results
+
+
+# ---------------------------------------------------------------------------------------- IoU
+
+
+def _rand_boxes(rng, n):
+    b = np.zeros((n, 7))
+    b[:, :2] = rng.uniform(-4, 4, (n, 2))
+    b[:, 2] = rng.uniform(-0.5, 0.5, n)
+    b[:, 3] = rng.uniform(1, 5, n)
+    b[:, 4] = rng.uniform(1, 2.5, n)
+    b[:, 5] = rng.uniform(1, 2, n)
+    b[:, 6] = rng.uniform(-math.pi, math.pi, n)
+    return b
+
+
+def test_iou_matches_shapely():
+    shapely = pytest.importorskip("shapely")
+    from shapely.geometry import Polygon
+
+    rng = np.random.default_rng(0)
+    a, b = _rand_boxes(rng, 25), _rand_boxes(rng, 20)
+    m, g = iou_3d(a, b), giou_3d(a, b)
+    ca, cb = bev_corners(a), bev_corners(b)
+    assert (m > 0).mean() > 0.1
+    for i in range(len(a)):
+        for j in range(len(b)):
+            inter = Polygon(ca[i]).intersection(Polygon(cb[j])).area
+            top, bot = min(a[i, 2] + a[i, 5] / 2, b[j, 2] + b[j, 5] / 2), max(a[i, 2] - a[i, 5] / 2, b[j, 2] - b[j, 5] / 2)
+            vi = inter * max(0.0, top - bot)
+            u = a[i, 3] * a[i, 4] * a[i, 5] + b[j, 3] * b[j, 4] * b[j, 5] - vi
+            assert m[i, j] == pytest.approx(vi / u, abs=1e-9)
+            hull = shapely.MultiPoint(np.concatenate([ca[i], cb[j]])).convex_hull.area
+            hh = max(a[i, 2] + a[i, 5] / 2, b[j, 2] + b[j, 5] / 2) - min(a[i, 2] - a[i, 5] / 2, b[j, 2] - b[j, 5] / 2)
+            assert g[i, j] == pytest.approx(vi / u - (hull * hh - u) / (hull * hh), abs=1e-9)
+
+
+def test_iou_special_cases():
+    b = car(0, 0, 0.3)
+    assert iou_3d(b, b)[0, 0] == pytest.approx(1.0)
+    assert iou_3d(b, car(20, 0))[0, 0] == 0.0
+    assert iou_3d(b, b + [0, 0, 10, 0, 0, 0, 0])[0, 0] == 0.0  # no height overlap
+    # a box turned by pi is the same box
+    assert iou_3d(b, b + [0, 0, 0, 0, 0, 0, math.pi])[0, 0] == pytest.approx(1.0)
+    assert iou_3d(np.zeros((0, 7)), b).shape == (0, 1)
+    assert giou_3d(b, car(100, 0))[0, 0] == -1.0
+
+
+# ---------------------------------------------------------------------------------------- Kalman
+
+
+@pytest.mark.parametrize("model", ["ab3dmot", "reference", "paper"])
+def test_kalman_constant_velocity_and_orientation_correction(model):
+    kf = BoxKalman(car(0, 0, 0.1), model)
+    for t in range(1, 8):
+        kf.predict()
+        obs = car(t * 1.0, 0.5 * t, 0.1 + (math.pi if t % 3 == 0 else 0.0))  # some headings flipped by pi
+        box = kf.update(obs)
+        assert box.shape == (7,)
+        assert abs(((box[6] - 0.1 + math.pi / 2) % math.pi) - math.pi / 2) < 0.05  # stays on the heading axis
+    pred = kf.predict()
+    assert pred[0] == pytest.approx(8.0, abs=1.0) and pred[1] == pytest.approx(4.0, abs=0.6)
+
+
+# ---------------------------------------------------------------------------------------- lifecycle
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_identity_through_three_frame_occlusion(name):
+    frames = []
+    for t in range(12):
+        fr = [(car(t * 1.5, 0.0), "A", None), (car(30 - t * 1.5, 8.0), "B", None)]
+        if t in (5, 6, 7):
+            fr = fr[1:]  # A occluded for 3 frames
+        frames.append(fr)
+    ids, _ = run(InrTracker(name), frames)
+    assert len(set(ids["A"])) == 1 and len(ids["A"]) == 9
+    assert len(set(ids["B"])) == 1
+
+
+def _crossing(k=0.1, n=10):
+    """Two same-size cars kiss at x=0: A on y=+k|x|, B on y=-k|x|, both moving +x. Constant
+    velocity predicts each continuing along the other's path, so motion alone swaps them."""
+    ea, eb = np.zeros(16), np.zeros(16)
+    ea[0], eb[1] = 1.0, 1.0  # two colours: orthogonal embeddings
+    rng = np.random.default_rng(0)
+    frames = []
+    for t in range(n):
+        x = t - (n - 1) / 2
+        frames.append(
+            [
+                (car(x, k * abs(x)), "A", ea + 0.05 * rng.normal(size=16)),
+                (car(x, -k * abs(x)), "B", eb + 0.05 * rng.normal(size=16)),
+            ]
+        )
+    return frames
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_crossing_keeps_identity_with_latent_and_swaps_without(name):
+    ids, _ = run(InrTracker(name), _crossing())
+    assert len(set(ids["A"])) == 1 and len(set(ids["B"])) == 1 and ids["A"][0] != ids["B"][0]
+    ids, _ = run(InrTracker(preset(name).with_(weights={"latent": 0.0})), _crossing())
+    assert len(set(ids["A"])) == 2 and ids["A"][-1] == ids["B"][0]  # swapped
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_lost_tracks_die_after_n_life(name):
+    cfg = preset(name).with_(n_life=3)
+    tr = InrTracker(cfg)
+    frames = [[(car(0, 0), "A", None)]] + [[] for _ in range(6)]
+    _, results = run(tr, frames)
+    states = [[t.state for t in r.tracks] for r in results]
+    assert states[0] == ["new"]
+    assert states[1:4] == [["lost"]] * 3  # counter 1..3 <= n_life
+    assert states[4] == ["removed"] and results[4].tracks[0].removed_reason == "lost_too_long"
+    assert states[5] == [] and tr.tracks == []
+
+
+def test_score_threshold_and_labels_skip():
+    tr = InrTracker("reference")
+    obs = [
+        Observation(car(0, 0), 0.9, "car", detection_index=0),
+        Observation(car(10, 0), 0.1, "car", detection_index=1),
+        Observation(car(20, 0), 0.9, "pedestrian", detection_index=2),
+    ]
+    res = tr.step(obs)
+    assert [t.detection_index for t in res.reported] == [0]
+    assert res.skipped[0]["detection_index"] == 1
+
+
+def _front_camera():
+    # at the origin looking along world +x (OpenCV: x right = -y world, y down = -z world, z = +x world)
+    r = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+    t = np.eye(4)
+    t[:3, :3] = r
+    return Camera("CAM_FRONT", [[800.0, 0, 799.5], [0, 800.0, 449.5], [0, 0, 1]], t, 1600, 900)
+
+
+def test_removed_outside_every_camera():
+    cam = _front_camera()
+    assert fov_margin(np.array([10.0, 0, 0]), cam) > 0
+    assert fov_margin(np.array([-10.0, 0, 0]), cam) < 0
+    tr = InrTracker("reference")
+    # a car driving out of the view to the left, then missing: removed as soon as it is outside
+    frames = [[(car(10.0, 2.0 + 4.0 * t, 0.0), "A", None)] for t in range(3)] + [[]] * 4
+    _, results = run(tr, frames, [cam])
+    reasons = [t.removed_reason for r in results for t in r.tracks if t.state == "removed"]
+    assert reasons == ["outside_cameras"]
+
+
+def test_deterministic():
+    a = run(InrTracker("reference"), _crossing(0.3))[1]
+    b = run(InrTracker("reference"), _crossing(0.3))[1]
+    assert [[t.to_record() for t in r.tracks] for r in a] == [[t.to_record() for t in r.tracks] for r in b]
+
+
+def test_bad_observation():
+    with pytest.raises(ValueError, match="finite"):
+        Observation(np.array([0, 0, 0, 1, 1, 1, np.nan]), 0.5)
+    with pytest.raises(ValueError, match="positive"):
+        Observation(np.array([0, 0, 0, 1, 0, 1, 0]), 0.5)
