@@ -160,3 +160,58 @@ def test_addon_import_does_not_import_torch(addon_zip, tmp_path):
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env={"HOME": str(tmp_path)})
     assert "NOTORCH" in out.stdout, out.stdout + out.stderr
+
+
+class _Layout:
+    """Stands in for a UILayout: accepts every call, records the labels."""
+
+    def __init__(self, log):
+        self.log = log
+
+    def __getattr__(self, name):
+        def call(*args, **kw):
+            if name == "label":
+                self.log.append(kw.get("text", ""))
+            return _Layout(self.log)
+
+        return call
+
+
+def test_panel_draws_explanation(addon, demo_run):
+    sc = bpy.context.scene
+    sc.blinr.run_path = str(demo_run)
+    bpy.ops.blinr.build_scene()
+    sc.frame_set(1)
+    bpy.context.view_layer.objects.active = bpy.data.objects["track_0002"]
+    log: list[str] = []
+    fake = type("P", (), {"layout": _Layout(log)})()
+    addon.BLINR_PT_panel.draw(fake, bpy.context)
+    assert "affinity latent" in log and "tracked" in log and "Explanation" in log
+
+
+def test_fit_job_drives_the_fitter(addon, demo_run, monkeypatch):
+    """The real fitjob with the fitter and the prior stubbed: frames, detections and results flow."""
+    pytest.importorskip("torch")
+    fitter = pytest.importorskip("blinr.fit.fitter")
+    import numpy as np
+
+    import blinr.prior
+
+    calls = []
+
+    def fake_fit_frame(frame, detections, config=None, prior=None):
+        calls.append((frame.index, [c.name for c in frame.cameras], len(detections)))
+        d = detections[0]
+        return [fitter.FitResult(detection_index=0, box_init=np.asarray(d.box), box=np.asarray(d.box) + 0.1, label=d.label,
+                                 score=d.score, scale=4.0, losses=[2.0, 1.0])]
+
+    monkeypatch.setattr(fitter, "fit_frame", fake_fit_frame)
+    monkeypatch.setattr(blinr.prior, "load_prior", lambda *a, **k: object())
+    sc = bpy.context.scene
+    sc.blinr.run_path = str(demo_run)
+    sc.frame_set(1)
+    assert bpy.ops.blinr.fit_frame() == {"FINISHED"}
+    assert calls == [(1, ["front"], 1), (1, ["front"], 1)]
+    col = bpy.data.collections["blinr_fit_f000001"]
+    empties = [o for o in col.all_objects if o.type == "EMPTY"]
+    assert len(empties) == 2 and abs(empties[0].scale[0] - 4.0) < 1e-6

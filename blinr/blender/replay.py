@@ -118,10 +118,11 @@ def _hud(img: np.ndarray, text: str) -> np.ndarray:
 def render_replay(run_path, out_dir, *, camera: str | None = None, samples: int = 8, resolution_percentage: int = 100,
                   meshes: bool = True, boxes: bool = True, labels: bool = True, photos: bool = False, ground: bool | None = None,
                   seed: int = 0, threads: int | None = None, max_frames: int | None = None, reset: bool = True,
-                  save_blend: bool = True) -> dict:
+                  save_blend: bool = True, track_colors: bool = False) -> dict:
     """Render the replay of ``run_path`` into ``out_dir``: ``frames/NNNNNN.png``, ``replay.mp4``,
     ``replay.blend``. ``photos``: composite over each frame's camera photo (and show it as the
-    camera background in the .blend); ``ground``: add a ground plane (default: when not over photos).
+    camera background in the .blend); ``ground``: add a ground plane (default: when not over photos);
+    ``track_colors``: paint the fitted meshes in their track colour instead of their texture.
     Returns ``{"frames": [png], "mp4": path, "blend": path or None, "problems": [...]}``."""
     import bpy
     import cv2
@@ -146,7 +147,7 @@ def render_replay(run_path, out_dir, *, camera: str | None = None, samples: int 
         if old is not None:
             bpy.data.scenes.remove(old)
         scene = bpy.data.scenes.new("blinr_replay")
-    built = build_scene(run.scenes, meshes=meshes, boxes=boxes, track_colors=True, camera=camera, scene=scene,
+    built = build_scene(run.scenes, meshes=meshes, boxes=boxes, track_colors=track_colors, camera=camera, scene=scene,
                         root_name="blinr" if reset else "blinr_replay")
     if scene.camera is None:
         raise BlenderInputError(f"{run_path}: the frame records have no cameras to render from")
@@ -223,11 +224,13 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--scale", type=int, default=100, help="resolution percentage")
     ap.add_argument("--photos", action="store_true", help="composite over the camera photos")
     ap.add_argument("--no-meshes", action="store_true", help="boxes and labels only")
+    ap.add_argument("--track-colors", action="store_true", help="paint fitted meshes in their track colour, not their texture")
     ap.add_argument("--max-frames", type=int, default=None)
     ap.add_argument("--threads", type=int, default=None)
     args = ap.parse_args(argv)
     out = render_replay(args.run, args.out, camera=args.camera, samples=args.samples, resolution_percentage=args.scale,
-                        photos=args.photos, meshes=not args.no_meshes, max_frames=args.max_frames, threads=args.threads)
+                        photos=args.photos, meshes=not args.no_meshes, max_frames=args.max_frames, threads=args.threads,
+                        track_colors=args.track_colors)
     for p in out["problems"]:
         print(f"blinr: warning: {p}", file=sys.stderr)
     print(f"replay: {len(out['frames'])} frames -> {out['mp4']} ({out['blend']})")
