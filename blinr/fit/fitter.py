@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,6 +38,9 @@ from blinr.frames import wrap_angle
 log = logging.getLogger(__name__)
 
 CANONICAL_EXTENT = 0.9  # the prior's cars: largest half-extent ~0.45 (docs/architecture.md)
+#: wall-clock seconds of the last :func:`fit_frame` call: ``setup`` (images, views), ``steps`` (one per
+#: Adam step: forward + backward + update), ``final`` (last evaluation and patches); for benchmarks
+LAST_TIMINGS: dict = {}
 
 
 class FitInputError(ValueError):
@@ -79,6 +83,7 @@ class FitConfig:
     pad_frac: float = 0.15
     pad_image_frac: float = 0.005
     min_px: float = 6.0
+    min_visible_px: float = 24.0
     background: str = "plate"
     shading: float = 0.0
     latent_init: str = "reference"
@@ -338,6 +343,9 @@ def fit_frame(
     ``prior``: the generator (default ``blinr.prior.load_prior()``). Seeded and deterministic."""
     cfg = config or FitConfig()
     torch.manual_seed(cfg.seed)
+    t_start = time.perf_counter()
+    LAST_TIMINGS.clear()
+    LAST_TIMINGS.update(setup=0.0, steps=[], final=0.0, views=0, objects=0)
     results: list[FitResult] = []
     todo: list[int] = []
     for i, d in enumerate(detections):
@@ -415,19 +423,38 @@ def fit_frame(
     if cfg.flip_test:
         _flip_test(G, objs, vs, metric, sched.steps[0] if sched.steps else None, cfg, cache, obj_of_view, n)
 
+    occluded: dict[int, str] = {}
     hist: list[torch.Tensor] = []
     terms_hist: dict[str, list[torch.Tensor]] = {"rgb": [], "perceptual": [], "embed": []}
-    for step in sched.steps:
+    frozen: torch.Tensor | None = None
+    LAST_TIMINGS.update(setup=time.perf_counter() - t_start, views=len(vs.views), objects=n)
+    for k_step, step in enumerate(sched.steps):
+        t_step = time.perf_counter()
+        for pg in opt.param_groups:
+            pg["lr"] = sched.lr.get(pg["name"], 0.0) * sched.lr_factor(k_step)
         for g in groups:
             objs.params[g].requires_grad_(g in step.groups)
             objs.params[g].grad = None
-        loss, terms, _, _ = _losses(G, objs, vs, metric, step, cfg, cache, obj_of_view, n)
+        loss, terms, out, _ = _losses(G, objs, vs, metric, step, cfg, cache, obj_of_view, n)
+        if frozen is None:
+            # objects (almost) hidden behind others in all their views get no updates: Adam would turn their
+            # vanishing gradients into full-size random steps
+            own_px = torch.zeros(n).index_add(0, obj_of_view, out.own.flatten(1).sum(1).float())
+            frozen = own_px < cfg.min_visible_px
+            for j in torch.nonzero(frozen).flatten().tolist():
+                occluded[j] = f"occluded: {int(own_px[j])} own pixels visible at the working resolution (< {cfg.min_visible_px})"
         hist.append(loss.detach())
         for k, v in terms.items():
             terms_hist[k].append(v)
         opt.zero_grad(set_to_none=True)
         loss.sum().backward()
+        if frozen.any():
+            for g in groups:
+                if objs.params[g].grad is not None:
+                    objs.params[g].grad[frozen] = 0.0
         opt.step()
+        LAST_TIMINGS["steps"].append(time.perf_counter() - t_step)
+    t_final = time.perf_counter()
     for g in groups:
         objs.params[g].requires_grad_(False)
 
@@ -443,6 +470,7 @@ def fit_frame(
         yaw = objs.yaw()
         extent = _mesh_extent(mesh, n) if cfg.size_from == "mesh" else None
 
+    LAST_TIMINGS["final"] = time.perf_counter() - t_final
     H = torch.stack(hist, 1).numpy()
     TH = {k: torch.stack(v, 1).numpy() for k, v in terms_hist.items()}
     for j, k in enumerate(keep):
@@ -469,6 +497,10 @@ def fit_frame(
         r.patch_render = out.rgb[vi].permute(1, 2, 0).numpy().copy()
         r.patch_mask = out.own[vi].numpy().copy()
         r.patch_photo = vs.photo[vi].permute(1, 2, 0).numpy().copy()
+        if j in occluded:
+            r.fitted, r.skip_reason = False, occluded[j]
+            r.box = r.box_init.copy()
+            log.info("frame %d: detection %d not refined: %s", frame.index, r.detection_index, r.skip_reason)
         if cfg.patch_dir:
             r.patch_paths = _write_patches(Path(cfg.patch_dir), frame.index, r)
     return results

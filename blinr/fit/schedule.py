@@ -13,14 +13,16 @@ Presets (see ../shared/REFERENCE.md sections 1-2):
   shape (lr 0.06), steps 3-5 yaw, translation (0.03) and scale (1e-6), levels 2-4 and no RGB term
   once shape or pose move.
 - ``none``: every group from the first step, all levels, RGB term on (the ablation).
-- ``blinr``: tuned here for the CPU working resolution and our prior (texture first, then pose
-  and shape together, pose continuing alone at the end); the default.
+- ``blinr``: tuned here for the CPU working resolution and our prior (2 texture steps, then pose,
+  shape and scale together for 4 steps, then pose and scale for 2; RGB term only in the texture
+  steps; learning rates decayed (cosine) to 0.2x by the last step); the default.
 
 ``repeat`` multiplies every step (a preset of n steps runs n x repeat steps, in the same order).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 GROUPS = ("texture", "shape", "scale", "rotation", "translation", "depth")
@@ -41,6 +43,14 @@ class Schedule:
     name: str
     steps: list[Step]
     lr: dict[str, float] = field(default_factory=dict)
+    final_lr_factor: float = 1.0  # cosine decay of every learning rate to this factor at the last step
+
+    def lr_factor(self, k: int) -> float:
+        """Learning-rate multiplier at step ``k``."""
+        n = len(self.steps)
+        if n <= 1 or self.final_lr_factor == 1.0:
+            return 1.0
+        return self.final_lr_factor + (1.0 - self.final_lr_factor) * 0.5 * (1.0 + math.cos(math.pi * k / (n - 1)))
 
     def __post_init__(self) -> None:
         for s in self.steps:
@@ -94,4 +104,4 @@ def make_schedule(name: str = "blinr", repeat: int = 1, steps: int | None = None
     if lr:
         rates.update(lr)
     out = [s for s in base for _ in range(repeat)]
-    return Schedule(name=name, steps=out, lr=rates)
+    return Schedule(name=name, steps=out, lr=rates, final_lr_factor=0.2 if name == "blinr" else 1.0)

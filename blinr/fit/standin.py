@@ -1,7 +1,7 @@
 """A stand-in for the generative prior, for tests and benchmarks that must not depend on trained
 weights: one fixed procedural car mesh (:mod:`blinr.prior.procedural`) in the normalised frame.
 It is NOT a generator: ``w_S`` only stretches the template along its three axes (up to +-15 %) and
-``w_T`` tints its per-part colours. It has the Prior API that the fitter uses (``map_shape``,
+``w_T`` sets its paint colour (sigmoid of the first three entries). It has the Prior API that the fitter uses (``map_shape``,
 ``map_texture``, ``truncate``, ``w_avg_shape``, ``w_avg_texture``, ``config['z_dim']``,
 ``generate(w_s, w_t)`` -> packed mesh)."""
 
@@ -27,7 +27,9 @@ class TemplatePrior(nn.Module):
         super().__init__()
         from blinr.prior.procedural import generate_car
 
-        m = generate_car(seed, resolution=resolution).normalised_mesh()
+        car = generate_car(seed, resolution=resolution)
+        m = car.normalised_mesh()
+        self.register_buffer("paint", torch.as_tensor(car.vertex_labels == 0, dtype=torch.float32)[:, None])
         self.register_buffer("template", torch.as_tensor(m.vertices, dtype=torch.float32))
         self.register_buffer("template_faces", torch.as_tensor(m.faces, dtype=torch.long))
         self.register_buffer("template_colors", torch.as_tensor(m.vertex_colors, dtype=torch.float32))
@@ -45,7 +47,8 @@ class TemplatePrior(nn.Module):
             p.requires_grad_(False)
 
     def truncate(self, w, psi: float = 0.7, kind: str | None = None):
-        avg = self.w_avg_shape if (kind == "shape" or (kind is None and w.shape[-1] == self.config["ws_dim"])) else self.w_avg_texture
+        shape = kind == "shape" or (kind is None and w.shape[-1] == self.config["ws_dim"])
+        avg = self.w_avg_shape if shape else self.w_avg_texture
         return avg + psi * (w - avg)
 
     def generate(self, w_s: torch.Tensor, w_t: torch.Tensor | None = None) -> PackedMesh:
@@ -61,6 +64,6 @@ class TemplatePrior(nn.Module):
         if w_t is not None:
             if w_t.dim() == 1:
                 w_t = w_t[None]
-            tint = 2.0 * torch.sigmoid(w_t[:, :3])  # 1 at w_t = 0
-            colors = (self.template_colors[None] * tint[:, None]).clamp(0, 1).reshape(-1, 3)
+            paint = torch.sigmoid(w_t[:, :3])[:, None]  # (n, 1, 3): mid grey at w_t = 0
+            colors = (self.paint[None] * paint + (1.0 - self.paint[None]) * self.template_colors[None]).reshape(-1, 3)
         return PackedMesh(verts, faces, vobj, fobj, colors)

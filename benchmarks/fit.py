@@ -1,0 +1,241 @@
+"""Fitting benchmark and real-data acceptance on nuScenes scene-0916.
+
+Detections: ground-truth car boxes perturbed by the monocular-detector simulator
+(``blinr.detections.simulate``, default noise: depth error 0.2 m + 5 % of the range along the
+ray, 3 px across it, heading 6 deg + 10 % pi flips, size 7 %), with misses and false positives
+switched off so that every detection has its ground truth (matched back by the image position
+of the centre and the range). Errors: bird's-eye centre distance and |yaw difference| to the
+ground truth, before and after :func:`blinr.fit.fit_frame`, for cars with lidar/radar points
+within 50 m, by range bins 0-15, 15-30, 30-50 m (range = BEV distance to the ego).
+
+Prints a table and, as its last stdout line, a JSON object: ``step_ms_8obj`` (one optimisation
+step, 8 cars, one camera, default working resolution), ``frame_s`` (whole default schedule for
+one CAM_FRONT frame), ``centre_err_before_m`` / ``centre_err_after_m`` / ``yaw_err_before_deg`` /
+``yaw_err_after_deg`` (medians), ``good_init_before_m`` / ``good_init_after_m`` (median centre error
+of the detections that started under 0.3 m), per-bin medians, and the settings used.
+
+    python benchmarks/fit.py [--quick] [--cameras CAM_FRONT|all] [--frames 0:41:2] [--prior shipped|standin]
+        [--preset blinr] [--repeat 1] [--perceptual gradpyr] [--set key=value ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import math
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from blinr.fit import FitConfig, fit_frame  # noqa: E402
+from blinr.fit import fitter as fitter_mod  # noqa: E402
+from blinr.frames import transform_points, wrap_angle  # noqa: E402
+
+DATA = Path(os.environ.get("BLINR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")) / "nuscenes" / "scene-0916"
+BINS = ((0.0, 15.0), (15.0, 30.0), (30.0, 50.0))
+
+
+def load_prior(kind: str):
+    if kind == "standin":
+        from blinr.fit.standin import TemplatePrior
+
+        return TemplatePrior(), "standin"
+    try:
+        from blinr.prior import load_prior as lp
+
+        return lp(), "shipped"
+    except (FileNotFoundError, ImportError, RuntimeError) as e:
+        if kind == "shipped":
+            raise
+        from blinr.fit.standin import TemplatePrior
+
+        print(f"# prior weights unavailable ({e}); using the stand-in template prior", file=sys.stderr)
+        return TemplatePrior(), "standin"
+
+
+def prepare(cameras: str, seed: int = 0):
+    """Sequence, simulated detections per frame, and the ground-truth annotation of each."""
+    from blinr.datasets.nuscenes import read_scene
+    from blinr.detections.simulate import SimulatorConfig, simulate_detections
+
+    seq = read_scene(DATA, "scene-0916", cameras=cameras)
+    sim = SimulatorConfig(p_max=1.0, r_half=1e4, vis={1: 1.0, 2: 1.0, 3: 1.0, 4: 1.0, -1: 1.0}, p_no_points=1.0, fp_rate=0.0)
+    dets = simulate_detections(seq, seed=seed, config=sim)
+    matches = []
+    for frame, fd in zip(seq.frames, dets, strict=True):
+        cams = {c.name: c for c in frame.cameras}
+        cars = [a for a in frame.annotations if a.label == "car"]
+        row = []
+        for d in fd:
+            cam = cams[d.camera]
+            pd = transform_points(cam.T_world_to_cam, d.box[None, :3])[0]
+            best, best_cost = None, math.inf
+            for a in cars:
+                pa = transform_points(cam.T_world_to_cam, a.box[None, :3])[0]
+                if pa[2] <= 0.5:
+                    continue
+                du = cam.K[0, 0] * (pd[0] / pd[2] - pa[0] / pa[2])
+                dv = cam.K[1, 1] * (pd[1] / pd[2] - pa[1] / pa[2])
+                cost = math.hypot(du, dv) + 30.0 * abs(math.log(max(pd[2], 0.1) / pa[2]))
+                if cost < best_cost:
+                    best, best_cost = a, cost
+            row.append(best if best_cost < 25.0 else None)
+        matches.append(row)
+    return seq, dets, matches
+
+
+def evaluate(seq, dets, matches, frame_ids, cfg: FitConfig, prior, max_range: float = 50.0):
+    rows, frame_times = [], []
+    for fi in frame_ids:
+        frame = seq.frames[fi]
+        fd = dets[fi]
+        if not fd:
+            continue
+        t0 = time.perf_counter()
+        res = fit_frame(frame, fd, config=cfg, prior=prior)
+        frame_times.append(time.perf_counter() - t0)
+        ego = frame.T_ego_to_world[:2, 3]
+        for r, gt in zip(res, matches[fi], strict=True):
+            if gt is None or gt.num_pts == 0:
+                continue
+            rng = float(np.linalg.norm(gt.box[:2] - ego))
+            if rng > max_range:
+                continue
+            rows.append(
+                dict(
+                    frame=fi, det=r.detection_index, range=rng, fitted=r.fitted, reason=r.skip_reason, camera=r.camera,
+                    ctr_before=float(np.linalg.norm(r.box_init[:2] - gt.box[:2])),
+                    ctr_after=float(np.linalg.norm(r.box[:2] - gt.box[:2])),
+                    yaw_before=math.degrees(abs(wrap_angle(r.box_init[6] - gt.box[6]))),
+                    yaw_after=math.degrees(abs(wrap_angle(r.box[6] - gt.box[6]))),
+                )
+            )
+    return rows, frame_times
+
+
+def _med(xs):
+    return round(statistics.median(xs), 3) if xs else None
+
+
+def summarise(rows):
+    vis = [r for r in rows if r["fitted"]]
+    out = {
+        "n": len(vis), "n_unfitted": len(rows) - len(vis),
+        "centre_err_before_m": _med([r["ctr_before"] for r in vis]), "centre_err_after_m": _med([r["ctr_after"] for r in vis]),
+        "yaw_err_before_deg": _med([r["yaw_before"] for r in vis]), "yaw_err_after_deg": _med([r["yaw_after"] for r in vis]),
+    }
+    good = [r for r in vis if r["ctr_before"] < 0.3]
+    out["good_init_n"] = len(good)
+    out["good_init_before_m"] = _med([r["ctr_before"] for r in good])
+    out["good_init_after_m"] = _med([r["ctr_after"] for r in good])
+    bins = {}
+    for lo, hi in BINS:
+        b = [r for r in vis if lo <= r["range"] < hi]
+        bins[f"{int(lo)}-{int(hi)}"] = {
+            "n": len(b),
+            "centre_before": _med([r["ctr_before"] for r in b]), "centre_after": _med([r["ctr_after"] for r in b]),
+            "yaw_before": _med([r["yaw_before"] for r in b]), "yaw_after": _med([r["yaw_after"] for r in b]),
+        }
+    out["bins"] = bins
+    return out
+
+
+def step_time_8obj(seq, dets, cfg: FitConfig, prior, reps: int = 3) -> float | None:
+    """Median ms of one Adam step (all groups moving) for 8 cars in one CAM_FRONT frame."""
+    for fi, fd in enumerate(dets):
+        front = [d for d in fd if d.camera == "CAM_FRONT"]
+        if len(front) >= 8:
+            frame = dataclasses.replace(seq.frames[fi], cameras=[c for c in seq.frames[fi].cameras if c.name == "CAM_FRONT"])
+            c = dataclasses.replace(cfg, preset="none", steps=reps + 1, repeat=1)
+            fit_frame(frame, front[:8], config=c, prior=prior)
+            return statistics.median(fitter_mod.LAST_TIMINGS["steps"][1:]) * 1e3
+    return None
+
+
+def _parse_set(items):
+    out = {}
+    for it in items or []:
+        k, v = it.split("=", 1)
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="3 CAM_FRONT frames (< 1 min)")
+    ap.add_argument("--cameras", default="CAM_FRONT", help="CAM_FRONT, a comma list, or all")
+    ap.add_argument("--frames", default=None, help="start:stop:step of keyframes (default: all; --quick: 16:33:8)")
+    ap.add_argument("--prior", default="auto", choices=("auto", "shipped", "standin"))
+    ap.add_argument("--preset", default=None)
+    ap.add_argument("--repeat", type=int, default=None)
+    ap.add_argument("--perceptual", default=None)
+    ap.add_argument("--set", nargs="*", help="other FitConfig fields as key=value (JSON values)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--rows", default=None, help="write per-detection rows as JSON here")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    if not DATA.is_dir():
+        print(json.dumps({"error": f"nuScenes scene-0916 not found at {DATA}"}))
+        return 1
+    kw = _parse_set(args.set)
+    for k in ("preset", "repeat", "perceptual"):
+        if getattr(args, k) is not None:
+            kw[k] = getattr(args, k)
+    cfg = FitConfig(**kw)
+    prior, prior_kind = load_prior(args.prior)
+    t0 = time.perf_counter()
+    seq, dets, matches = prepare(args.cameras, seed=args.seed)
+    t_prep = time.perf_counter() - t0
+    if args.frames:
+        a, b, c = (int(x) if x else None for x in (args.frames.split(":") + ["", ""])[:3])
+        frame_ids = list(range(len(seq.frames)))[slice(a, b, c)]
+    else:
+        frame_ids = list(range(16, 33, 8)) if args.quick else list(range(len(seq.frames)))
+    step_ms = step_time_8obj(seq, dets, cfg, prior, reps=2 if args.quick else 4)
+    rows, frame_times = evaluate(seq, dets, matches, frame_ids, cfg, prior)
+    s = summarise(rows)
+    # frame_s: the default schedule on one CAM_FRONT frame (the first evaluated frame with CAM_FRONT detections)
+    frame_s = None
+    if args.cameras == "CAM_FRONT" and frame_times:
+        frame_s = round(statistics.median(frame_times), 3)
+    else:
+        for fi in frame_ids:
+            front = [d for d in dets[fi] if d.camera == "CAM_FRONT"]
+            if front:
+                fr = dataclasses.replace(seq.frames[fi], cameras=[c for c in seq.frames[fi].cameras if c.name == "CAM_FRONT"])
+                t1 = time.perf_counter()
+                fit_frame(fr, front, config=cfg, prior=prior)
+                frame_s = round(time.perf_counter() - t1, 3)
+                break
+    print(f"# prepared {len(seq.frames)} frames in {t_prep:.1f} s; fitted {len(frame_ids)} frames ({args.cameras}), prior {prior_kind}")
+    print("# bin      n   centre before -> after (m)   yaw before -> after (deg)")
+    for k, b in s["bins"].items():
+        print(f"# {k:7s} {b['n']:4d}   {b['centre_before']} -> {b['centre_after']}   {b['yaw_before']} -> {b['yaw_after']}")
+    if args.rows:
+        Path(args.rows).write_text(json.dumps(rows, indent=1))
+    out = {
+        "step_ms_8obj": None if step_ms is None else round(step_ms, 1),
+        "frame_s": frame_s,
+        **{k: s[k] for k in ("centre_err_before_m", "centre_err_after_m", "yaw_err_before_deg", "yaw_err_after_deg")},
+        "good_init_before_m": s["good_init_before_m"], "good_init_after_m": s["good_init_after_m"], "good_init_n": s["good_init_n"],
+        "n": s["n"], "n_unfitted": s["n_unfitted"], "bins": s["bins"],
+        "cameras": args.cameras, "frames": len(frame_ids), "prior": prior_kind,
+        "config": {k: v for k, v in dataclasses.asdict(cfg).items() if k in ("preset", "repeat", "perceptual", "patch_size", "background")},
+    }
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
