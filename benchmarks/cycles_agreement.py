@@ -21,20 +21,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from blinr.blender.agreement import diffrender_object_map, mask_agreement  # noqa: E402
+from blinr.blender.testing import look_at  # noqa: E402
 from blinr.blender.util import script_args  # noqa: E402
-
-
-def look_at(eye, target, up=(0, 0, 1)) -> np.ndarray:
-    eye, target, up = (np.asarray(v, float) for v in (eye, target, up))
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z])
-    T[:3, 3] = -T[:3, :3] @ eye
-    return T
 
 
 def make_scene(n_cars: int, width: int, height: int, seed: int, resolution: float = 0.05):

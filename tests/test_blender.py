@@ -13,6 +13,7 @@ from blinr.blender.exr import read_exr  # noqa: E402
 from blinr.blender.mesh import box_mesh, mesh_object_from_numpy  # noqa: E402
 from blinr.blender.render import render_passes  # noqa: E402
 from blinr.blender.scene import add_lighting, build_scene  # noqa: E402
+from blinr.blender.testing import look_at  # noqa: E402
 from blinr.blender.util import BlenderInputError, reset_blender, script_args  # noqa: E402
 from blinr.frames import project_points, transform_points  # noqa: E402
 from blinr.mesh import TexturedMesh  # noqa: E402
@@ -24,21 +25,6 @@ def fresh_blender():
     reset_blender()
     yield
     reset_blender()
-
-
-def look_at(eye, target, up=(0, 0, 1)) -> np.ndarray:
-    """OpenCV T_world_to_cam of a camera at ``eye`` looking at ``target``."""
-    eye, target, up = (np.asarray(v, float) for v in (eye, target, up))
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = -R @ eye
-    return T
 
 
 @pytest.mark.parametrize("fy_ratio,size", [(1.0, (64, 48)), (1.1, (64, 48)), (0.9, (48, 64))])

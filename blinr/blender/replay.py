@@ -215,8 +215,8 @@ def _camera_backgrounds(cam_obj, run, cam_name):
             return
 
 
-def main(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="blinr.blender.replay", description="Render a tracking replay of a blinr run folder.")
+def add_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The job's options (shared by ``python -m blinr.blender.replay`` and ``blinr blender replay``)."""
     ap.add_argument("run", type=Path, help="run folder (run.json, frames/)")
     ap.add_argument("--out", type=Path, required=True, help="output folder (frames/*.png, replay.mp4, replay.blend)")
     ap.add_argument("--camera", default=None, help="camera to render from (default: the first)")
@@ -227,7 +227,10 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--track-colors", action="store_true", help="paint fitted meshes in their track colour, not their texture")
     ap.add_argument("--max-frames", type=int, default=None)
     ap.add_argument("--threads", type=int, default=None)
-    args = ap.parse_args(argv)
+    return ap
+
+
+def run_args(args: argparse.Namespace) -> int:
     out = render_replay(args.run, args.out, camera=args.camera, samples=args.samples, resolution_percentage=args.scale,
                         photos=args.photos, meshes=not args.no_meshes, max_frames=args.max_frames, threads=args.threads,
                         track_colors=args.track_colors)
@@ -235,6 +238,11 @@ def main(argv: list[str]) -> int:
         print(f"blinr: warning: {p}", file=sys.stderr)
     print(f"replay: {len(out['frames'])} frames -> {out['mp4']} ({out['blend']})")
     return 0
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="blinr.blender.replay", description="Render a tracking replay of a blinr run folder.")
+    return run_args(add_arguments(ap).parse_args(argv))
 
 
 if __name__ == "__main__":

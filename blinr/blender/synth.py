@@ -430,8 +430,8 @@ def render_sequence(
     return atomic_write_json(out / "sequence.json", doc, indent=1)
 
 
-def main(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="blinr synth", description="Render a synthetic benchmark sequence of procedural cars.")
+def add_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The job's options (shared by ``python -m blinr.blender.synth`` and ``blinr synth``)."""
     ap.add_argument("--seed", type=int, required=True, help="sequence seed (car seeds are 1_000_000 + 1000 * seed + k)")
     ap.add_argument("--frames", type=int, required=True)
     ap.add_argument("--out", type=Path, required=True)
@@ -445,29 +445,25 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--max-cars", type=int, default=14)
     ap.add_argument("--no-visibility", action="store_true", help="skip the visible-fraction estimate (diffrender)")
     ap.add_argument("--overwrite", action="store_true")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def run_args(args: argparse.Namespace) -> int:
     from blinr.io import OutputExistsError
 
     try:
-        path = render_sequence(
-            args.seed,
-            args.frames,
-            args.out,
-            width=args.width,
-            height=args.height,
-            samples=args.samples,
-            dt=args.dt,
-            layout=args.layout,
-            depth=args.depth,
-            threads=args.threads,
-            overwrite=args.overwrite,
-            max_cars=args.max_cars,
-            visibility=not args.no_visibility,
-        )
+        path = render_sequence(args.seed, args.frames, args.out, width=args.width, height=args.height, samples=args.samples,
+                               dt=args.dt, layout=args.layout, depth=args.depth, threads=args.threads, overwrite=args.overwrite,
+                               max_cars=args.max_cars, visibility=not args.no_visibility)
     except OutputExistsError as exc:
         raise BlenderInputError(str(exc)) from None
     print(path)
     return 0
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="blinr synth", description="Render a synthetic benchmark sequence of procedural cars.")
+    return run_args(add_arguments(ap).parse_args(argv))
 
 
 if __name__ == "__main__":

@@ -11,21 +11,15 @@ from pathlib import Path
 
 
 def register(subparsers) -> None:
+    from blinr.blender import replay  # bpy-free at import
+
     p = subparsers.add_parser("blender", help="Blender jobs: add-on zip, replays", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="blender_command", metavar="JOB")
     b = sub.add_parser("build-addon", help="write the installable add-on zip (Blender >= 4.2 extension)")
     b.add_argument("--out", type=Path, required=True, help="folder for <id>-<version>.zip")
     b.add_argument("--overwrite", action="store_true")
     b.set_defaults(func=_build_addon)
-    r = sub.add_parser("replay", help="render a tracking replay of a run folder")
-    r.add_argument("run", type=Path)
-    r.add_argument("--out", type=Path, required=True)
-    r.add_argument("--camera", default=None)
-    r.add_argument("--samples", type=int, default=8)
-    r.add_argument("--scale", type=int, default=100, help="resolution percentage")
-    r.add_argument("--photos", action="store_true", help="composite over the camera photos")
-    r.add_argument("--no-meshes", action="store_true")
-    r.add_argument("--max-frames", type=int, default=None)
+    r = replay.add_arguments(sub.add_parser("replay", help="render a tracking replay of a run folder"))
     r.set_defaults(func=_replay)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
@@ -53,9 +47,4 @@ def _replay(args) -> int:
     from blinr.blender import replay
     from blinr.blender.util import run_job
 
-    argv = [str(args.run), "--out", str(args.out), "--samples", str(args.samples), "--scale", str(args.scale)]
-    argv += ["--camera", args.camera] if args.camera else []
-    argv += ["--photos"] if args.photos else []
-    argv += ["--no-meshes"] if args.no_meshes else []
-    argv += ["--max-frames", str(args.max_frames)] if args.max_frames is not None else []
-    return run_job(replay.main, ["replay", *argv])
+    return run_job(lambda _argv: replay.run_args(args), [])
