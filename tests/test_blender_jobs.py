@@ -99,3 +99,22 @@ def test_synth_refuses_to_overwrite(tmp_path, capsys):
     (tmp_path / "s" / "sequence.json").write_text("{}")
     rc = run_job(main, ["synth", "--seed", "1", "--frames", "1", "--out", str(tmp_path / "s")])
     assert rc == 2 and "exists" in capsys.readouterr().err
+
+
+def test_reference_view_of_a_fitted_frame(tmp_path):
+    from blinr.blender.reference import render_reference
+    from blinr.blender.util import BlenderInputError
+
+    run = write_demo_run(tmp_path / "run", frames=2, width=48, height=32, image_dir=tmp_path / "img")
+    rep = render_reference(run, 1, tmp_path / "ref", samples=2)
+    for name in ("cycles.png", "mask.png", "depth.npy", "side_by_side.png", "reference.json"):
+        assert (tmp_path / "ref" / name).is_file()
+    o = rep["objects"]["0"]
+    assert o["track_id"] == 1 and o["pixels"] > 0
+    if "iou" in o:  # diffrender importable
+        assert o["iou"] >= 0.97
+    depth = np.load(tmp_path / "ref" / "depth.npy")
+    assert np.isfinite(depth).sum() == o["pixels"]
+    no_fits = write_demo_run(tmp_path / "run2", frames=1, width=32, height=24, meshes=False)
+    with pytest.raises(BlenderInputError, match="no fits"):
+        render_reference(no_fits, 0, tmp_path / "ref2")

@@ -77,9 +77,40 @@ def camera_from_record(c: dict, where: str) -> Camera:
     return cam
 
 
-def load_run(path: str | Path, *, meshes: bool = True, frames: list[int] | None = None) -> LoadedRun:
-    """Read ``run.json`` and the frame records of a run folder into per-frame scenes whose objects are
-    the live tracks (state != "removed" ... removed tracks are shown on their last frame too)."""
+@dataclass
+class _Assets:
+    """Loads a fit's mesh GLB once; a missing or unreadable file is a problem, not an error."""
+
+    root: Path
+    record: str
+    enabled: bool
+    cache: dict
+    problems: list
+
+    def mesh(self, fit: dict | None, what: str, name: str) -> TexturedMesh | None:
+        if not (self.enabled and fit and fit.get("mesh")):
+            return None
+        mp = self.root / fit["mesh"]
+        if str(mp) not in self.cache:
+            self.cache[str(mp)] = None
+            if not mp.is_file():
+                self.problems.append(f"{self.record}: {what}: mesh file {mp} missing")
+            else:
+                try:
+                    self.cache[str(mp)] = load_glb_mesh(mp, name)
+                except BlenderInputError as exc:
+                    self.problems.append(str(exc))
+        return self.cache[str(mp)]
+
+
+def load_run(path: str | Path, *, meshes: bool = True, frames: list[int] | None = None, objects: str = "tracks") -> LoadedRun:
+    """Read ``run.json`` and the frame records of a run folder into per-frame scenes. ``objects``:
+    ``"tracks"``: the tracker's tracks of each frame (object id = track id; a removed track shows on
+    its last frame), with the mesh and scale of the fit matched to it; ``"fits"``: the fitted
+    objects of each frame (object id = the fit's ``object_id``; ``track_id`` = the track that
+    matched its detection, if any)."""
+    if objects not in ("tracks", "fits"):
+        raise ValueError(f"objects must be 'tracks' or 'fits', got {objects!r}")
     path = Path(path)
     if not path.is_dir():
         raise BlenderInputError(f"{path}: run folder not found")
@@ -106,6 +137,22 @@ def load_run(path: str | Path, *, meshes: bool = True, frames: list[int] | None 
         cams = [camera_from_record(c, f"{p} camera {i}") for i, c in enumerate(rec["cameras"])]
         fits_by_det = {f.get("detection_index"): f for f in rec.get("fits", [])}
         objs = []
+        assets = _Assets(path, p.name, meshes, mesh_cache, problems)
+        if objects == "fits":
+            track_of_det = {t.get("detection_index"): int(t["track_id"]) for t in rec["tracks"]
+                            if t.get("detection_index") is not None}
+            for k, fit in enumerate(rec.get("fits", [])):
+                oid = int(fit.get("object_id", k))
+                try:
+                    objs.append(SceneObject(object_id=oid, box=np.asarray(fit["box"], float),
+                                            scale=float(fit.get("scale") or 1.0), w_shape=fit.get("w_shape"),
+                                            w_texture=fit.get("w_texture"), detection_index=fit.get("detection_index"),
+                                            track_id=track_of_det.get(fit.get("detection_index")),
+                                            mesh=assets.mesh(fit, f"fit {oid}", f"fit_{oid:03d}_f{fi:06d}")))
+                except (KeyError, TypeError, ValueError) as exc:
+                    raise BlenderInputError(f"{p}: fit {k}: {exc}") from None
+            scenes.append(Scene(fi, float(rec["timestamp"]), cams, objs))
+            continue
         for t in rec["tracks"]:
             try:
                 tid = int(t["track_id"])
@@ -116,20 +163,7 @@ def load_run(path: str | Path, *, meshes: bool = True, frames: list[int] | None 
             default_scale = last_scale.get(tid, float(box[3]) / DEFAULT_CANONICAL_EXTENT)
             scale = float(fit["scale"]) if fit and fit.get("scale") else default_scale
             last_scale[tid] = scale
-            mesh = None
-            if meshes and fit and fit.get("mesh"):
-                mp = path / fit["mesh"]
-                if str(mp) not in mesh_cache:
-                    if not mp.is_file():
-                        problems.append(f"{p.name}: track {tid}: mesh file {mp} missing")
-                        mesh_cache[str(mp)] = None
-                    else:
-                        try:
-                            mesh_cache[str(mp)] = load_glb_mesh(mp, f"track_{tid:04d}_f{fi:06d}")
-                        except BlenderInputError as exc:
-                            problems.append(str(exc))
-                            mesh_cache[str(mp)] = None
-                mesh = mesh_cache[str(mp)]
+            mesh = assets.mesh(fit, f"track {tid}", f"track_{tid:04d}_f{fi:06d}")
             try:
                 objs.append(SceneObject(object_id=tid, box=box, scale=scale, label=t.get("label", "car"),
                                         score=float(t.get("score", 1.0)), detection_index=t.get("detection_index"),
