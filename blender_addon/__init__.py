@@ -266,6 +266,33 @@ class BLINR_OT_render_replay(bpy.types.Operator):
         return {"FINISHED"}
 
 
+class BLINR_OT_render_reference(bpy.types.Operator):
+    """Render the current frame's fitted objects with Cycles next to the photo (reference view)"""
+
+    bl_idname = "blinr.render_reference"
+    bl_label = "Reference View"
+
+    def execute(self, context):
+        s = context.scene.blinr
+        frame = context.scene.frame_current
+        out = bpy.path.abspath(s.replay_dir).rstrip("/\\") + f"_reference_f{frame:06d}"
+        try:
+            _import_blinr(context)
+            from blinr.blender.reference import render_reference
+
+            rep = render_reference(bpy.path.abspath(s.run_path), frame, out, samples=s.replay_samples, reset=False)
+        except _bad_input_types() as exc:
+            return _error(self, exc)
+        img = bpy.data.images.load(f"{out}/side_by_side.png", check_existing=False)
+        img.name = f"blinr_reference_f{frame:06d}"
+        for p in rep["problems"]:
+            self.report({"WARNING"}, p)
+        ious = [o["iou"] for o in rep["objects"].values() if "iou" in o]
+        extra = f", mask IoU with diffrender {min(ious):.3f}" if ious else ""
+        self.report({"INFO"}, f"reference view: {out} ({len(rep['objects'])} objects{extra}); image {img.name}")
+        return {"FINISHED"}
+
+
 class BLINR_PT_panel(bpy.types.Panel):
     bl_label = "blinr"
     bl_idname = "BLINR_PT_panel"
@@ -304,6 +331,7 @@ class BLINR_PT_panel(bpy.types.Panel):
         row.prop(s, "replay_samples")
         row.prop(s, "replay_scale")
         col.operator("blinr.render_replay", icon="RENDER_ANIMATION")
+        col.operator("blinr.render_reference", icon="RENDER_STILL")
 
 
 def panel_explanation(context) -> list[tuple[str, str]]:
@@ -324,7 +352,7 @@ def panel_explanation(context) -> list[tuple[str, str]]:
 
 
 CLASSES = (BlinrPreferences, BlinrSceneSettings, BLINR_OT_open_run, BLINR_OT_build_scene, BLINR_OT_step_frame,
-           BLINR_OT_fit_frame, BLINR_OT_cancel_fit, BLINR_OT_render_replay, BLINR_PT_panel)
+           BLINR_OT_fit_frame, BLINR_OT_cancel_fit, BLINR_OT_render_replay, BLINR_OT_render_reference, BLINR_PT_panel)
 
 
 def register():

@@ -82,6 +82,10 @@ def test_operators_open_build_scrub_explain_replay(addon, demo_run, tmp_path):
     assert bpy.ops.blinr.render_replay() == {"FINISHED"}
     assert (tmp_path / "replay" / "replay.mp4").stat().st_size > 0
     assert len(list((tmp_path / "replay" / "frames").glob("*.png"))) == 3
+    assert bpy.ops.blinr.render_reference() == {"FINISHED"}
+    assert (tmp_path / "replay_reference_f000002" / "side_by_side.png").is_file()
+    assert "blinr_reference_f000002" in bpy.data.images
+    assert "track_0001" in bpy.data.collections  # the user's scene is left as it was
 
 
 def _fake_steps(n, cancel_at=None):

@@ -49,7 +49,10 @@ def _generate_meshes(scene, problems: list[str]) -> None:
 
 
 def render_reference(run_path, frame_index: int, out_dir, *, camera: str | None = None, samples: int = 16, seed: int = 0,
-                     generate: bool = False, threads: int | None = None) -> dict:
+                     generate: bool = False, threads: int | None = None, reset: bool = True) -> dict:
+    """Render the reference view of frame ``frame_index`` into ``out_dir``; returns the report.
+    ``reset``: empty the bpy session first (jobs); else render in a scene of its own (the add-on)."""
+    import bpy
     import cv2
 
     from blinr.blender.render import render_passes
@@ -71,10 +74,17 @@ def render_reference(run_path, frame_index: int, out_dir, *, camera: str | None 
     with_mesh = [o for o in sc.objects if o.mesh is not None]
     if not with_mesh:
         raise BlenderInputError(f"{run_path}: frame {frame_index}: no fitted meshes (fits without a GLB; try --generate)")
-    reset_blender()
-    build_scene(sc, camera=cam.name, index_by="object")
-    add_lighting()
-    r = render_passes(samples=samples, seed=seed, threads=threads)
+    if reset:
+        reset_blender()
+        bl_scene = bpy.context.scene
+    else:
+        old = bpy.data.scenes.get("blinr_reference")
+        if old is not None:
+            bpy.data.scenes.remove(old)
+        bl_scene = bpy.data.scenes.new("blinr_reference")
+    build_scene(sc, camera=cam.name, index_by="object", scene=bl_scene, root_name="blinr" if reset else "blinr_reference")
+    add_lighting(bl_scene)
+    r = render_passes(bl_scene, samples=samples, seed=seed, threads=threads)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rgb = r.srgb8()
