@@ -178,3 +178,16 @@ def test_cycles_agrees_with_diffrender_and_the_check_is_sensitive():
     obj2, _ = diffrender_object_map(sc, shifted)
     per2 = mask_agreement(r.object_index, obj2, [1, 2])
     assert all(abs(v["centroid_err_px"] - 1.0) < 0.3 for v in per2.values())
+
+
+def test_active_camera_sets_the_render_settings():
+    sc = _box_scene()
+    K2 = np.array([[50.0, 0, 20.0], [0, 40.0, 30.0], [0, 0, 1]])
+    sc.cameras.append(Camera("side", K2, look_at((-9.0, -3.0, 2.0), (0.0, 0.0, 0.7)), 40, 56))
+    built = build_scene(sc, camera="side")
+    s = bpy.context.scene
+    assert s.camera is built.cameras["side"] and (s.render.resolution_x, s.render.resolution_y) == (40, 56)
+    pts = np.array([[0.0, 0.0, 0.7], [1.0, 0.5, 1.2], [-1.0, -0.5, 0.2]])
+    ours, _ = blender_project(s, s.camera, pts)
+    ref, _ = project_points(K2, sc.cameras[1].T_world_to_cam, pts)
+    assert np.abs(ours - ref).max() < 0.05

@@ -102,14 +102,14 @@ def render_passes(scene=None, *, out_path: str | Path | None = None, samples: in
         out_path = Path(tmpdir.name) / "render.exr"
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    old = scene.render.filepath
+    old = scene.render.filepath, scene.render.use_file_extension
     scene.render.filepath = str(out_path)
     scene.render.use_file_extension = False
     t0 = time.perf_counter()
     try:
         bpy.ops.render.render(write_still=True, scene=scene.name)
     finally:
-        scene.render.filepath = old
+        scene.render.filepath, scene.render.use_file_extension = old
     seconds = time.perf_counter() - t0
     ch = read_exr(out_path)
     prefix = vl.name + "."
@@ -150,11 +150,11 @@ def render_png(path: str | Path, scene=None, *, samples: int = 16, seed: int = 0
     scene.view_settings.view_transform = "Standard"
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    old = scene.render.filepath
+    old = scene.render.filepath, scene.render.use_file_extension
     scene.render.filepath = str(path)
     scene.render.use_file_extension = False
     try:
         bpy.ops.render.render(write_still=True, scene=scene.name)
     finally:
-        scene.render.filepath = old
+        scene.render.filepath, scene.render.use_file_extension = old
     return path

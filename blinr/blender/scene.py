@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from blinr.blender.camera import opencv_to_blender_camera
+from blinr.blender.camera import camera_settings, opencv_to_blender_camera
 from blinr.blender.mesh import flat_material, mesh_object_from_numpy, wireframe_box_object
 from blinr.scene import Scene, SceneObject
 
@@ -131,7 +131,10 @@ def _build(frames, scene, meshes, boxes, track_colors, camera, index_by, root_na
             raise KeyError(f"no camera named {camera!r} (have {sorted(out.cameras)})")
         scene.camera = out.cameras[active_name]
         c0 = next(c for f in frames for c in f.cameras if c.name == active_name)
-        scene.render.resolution_x, scene.render.resolution_y = c0.width, c0.height
+        st = camera_settings(c0.K, c0.width, c0.height, c0.name)  # the render settings follow the active camera
+        r = scene.render
+        r.resolution_x, r.resolution_y = st["resolution_x"], st["resolution_y"]
+        r.pixel_aspect_x, r.pixel_aspect_y = st["pixel_aspect_x"], st["pixel_aspect_y"]
     # objects: collect each key's observations over time
     obs: dict = {}
     for f in frames:
