@@ -191,3 +191,17 @@ def test_active_camera_sets_the_render_settings():
     ours, _ = blender_project(s, s.camera, pts)
     ref, _ = project_points(K2, sc.cameras[1].T_world_to_cam, pts)
     assert np.abs(ours - ref).max() < 0.05
+
+
+def test_glb_from_the_prior_exporter_loads_unchanged(tmp_path):
+    export = pytest.importorskip("blinr.prior.export")
+    from blinr.blender.runs import load_glb_mesh
+
+    b = box_mesh("b", (0.9, 0.4, 0.3))
+    rng = np.random.default_rng(0)
+    tex = (rng.random((16, 16, 3)) * 255).astype(np.uint8)
+    m = TexturedMesh(b.vertices, b.faces, uvs=rng.random((8, 2)).astype(np.float32), texture=tex, name="b")
+    export.write_glb(m, tmp_path / "m.glb")
+    r = load_glb_mesh(tmp_path / "m.glb", "m")
+    assert np.array_equal(r.vertices, m.vertices) and np.array_equal(r.faces, m.faces)  # no y-up conversion either way
+    assert np.abs(r.uvs - m.uvs).max() < 1e-6 and np.array_equal(r.texture, tex)
