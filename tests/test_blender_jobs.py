@@ -118,3 +118,27 @@ def test_reference_view_of_a_fitted_frame(tmp_path):
     no_fits = write_demo_run(tmp_path / "run2", frames=1, width=32, height=24, meshes=False)
     with pytest.raises(BlenderInputError, match="no fits"):
         render_reference(no_fits, 0, tmp_path / "ref2")
+
+
+def test_replay_generates_meshes_from_latents(tmp_path, monkeypatch):
+    """Fits stored without a GLB get the prior's mesh of their latents (prior stubbed here)."""
+    pytest.importorskip("torch")
+    export = pytest.importorskip("blinr.prior.export")
+    import blinr.prior
+    from blinr.blender.mesh import box_mesh
+    from blinr.blender.replay import render_replay
+
+    run = write_demo_run(tmp_path / "run", frames=2, width=32, height=24)
+    for p in (run / "meshes").glob("*.glb"):
+        p.unlink()
+    made = []
+    monkeypatch.setattr(blinr.prior, "load_prior", lambda *a, **k: "G")
+    def fake_mesh(G, ws, wt, **kw):
+        made.append(kw["name"])
+        return box_mesh(kw["name"], (0.9, 0.4, 0.3))
+
+    monkeypatch.setattr(export, "to_textured_mesh", fake_mesh)
+    out = render_replay(run, tmp_path / "replay", samples=1, generate=True, save_blend=False)
+    assert len(made) == 2  # one per distinct latent pair (track 1 on frames 0 and 1)
+    assert sum("missing" in p for p in out["problems"]) == 2
+    assert any(o.name.startswith("track_0001_mesh") for o in bpy.data.objects)

@@ -46,7 +46,8 @@ def tracked_synth_replay(seed: int, frames: int, out: Path, *, method: str = "ab
     run_tracking(seq, dets, method=method, run=run)
     t_track = time.perf_counter() - t1
     t2 = time.perf_counter()
-    rep = render_replay(out / "run", out / "replay", samples=replay_samples, photos=True, meshes=method == "inr")
+    rep = render_replay(out / "run", out / "replay", samples=replay_samples, photos=True, meshes=method == "inr",
+                        generate=method == "inr")
     t_replay = time.perf_counter() - t2
     summary = {"seed": seed, "frames": frames, "method": method, "synth_s": t_synth, "track_s": t_track, "replay_s": t_replay,
                "mp4": str(rep["mp4"]), "blend": str(rep["blend"]), "problems": rep["problems"]}

@@ -29,25 +29,6 @@ import numpy as np  # noqa: E402
 from blinr.blender.util import BlenderInputError, run_job  # noqa: E402
 
 
-def _generate_meshes(scene, problems: list[str]) -> None:
-    """Meshes from the fitted latents through the prior, for fits stored without a GLB."""
-    todo = [o for o in scene.objects if o.mesh is None and o.w_shape is not None and o.w_texture is not None]
-    if not todo:
-        return
-    try:
-        import torch
-
-        from blinr.prior import load_prior
-        from blinr.prior.export import to_textured_mesh
-
-        G = load_prior()
-    except Exception as exc:  # noqa: BLE001 - no prior: boxes only, said so
-        problems.append(f"cannot generate meshes from latents ({exc})")
-        return
-    for o in todo:
-        o.mesh = to_textured_mesh(G, torch.as_tensor(o.w_shape).float(), torch.as_tensor(o.w_texture).float())
-
-
 def render_reference(run_path, frame_index: int, out_dir, *, camera: str | None = None, samples: int = 16, seed: int = 0,
                      generate: bool = False, threads: int | None = None, reset: bool = True) -> dict:
     """Render the reference view of frame ``frame_index`` into ``out_dir``; returns the report.
@@ -56,7 +37,7 @@ def render_reference(run_path, frame_index: int, out_dir, *, camera: str | None 
     import cv2
 
     from blinr.blender.render import render_passes
-    from blinr.blender.runs import load_run
+    from blinr.blender.runs import generate_meshes, load_run
     from blinr.blender.scene import add_lighting, build_scene, track_color
     from blinr.blender.util import reset_blender
 
@@ -67,7 +48,7 @@ def render_reference(run_path, frame_index: int, out_dir, *, camera: str | None 
     if not sc.objects:
         raise BlenderInputError(f"{run_path}: frame {frame_index} has no fits (an AB3DMOT run has none)")
     if generate:
-        _generate_meshes(sc, run.problems)
+        generate_meshes([sc], run.problems)
     cam = sc.camera(camera) if camera else (sc.cameras[0] if sc.cameras else None)
     if cam is None:
         raise BlenderInputError(f"{run_path}: frame {frame_index} has no cameras")

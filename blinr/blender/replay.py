@@ -118,11 +118,12 @@ def _hud(img: np.ndarray, text: str) -> np.ndarray:
 def render_replay(run_path, out_dir, *, camera: str | None = None, samples: int = 8, resolution_percentage: int = 100,
                   meshes: bool = True, boxes: bool = True, labels: bool = True, photos: bool = False, ground: bool | None = None,
                   seed: int = 0, threads: int | None = None, max_frames: int | None = None, reset: bool = True,
-                  save_blend: bool = True, track_colors: bool = False) -> dict:
+                  save_blend: bool = True, track_colors: bool = False, generate: bool = False) -> dict:
     """Render the replay of ``run_path`` into ``out_dir``: ``frames/NNNNNN.png``, ``replay.mp4``,
     ``replay.blend``. ``photos``: composite over each frame's camera photo (and show it as the
     camera background in the .blend); ``ground``: add a ground plane (default: when not over photos);
-    ``track_colors``: paint the fitted meshes in their track colour instead of their texture.
+    ``track_colors``: paint the fitted meshes in their track colour instead of their texture;
+    ``generate``: make meshes from the fitted latents (through the prior) where no GLB was stored.
     Returns ``{"frames": [png], "mp4": path, "blend": path or None, "problems": [...]}``."""
     import bpy
     import cv2
@@ -139,6 +140,10 @@ def render_replay(run_path, out_dir, *, camera: str | None = None, samples: int 
     if max_frames is not None:
         frames = run.frame_indices[: int(max_frames)]
     run = load_run(run_path, meshes=meshes, frames=frames)
+    if meshes and generate:
+        from blinr.blender.runs import generate_meshes
+
+        generate_meshes(run.scenes, run.problems)
     if reset:
         reset_blender()
         scene = bpy.context.scene
@@ -225,6 +230,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
     ap.add_argument("--photos", action="store_true", help="composite over the camera photos")
     ap.add_argument("--no-meshes", action="store_true", help="boxes and labels only")
     ap.add_argument("--track-colors", action="store_true", help="paint fitted meshes in their track colour, not their texture")
+    ap.add_argument("--generate", action="store_true", help="meshes from the fitted latents (the prior) where no GLB was stored")
     ap.add_argument("--max-frames", type=int, default=None)
     ap.add_argument("--threads", type=int, default=None)
     return ap
@@ -233,7 +239,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
 def run_args(args: argparse.Namespace) -> int:
     out = render_replay(args.run, args.out, camera=args.camera, samples=args.samples, resolution_percentage=args.scale,
                         photos=args.photos, meshes=not args.no_meshes, max_frames=args.max_frames, threads=args.threads,
-                        track_colors=args.track_colors)
+                        track_colors=args.track_colors, generate=args.generate)
     for p in out["problems"]:
         print(f"blinr: warning: {p}", file=sys.stderr)
     print(f"replay: {len(out['frames'])} frames -> {out['mp4']} ({out['blend']})")

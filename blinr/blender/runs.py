@@ -167,12 +167,40 @@ def load_run(path: str | Path, *, meshes: bool = True, frames: list[int] | None 
             try:
                 objs.append(SceneObject(object_id=tid, box=box, scale=scale, label=t.get("label", "car"),
                                         score=float(t.get("score", 1.0)), detection_index=t.get("detection_index"),
-                                        track_id=tid, mesh=mesh))
+                                        track_id=tid, mesh=mesh, w_shape=fit.get("w_shape") if fit else None,
+                                        w_texture=fit.get("w_texture") if fit else None))
             except ValueError as exc:
                 raise BlenderInputError(f"{p}: track {tid}: {exc}") from None
         scenes.append(Scene(fi, float(rec["timestamp"]), cams, objs))
     scenes.sort(key=lambda s: s.frame_index)
     return LoadedRun(path, meta, records, scenes, problems)
+
+
+def generate_meshes(scenes: list[Scene], problems: list[str], *, texture_size: int = 256) -> int:
+    """Give every object that has fitted latents but no mesh the prior's mesh of those latents
+    (``blinr.prior.export.to_textured_mesh``; torch and the prior load here). Returns how many were
+    made; a prior that does not load is one entry in ``problems`` and no meshes."""
+    todo = [o for s in scenes for o in s.objects if o.mesh is None and o.w_shape is not None and o.w_texture is not None]
+    if not todo:
+        return 0
+    try:
+        import torch
+
+        from blinr.prior import load_prior
+        from blinr.prior.export import to_textured_mesh
+
+        G = load_prior()
+    except Exception as exc:  # noqa: BLE001 - no prior: boxes only, said so
+        problems.append(f"cannot generate meshes from the fitted latents ({exc})")
+        return 0
+    cache: dict = {}
+    for o in todo:
+        key = (tuple(o.w_shape), tuple(o.w_texture))
+        if key not in cache:
+            cache[key] = to_textured_mesh(G, torch.as_tensor(o.w_shape).float(), torch.as_tensor(o.w_texture).float(),
+                                          texture_size=texture_size, name=f"gen_{len(cache):04d}")
+        o.mesh = cache[key]
+    return len(cache)
 
 
 def _fmt(v) -> str:
