@@ -77,6 +77,8 @@ class BlinrSceneSettings(bpy.types.PropertyGroup):
     run_path: StringProperty(name="Run folder", subtype="DIR_PATH", description="A blinr run folder (run.json, frames/)")
     meshes: BoolProperty(name="Meshes", default=True, description="Import the fitted meshes")
     boxes: BoolProperty(name="Boxes", default=True, description="Add track-coloured box wireframes")
+    generate: BoolProperty(name="From latents", default=False,
+                           description="Meshes from the fitted latents (the prior) where the run stored none (loads torch)")
     replay_dir: StringProperty(name="Replay output", subtype="DIR_PATH", default="//replay")
     replay_samples: IntProperty(name="Samples", default=8, min=1, max=4096)
     replay_scale: IntProperty(name="Resolution %", default=50, min=1, max=100)
@@ -124,6 +126,8 @@ class BLINR_OT_build_scene(bpy.types.Operator):
             from blinr.blender.scene import build_scene
 
             run = runs.load_run(bpy.path.abspath(s.run_path), meshes=s.meshes)
+            if s.meshes and s.generate:
+                runs.generate_meshes(run.scenes, run.problems)
             _RUNS[bpy.path.abspath(s.run_path)] = run
             built = build_scene(run.scenes, meshes=s.meshes, boxes=s.boxes, scene=context.scene)
         except _bad_input_types() as exc:
@@ -259,7 +263,7 @@ class BLINR_OT_render_replay(bpy.types.Operator):
             from blinr.blender.replay import render_replay
 
             out = render_replay(bpy.path.abspath(s.run_path), bpy.path.abspath(s.replay_dir), samples=s.replay_samples,
-                                resolution_percentage=s.replay_scale, meshes=s.meshes, reset=False)
+                                resolution_percentage=s.replay_scale, meshes=s.meshes, reset=False, generate=s.generate)
         except _bad_input_types() as exc:
             return _error(self, exc)
         self.report({"INFO"}, f"replay: {len(out['frames'])} frames, {out['mp4']}")
@@ -280,7 +284,8 @@ class BLINR_OT_render_reference(bpy.types.Operator):
             _import_blinr(context)
             from blinr.blender.reference import render_reference
 
-            rep = render_reference(bpy.path.abspath(s.run_path), frame, out, samples=s.replay_samples, reset=False)
+            rep = render_reference(bpy.path.abspath(s.run_path), frame, out, samples=s.replay_samples, reset=False,
+                                   generate=s.generate)
         except _bad_input_types() as exc:
             return _error(self, exc)
         img = bpy.data.images.load(f"{out}/side_by_side.png", check_existing=False)
@@ -309,6 +314,7 @@ class BLINR_PT_panel(bpy.types.Panel):
         row = layout.row(align=True)
         row.prop(s, "meshes")
         row.prop(s, "boxes")
+        row.prop(s, "generate")
         layout.operator("blinr.build_scene", icon="SCENE_DATA")
         row = layout.row(align=True)
         row.operator("blinr.step_frame", text="", icon="TRIA_LEFT").delta = -1
