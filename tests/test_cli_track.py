@@ -137,3 +137,64 @@ def test_track_sequence_cli(tmp_path):
     res = json.loads((out / "tracking_results.json").read_text())["results"]
     assert [len(res[f"t{i}"]) for i in range(5)] == [1] * 5
     assert {b["tracking_id"] for r in res.values() for b in r} == {"1"}
+
+
+def test_inr_pipeline_with_a_fake_fitter_resumes_without_refitting(nuscenes_scene_dir, gt_file, tmp_path, monkeypatch, capsys):
+    import blinr.track.pipeline as pipeline
+
+    calls = []
+
+    def fake_load_fitter(options=None, patch_dir=None, prior="shipped"):
+        def fit(frame, dets, cameras):
+            calls.append(frame.index)
+            out = []
+            for i, d in enumerate(dets):
+                emb = np.zeros(8)
+                emb[i % 8] = 1.0
+                out.append(
+                    {
+                        "detection_index": i,
+                        "box": d.box,
+                        "camera": cameras[0].name,
+                        "scale": 4.0,
+                        "w_shape": emb[:4],
+                        "w_texture": emb[4:],
+                        "losses": [1.0, 0.5],
+                        "loss_terms": {"rgb": [0.2, 0.1]},
+                    }
+                )
+            if dets:
+                out.append({"detection_index": 0, "fitted": False, "skip_reason": "test"})
+            return out
+
+        return fit
+
+    monkeypatch.setattr(pipeline, "load_fitter", fake_load_fitter)
+    out = tmp_path / "inr"
+    args = ["--method", "inr", "--cameras", "CAM_FRONT", "--frames", "0:6"]
+    assert _track(nuscenes_scene_dir, gt_file, out, *args) == 0
+    assert 5 in calls and calls == sorted(set(calls))  # once per frame with cars in view
+    rec = json.loads((out / "frames" / "000003.json").read_text())
+    assert rec["fits"] and [c["name"] for c in rec["cameras"]] == ["CAM_FRONT"]
+    fit = rec["fits"][0]
+    assert len(fit["w_shape"]) == 4 and fit["losses"][1] == {"step": 1, "total": 0.5, "rgb": 0.1}
+    assert any(s["reason"] == "not fitted: test" for s in rec["skipped"])
+    tracked = [t for t in rec["tracks"] if t["state"] == "tracked"]
+    assert tracked and tracked[0]["affinity"]["latent"] is not None
+    first = json.loads((out / "tracking_results.json").read_text())
+    (out / "frames" / "000005.json").unlink()
+    calls.clear()
+    assert _track(nuscenes_scene_dir, gt_file, out, *args) == 0
+    assert calls == [5]  # only the missing frame is fitted again
+    assert json.loads((out / "tracking_results.json").read_text()) == first
+
+
+@pytest.mark.slow
+def test_inr_with_the_real_fitter_two_frames(nuscenes_scene_dir, gt_file, tmp_path, capsys):
+    pytest.importorskip("blinr.fit")
+    out = tmp_path / "inr"
+    args = ["--method", "inr", "--prior", "standin", "--cameras", "CAM_FRONT", "--frames", "10:12"]
+    assert _track(nuscenes_scene_dir, gt_file, out, *args) == 0
+    rec = json.loads((out / "frames" / "000011.json").read_text())
+    assert rec["fits"] and rec["fits"][0]["w_texture"] and rec["fits"][0]["patch_render"].startswith("patches/")
+    assert (out / rec["fits"][0]["patch_render"]).is_file()

@@ -52,6 +52,9 @@ def register(subparsers) -> None:
     n.add_argument("--detections", type=Path, required=True, help="nuScenes detection-results JSON")
     n.add_argument("--cameras", default="all", help="CAM_FRONT,CAM_BACK,... or all")
     n.add_argument("--eval", action="store_true", help="also evaluate (car) and write metrics.json")
+    n.add_argument(
+        "--frames", default=None, help="START:STOP keyframe slice (a quick partial run; the rest counts as empty in --eval)"
+    )
     common(n)
     n.set_defaults(func=_nuscenes)
 
@@ -76,6 +79,19 @@ def register(subparsers) -> None:
     common(s)
     s.set_defaults(func=_sequence)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+
+
+def _slice(seq, spec: str):
+    from blinr.datasets.types import Sequence
+
+    try:
+        a, b = (int(x) if x.strip() else None for x in spec.split(":"))
+    except ValueError:
+        raise ValueError(f"--frames must be START:STOP, got {spec!r}") from None
+    frames = seq.frames[a:b]
+    if not frames:
+        raise ValueError(f"--frames {spec}: no frames of {seq.name} ({len(seq.frames)} keyframes)")
+    return Sequence(seq.name, frames)
 
 
 def _fit_fn(args, run=None):
@@ -124,6 +140,8 @@ def _nuscenes(args) -> int:
         cams = parse_cameras(args.cameras)
         preset = args.preset or default_preset(args.method, "nuscenes")
         seq = read_scene(args.dataroot, args.scene, args.version, cameras=cams)
+        if args.frames:
+            seq = _slice(seq, args.frames)
         nusc = load_nuscenes(args.dataroot, args.version)
         sample_index = nusc._token2ind["sample"]
         dets, meta = read_detection_results(args.detections, seq, known_token=lambda t: t in sample_index)
@@ -139,6 +157,7 @@ def _nuscenes(args) -> int:
                 scene=seq.name,
                 detections=str(args.detections.resolve()),
                 cameras=cams,
+                frames=args.frames,
             ),
             dataset="nuscenes",
             sequence=seq.name,

@@ -249,4 +249,4 @@ def evaluate_track_boxes(
         vals[np.isnan(vals)] = cfg.metric_worst[name]
         out[name] = float(np.mean(vals))
     out["best_threshold"] = float(np.asarray(md.confidence, dtype=float)[best])
-    return out
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in out.items()}

@@ -235,7 +235,24 @@ def fit_frame_observations(
     sub = [dets[i] for i in wanted]
     results = fit_fn(frame, sub, cameras) if sub else []
     fits, skipped = fit_records_from_results(results, list(wanted), dets, run_root)
+    if run_root is not None:
+        _rename_patches(fits, frame.index, Path(run_root))
     return fits, observations_from_fits(fits, dets), skipped
+
+
+def _rename_patches(fits: list[dict[str, Any]], frame_index: int, root: Path) -> None:
+    """Name patch files after the frame's detection index (the fitter names them after its own
+    input position): ``patches/NNNNNN_detectionDDD_{render,photo,mask}.png``."""
+    for f in fits:
+        for key, tag in (("patch_render", "render"), ("patch_photo", "photo"), ("mask", "mask")):
+            rel = f.get(key)
+            if not rel or Path(rel).is_absolute():
+                continue
+            src = root / rel
+            dst = src.with_name(f"{frame_index:06d}_detection{f['detection_index']:03d}_{tag}{src.suffix}")
+            if src.is_file() and src != dst:
+                src.replace(dst)
+                f[key] = str(dst.relative_to(root))
 
 
 # ----------------------------------------------------------------------------- the run
@@ -248,9 +265,18 @@ class TrackingRun:
     frames_resumed: int
 
 
-def _wanted(tracker, dets: Sequence[Detection]) -> list[int]:
+def _wanted(tracker, dets: Sequence[Detection], cameras: Sequence[Camera] = ()) -> list[int]:
+    """Detections worth fitting: the tracker's class, score >= its threshold, inside some camera's
+    widened field of view (the tracker drops the others anyway)."""
     cfg = tracker.config
-    return [i for i, d in enumerate(dets) if (cfg.labels is None or d.label in cfg.labels) and d.score >= cfg.min_score]
+    out = []
+    for i, d in enumerate(dets):
+        if (cfg.labels is not None and d.label not in cfg.labels) or d.score < cfg.min_score:
+            continue
+        if cameras and best_camera(d.box[:3], cameras, cfg.fov_tolerance_deg)[1] < 0:
+            continue
+        out.append(i)
+    return out
 
 
 def run_tracking(
@@ -300,7 +326,7 @@ def run_tracking(
                 obs = observations_from_fits(fits, dets)
             else:
                 fits, obs, fit_skipped = fit_frame_observations(
-                    fit_fn, frame, dets, cams, _wanted(tracker, dets), None if run is None else run.path
+                    fit_fn, frame, dets, cams, _wanted(tracker, dets, cams), None if run is None else run.path
                 )
         else:
             fits, obs = [], observations_from_detections(dets)
