@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from blinr import __version__
+from blinr.datasets.jsonfile import read_json
 from blinr.io import OutputExistsError, atomic_write_json, atomic_write_text
 
 log = logging.getLogger(__name__)
@@ -141,12 +142,7 @@ class RunFolder:
         """Open an existing run folder (reads ``run.json``)."""
         path = Path(path)
         run_json = path / "run.json"
-        try:
-            meta = json.loads(run_json.read_text())
-        except FileNotFoundError:
-            raise FileNotFoundError(f"{run_json}: not a run folder (no run.json)") from None
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{run_json}: corrupt run.json ({exc})") from None
+        meta = read_json(run_json, "run.json (is this a run folder?)")
         if not isinstance(meta, dict) or "command" not in meta:
             raise ValueError(f"{run_json}: field 'command' missing")
         if int(meta.get("schema_version", 0)) > SCHEMA_VERSION:

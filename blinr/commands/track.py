@@ -120,6 +120,20 @@ def _config(args, **extra) -> dict:
     return cfg
 
 
+def _done(seq, run, path) -> None:
+    print(f"{len(seq.frames)} frames ({run.frames_resumed} resumed) tracked in {run.seconds:.2f} s -> {path}")
+
+
+def _guarded(fn, args) -> int:
+    """Run a command body; input errors become one ``blinr: error:`` line and exit code 2."""
+    try:
+        fn(args)
+    except _errors() as exc:
+        print(f"blinr: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
 def _errors():
     from blinr.detections.io import DetectionFileError
     from blinr.io import OutputExistsError
@@ -130,144 +144,138 @@ def _errors():
 
 
 def _nuscenes(args) -> int:
-    errors = _errors()
-    try:
-        from blinr.datasets.nuscenes import load_nuscenes, parse_cameras, read_scene
-        from blinr.detections.io import read_detection_results
-        from blinr.run import RunFolder
-        from blinr.track.pipeline import default_preset, nuscenes_results, run_tracking
+    return _guarded(_nuscenes_run, args)
 
-        cams = parse_cameras(args.cameras)
-        preset = args.preset or default_preset(args.method, "nuscenes")
-        seq = read_scene(args.dataroot, args.scene, args.version, cameras=cams)
-        if args.frames:
-            seq = _slice(seq, args.frames)
-        nusc = load_nuscenes(args.dataroot, args.version)
-        sample_index = nusc._token2ind["sample"]
-        dets, meta = read_detection_results(args.detections, seq, known_token=lambda t: t in sample_index)
-        fit_fn = _fit_fn(args)  # fails early if the fitter is missing
-        rf = RunFolder.create(
-            args.out,
-            command="track nuscenes",
-            config=_config(
-                args,
-                preset=preset,
-                dataroot=str(args.dataroot.resolve()),
-                version=args.version,
-                scene=seq.name,
-                detections=str(args.detections.resolve()),
-                cameras=cams,
-                frames=args.frames,
-            ),
-            dataset="nuscenes",
-            sequence=seq.name,
-            method=args.method,
-            preset=preset,
-            cameras=cams,
-        )
-        if args.method == "inr" and args.fit == "full":
-            fit_fn = _fit_fn(args, rf)
-        all_cams = len(cams) == 6
-        run = run_tracking(
-            seq,
-            dets,
-            method=args.method,
-            preset=preset,
-            cameras=cams,
-            use_cameras_for_removal=(args.method == "inr") or not all_cams,
-            run=rf,
-            fit_fn=fit_fn,
-            progress=args.progress,
-        )
-        det_meta = {k: bool(meta.get(k, False)) for k in ("use_camera", "use_lidar", "use_radar", "use_map", "use_external")}
-        if args.method == "inr":
-            det_meta["use_camera"] = True
-        results = nuscenes_results(seq, run.reported, det_meta)
-        path = rf.write_json("tracking_results.json", results)
-        print(f"{len(seq.frames)} frames ({run.frames_resumed} resumed) tracked in {run.seconds:.2f} s -> {path}")
-        if args.eval:
-            from blinr.metrics.nuscenes import evaluate_tracking
 
-            m = evaluate_tracking(nusc, results, source=str(path))
-            rf.write_json("metrics.json", m, indent=2)
-            print(json.dumps({k: m.get(k) for k in ("amota", "amotp", "mota", "recall", "ids", "fp", "fn")}))
-    except errors as exc:
-        print(f"blinr: error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+def _nuscenes_run(args) -> None:
+    from blinr.datasets.nuscenes import load_nuscenes, parse_cameras, read_scene
+    from blinr.detections.io import read_detection_results
+    from blinr.run import RunFolder
+    from blinr.track.pipeline import default_preset, nuscenes_results, run_tracking
+
+    cams = parse_cameras(args.cameras)
+    preset = args.preset or default_preset(args.method, "nuscenes")
+    seq = read_scene(args.dataroot, args.scene, args.version, cameras=cams)
+    if args.frames:
+        seq = _slice(seq, args.frames)
+    nusc = load_nuscenes(args.dataroot, args.version)
+    sample_index = nusc._token2ind["sample"]
+    dets, meta = read_detection_results(args.detections, seq, known_token=lambda t: t in sample_index)
+    fit_fn = _fit_fn(args)  # fails early if the fitter is missing
+    rf = RunFolder.create(
+        args.out,
+        command="track nuscenes",
+        config=_config(
+            args,
+            preset=preset,
+            dataroot=str(args.dataroot.resolve()),
+            version=args.version,
+            scene=seq.name,
+            detections=str(args.detections.resolve()),
+            cameras=cams,
+            frames=args.frames,
+        ),
+        dataset="nuscenes",
+        sequence=seq.name,
+        method=args.method,
+        preset=preset,
+        cameras=cams,
+    )
+    if args.method == "inr" and args.fit == "full":
+        fit_fn = _fit_fn(args, rf)
+    all_cams = len(cams) == 6
+    run = run_tracking(
+        seq,
+        dets,
+        method=args.method,
+        preset=preset,
+        cameras=cams,
+        use_cameras_for_removal=(args.method == "inr") or not all_cams,
+        run=rf,
+        fit_fn=fit_fn,
+        progress=args.progress,
+    )
+    det_meta = {k: bool(meta.get(k, False)) for k in ("use_camera", "use_lidar", "use_radar", "use_map", "use_external")}
+    if args.method == "inr":
+        det_meta["use_camera"] = True
+    results = nuscenes_results(seq, run.reported, det_meta)
+    path = rf.write_json("tracking_results.json", results)
+    _done(seq, run, path)
+    if args.eval:
+        from blinr.metrics.nuscenes import evaluate_tracking
+
+        m = evaluate_tracking(nusc, results, source=str(path))
+        rf.write_json("metrics.json", m, indent=2)
+        print(json.dumps({k: m.get(k) for k in ("amota", "amotp", "mota", "recall", "ids", "fp", "fn")}))
 
 
 def _kitti(args) -> int:
-    errors = _errors()
-    try:
-        from blinr.datasets.kitti import read_kitti_detections, read_kitti_sequence, write_kitti_tracking
-        from blinr.run import RunFolder
-        from blinr.track.pipeline import default_preset, run_tracking
+    return _guarded(_kitti_run, args)
 
-        preset = args.preset or default_preset(args.method, "kitti")
-        seq = read_kitti_sequence(args.root, args.seq)
-        det_path = args.detections or Path(args.root) / "detections" / "pointrcnn_Car_val" / f"{args.seq}.txt"
-        dets = read_kitti_detections(det_path, seq)
-        rf = RunFolder.create(
-            args.out,
-            command="track kitti",
-            config=_config(
-                args, preset=preset, root=str(Path(args.root).resolve()), seq=args.seq, detections=str(Path(det_path).resolve())
-            ),
-            dataset="kitti",
-            sequence=args.seq,
-            method=args.method,
-            preset=preset,
-            cameras=["image_02"],
-        )
-        run = run_tracking(
-            seq, dets, method=args.method, preset=preset, run=rf, fit_fn=_fit_fn(args, rf), use_cameras_for_removal=False
-        )
-        path = write_kitti_tracking(rf.path / "tracking_results.txt", seq, run.reported)
-        print(f"{len(seq.frames)} frames ({run.frames_resumed} resumed) tracked in {run.seconds:.2f} s -> {path}")
-    except errors as exc:
-        print(f"blinr: error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+
+def _kitti_run(args) -> None:
+    from blinr.datasets.kitti import read_kitti_detections, read_kitti_sequence, write_kitti_tracking
+    from blinr.run import RunFolder
+    from blinr.track.pipeline import default_preset, run_tracking
+
+    preset = args.preset or default_preset(args.method, "kitti")
+    seq = read_kitti_sequence(args.root, args.seq)
+    det_path = args.detections or Path(args.root) / "detections" / "pointrcnn_Car_val" / f"{args.seq}.txt"
+    dets = read_kitti_detections(det_path, seq)
+    rf = RunFolder.create(
+        args.out,
+        command="track kitti",
+        config=_config(
+            args, preset=preset, root=str(Path(args.root).resolve()), seq=args.seq, detections=str(Path(det_path).resolve())
+        ),
+        dataset="kitti",
+        sequence=args.seq,
+        method=args.method,
+        preset=preset,
+        cameras=["image_02"],
+    )
+    run = run_tracking(
+        seq, dets, method=args.method, preset=preset, run=rf, fit_fn=_fit_fn(args, rf), use_cameras_for_removal=False
+    )
+    path = write_kitti_tracking(rf.path / "tracking_results.txt", seq, run.reported)
+    _done(seq, run, path)
 
 
 def _sequence(args) -> int:
-    errors = _errors()
-    try:
-        from blinr.datasets.sequence import read_sequence
-        from blinr.detections.io import read_detection_results
-        from blinr.run import RunFolder
-        from blinr.track.pipeline import default_preset, nuscenes_results, run_tracking
+    return _guarded(_sequence_run, args)
 
-        preset = args.preset or default_preset(args.method, "blinr")
-        seq, own = read_sequence(args.path)
-        if args.detections is not None:
-            dets, _ = read_detection_results(args.detections, seq)
-        elif own is not None:
-            dets = own
-        else:
-            raise ValueError(f"{args.path}: the sequence has no detections; pass --detections FILE")
-        cams = None if args.cameras is None else [c.strip() for c in args.cameras.split(",") if c.strip()]
-        rf = RunFolder.create(
-            args.out,
-            command="track sequence",
-            config=_config(
-                args,
-                preset=preset,
-                path=str(Path(args.path).resolve()),
-                detections=None if args.detections is None else str(args.detections.resolve()),
-                cameras=cams,
-            ),
-            dataset="blinr",
-            sequence=seq.name,
-            method=args.method,
+
+def _sequence_run(args) -> None:
+    from blinr.datasets.sequence import read_sequence
+    from blinr.detections.io import read_detection_results
+    from blinr.run import RunFolder
+    from blinr.track.pipeline import default_preset, nuscenes_results, run_tracking
+
+    preset = args.preset or default_preset(args.method, "blinr")
+    seq, own = read_sequence(args.path)
+    if args.detections is not None:
+        dets, _ = read_detection_results(args.detections, seq)
+    elif own is not None:
+        dets = own
+    else:
+        raise ValueError(f"{args.path}: the sequence has no detections; pass --detections FILE")
+    cams = None if args.cameras is None else [c.strip() for c in args.cameras.split(",") if c.strip()]
+    rf = RunFolder.create(
+        args.out,
+        command="track sequence",
+        config=_config(
+            args,
             preset=preset,
+            path=str(Path(args.path).resolve()),
+            detections=None if args.detections is None else str(args.detections.resolve()),
             cameras=cams,
-        )
-        run = run_tracking(seq, dets, method=args.method, preset=preset, cameras=cams, run=rf, fit_fn=_fit_fn(args, rf))
-        path = rf.write_json("tracking_results.json", nuscenes_results(seq, run.reported))
-        print(f"{len(seq.frames)} frames ({run.frames_resumed} resumed) tracked in {run.seconds:.2f} s -> {path}")
-    except errors as exc:
-        print(f"blinr: error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+        ),
+        dataset="blinr",
+        sequence=seq.name,
+        method=args.method,
+        preset=preset,
+        cameras=cams,
+    )
+    run = run_tracking(seq, dets, method=args.method, preset=preset, cameras=cams, run=rf, fit_fn=_fit_fn(args, rf))
+    path = rf.write_json("tracking_results.json", nuscenes_results(seq, run.reported))
+    _done(seq, run, path)

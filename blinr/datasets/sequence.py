@@ -15,7 +15,6 @@ the synthetic job's ``blinr-synth`` folders (same frame layout plus masks) read 
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from pathlib import Path
@@ -23,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from blinr.datasets.jsonfile import read_json
 from blinr.datasets.types import Annotation, Detection, Frame, Sequence
 from blinr.io import atomic_write_json, check_new_output
 from blinr.scene import Camera
@@ -60,12 +60,7 @@ def read_sequence(folder: str | os.PathLike) -> tuple[Sequence, list[list[Detect
     folder = Path(folder)
     path = folder / "sequence.json" if folder.is_dir() or not folder.suffix else folder
     folder = path.parent
-    try:
-        doc = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: missing (not a blinr sequence folder)") from None
-    except json.JSONDecodeError as exc:
-        raise SequenceFormatError(f"{path}: not valid JSON ({exc})") from None
+    doc = read_json(path, "sequence file (sequence.json of a blinr sequence folder)", SequenceFormatError)
     if not isinstance(doc, dict) or doc.get("format") not in ACCEPTED_FORMATS:
         got = doc.get("format") if isinstance(doc, dict) else None
         raise SequenceFormatError(f"{path}: field 'format' must be one of {ACCEPTED_FORMATS}, got {got!r}")

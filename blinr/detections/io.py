@@ -15,7 +15,6 @@ Validation (errors name the file and the field):
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
@@ -25,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from blinr.datasets.jsonfile import read_json
 from blinr.datasets.types import Detection, Sequence
 from blinr.frames import box7_from_nuscenes, nuscenes_from_box7
 from blinr.io import atomic_write_json
@@ -94,12 +94,7 @@ def read_detection_results(
     (then it is skipped); without it every such token is an error.
     """
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: detections file not found") from None
-    except json.JSONDecodeError as exc:
-        raise DetectionFileError(f"{path}: not valid JSON ({exc})") from None
+    data = read_json(path, "detections file", DetectionFileError)
     if not isinstance(data, dict) or not isinstance(data.get("results"), dict):
         raise DetectionFileError(f"{path}: field 'results' missing or not an object of sample_token -> list of detections")
     results: dict[str, Any] = data["results"]

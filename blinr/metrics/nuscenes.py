@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import contextlib
 import io
-import json
 import logging
 import math
 import os
@@ -38,12 +37,9 @@ class ResultsFileError(ValueError):
 
 def load_results(path: str | os.PathLike) -> dict[str, Any]:
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: results file not found") from None
-    except json.JSONDecodeError as exc:
-        raise ResultsFileError(f"{path}: not valid JSON ({exc})") from None
+    from blinr.datasets.jsonfile import read_json
+
+    data = read_json(path, "results file", ResultsFileError)
     if not isinstance(data, dict) or not isinstance(data.get("results"), dict):
         raise ResultsFileError(f"{path}: field 'results' missing or not an object of sample_token -> list of boxes")
     return data
