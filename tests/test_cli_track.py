@@ -198,3 +198,23 @@ def test_inr_with_the_real_fitter_two_frames(nuscenes_scene_dir, gt_file, tmp_pa
     rec = json.loads((out / "frames" / "000011.json").read_text())
     assert rec["fits"] and rec["fits"][0]["w_texture"] and rec["fits"][0]["patch_render"].startswith("patches/")
     assert (out / rec["fits"][0]["patch_render"]).is_file()
+
+
+def test_eval_kitti_cli(kitti_mini_dir, tmp_path, capsys):
+    out = tmp_path / "k"
+    assert main(["track", "kitti", "--root", str(kitti_mini_dir), "--seq", "0016", "--method", "ab3dmot", "--out", str(out)]) == 0
+    capsys.readouterr()
+    args = [
+        "eval",
+        "kitti",
+        "--root",
+        str(kitti_mini_dir),
+        "--seq",
+        "0016",
+        "--results",
+        str(out / "tracking_results.txt"),
+        "--json",
+    ]
+    assert main(args) == 0
+    m = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert {"mota", "idf1", "ids", "fp", "fn"} <= set(m) and m["recall"] > 0.5

@@ -83,3 +83,24 @@ def test_bad_results(nus):
         evaluate_tracking(nusc, {"results": {tok: [dict(box, tracking_name="tree")]}})
     with pytest.raises(ResultsFileError, match="tracking_score"):
         evaluate_tracking(nusc, {"results": {tok: [{k: v for k, v in box.items() if k != "tracking_score"}]}})
+
+
+def test_clear_metrics_motmetrics():
+    from blinr.datasets.types import Annotation, Frame, Sequence
+    from blinr.metrics.clear import evaluate_clear
+
+    frames, preds = [], []
+    for i in range(6):
+        a = np.array([i, 0.0, 0.5, 4, 2, 1.5, 0])
+        b = np.array([i, 5.0, 0.5, 4, 2, 1.5, 0])
+        frames.append(Frame(i, 0.1 * i, str(i), annotations=[Annotation(a, "car", "A"), Annotation(b, "car", "B")]))
+        # B's track changes id at frame 3; one false positive at frame 5; A missed at frame 4
+        p = [("1", a + [0.3, 0, 0, 0, 0, 0, 0]), ("2" if i < 3 else "3", b)]
+        if i == 4:
+            p = p[1:]
+        if i == 5:
+            p.append(("9", np.array([50.0, 50, 0.5, 4, 2, 1.5, 0])))
+        preds.append(p)
+    m = evaluate_clear(Sequence("fab", frames), preds)
+    assert (m["ids"], m["fp"], m["fn"], m["gt"]) == (1, 1, 1, 12)
+    assert m["mota"] == pytest.approx(1 - 3 / 12) and 0 < m["idf1"] < 1

@@ -3,6 +3,8 @@
 - ``blinr eval nuscenes --dataroot DIR --version v1.0-mini --results FILE [--json] [--class car]``:
   nuscenes-devkit ``TrackingEvaluation`` (``blinr.metrics.nuscenes``); with ``--json`` the last
   stdout line is a JSON object with ``amota, amotp, mota, recall, ids, fp, fn``.
+- ``blinr eval kitti --root DIR --seq 0001 --results FILE [--json]``: MOTA, MOTP, IDF1, IDS, FP,
+  FN through motmetrics (``blinr.metrics.clear``), 2 m bird's-eye centre matching.
 """
 
 from __future__ import annotations
@@ -25,6 +27,15 @@ def register(subparsers) -> None:
     n.add_argument("--json", action="store_true", help="print the metrics as one JSON object on the last line")
     n.add_argument("--out", type=Path, default=None, help="also write all metrics to this JSON file")
     n.set_defaults(func=_nuscenes)
+    k = sub.add_parser("kitti", help="CLEAR MOT + IDF1 (motmetrics, 2 m bird's-eye match) of KITTI tracking results")
+    k.add_argument("--root", type=Path, required=True, help="folder with training/label_02, training/calib")
+    k.add_argument("--seq", required=True)
+    k.add_argument(
+        "--results", type=Path, required=True, help="tracking results in KITTI's format (blinr track kitti writes them)"
+    )
+    k.add_argument("--class", dest="class_name", default="car")
+    k.add_argument("--json", action="store_true")
+    k.set_defaults(func=_kitti)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 
@@ -50,4 +61,29 @@ def _nuscenes(args) -> int:
         for k in KEYS:
             v = m.get(k)
             print(f"  {k:7s} {v:.4f}" if isinstance(v, float) else f"  {k:7s} {v}")
+    return 0
+
+
+def _kitti(args) -> int:
+    from blinr.datasets.kitti import read_kitti_sequence, read_label_file
+    from blinr.metrics.clear import evaluate_clear
+
+    try:
+        seq = read_kitti_sequence(args.root, args.seq)
+        res = read_label_file(args.results)
+        bad = [f for f in res if not 0 <= f < len(seq.frames)]
+        if bad:
+            raise ValueError(f"{args.results}: frame {bad[0]} is not a frame of sequence {args.seq}")
+        preds = [[(a.instance_id, a.box) for a in res.get(i, []) if a.label == args.class_name] for i in range(len(seq.frames))]
+        m = evaluate_clear(seq, preds, args.class_name)
+    except (OSError, ValueError) as exc:
+        print(f"blinr: error: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(m))
+    else:
+        print(
+            f"KITTI {args.seq}, class {args.class_name}: "
+            + ", ".join(f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {v}" for k, v in m.items())
+        )
     return 0
