@@ -20,7 +20,6 @@ def evaluate_clear(
     predictions: Seq[Seq[tuple[str, np.ndarray]]],
     class_name: str = "car",
     max_dist: float = 2.0,
-    min_score: float | None = None,
 ) -> dict[str, Any]:
     """``predictions[i]``: (track id, BOX7) of frame i's predicted boxes of ``class_name``."""
     import motmetrics as mm
