@@ -40,18 +40,19 @@ class TrainConfig:
     n_train: int = 4000
     seed_offset: int = 0
     seed: int = 0
-    steps: int = 12000
-    batch: int = 64
+    steps: int = 4000
+    batch: int = 48
     lr: float = 2e-3
-    n_pts: int = 256
+    n_pts: int = 128
     n_surface: int = 2048
-    beta_shape: float = 2e-3
-    beta_texture: float = 2e-3
-    chamfer_from: float = 0.7
+    beta_shape: float = 5e-4
+    beta_texture: float = 5e-4
+    chamfer_from: float = 0.85
     chamfer_batch: int = 8
     chamfer_weight: float = 20.0
     pca_cars: int = 1500
     ckpt_every: int = 500
+    log_every: int = 50
     threads: int = 1  # one intra-op thread: far faster than two on a shared, loaded 2-core machine
 
 
@@ -273,7 +274,7 @@ def train(
             opt.step()
             step += 1
             bar.update(1)
-            if step % 50 == 0 or step == cfg.steps:
+            if step % cfg.log_every == 0 or step == cfg.steps:
                 rec = dict(
                     step=step,
                     loss=loss.item(),

@@ -1,0 +1,221 @@
+"""Generative car prior: procedural cars, tet grid, DMTet, generator, training loop, export, CLI."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from blinr.prior.dmtet import MarchingTets
+from blinr.prior.procedural import BODY_TYPES, PAINT, SHAPE_PARAMS, generate_car, make_car
+from blinr.prior.tetgrid import kuhn_tet_grid
+
+
+# ----------------------------------------------------------------------------------------------- procedural
+def test_procedural_car_is_seeded_closed_and_canonical():
+    a, b = generate_car(3, resolution=0.06), generate_car(3, resolution=0.06)
+    assert np.array_equal(a.mesh.vertices, b.mesh.vertices) and a.params == b.params
+    for bt in BODY_TYPES:
+        car = generate_car(11, body_type=bt, resolution=0.06)
+        tm = trimesh.Trimesh(car.mesh.vertices, car.mesh.faces, process=False)
+        assert tm.is_watertight and tm.volume > 0, bt
+        lo, hi = car.mesh.vertices.min(0), car.mesh.vertices.max(0)
+        assert np.allclose((lo + hi) / 2, 0, atol=0.05), bt  # centred
+        L, W, H = car.size_lwh
+        assert L > W and L > H and 3.5 < L < 5.8 and 1.1 < H < 2.2, bt  # x forward along the length, z up
+        assert car.mesh.vertex_colors.shape == car.mesh.vertices.shape
+        assert set(np.unique(car.vertex_labels)) >= {0, 1, 2, 3}  # paint, glass, tyre, rim at least
+        nm = car.normalised_mesh()
+        assert abs(np.abs(nm.vertices).max() - 0.45) < 0.02
+    assert len(BODY_TYPES) >= 6 and len(SHAPE_PARAMS) >= 15
+
+
+def test_paint_distribution_dominated_by_neutrals():
+    cars = [make_car(s, resolution=None) for s in range(400)]
+    names = Counter(c.paint_name for c in cars)
+    neutral = sum(names[k] for k in ("white", "black", "grey", "silver")) / len(cars)
+    assert 0.6 < neutral < 0.9
+    assert len(names) >= 6
+    assert len({c.body_type for c in cars}) == len(BODY_TYPES)
+
+
+def test_procedural_sdf_matches_mesh():
+    car = generate_car(5, resolution=0.05)
+    d = car.sdf(car.mesh.vertices)
+    assert np.abs(d).max() < 0.05
+    assert car.sdf(np.zeros((1, 3)))[0] < 0 and car.sdf(np.array([[3.5, 0, 0]]))[0] > 0
+
+
+# ----------------------------------------------------------------------------------------------- tet grid, DMTet
+def test_kuhn_grid_counts_and_orientation():
+    g = kuhn_tet_grid((4, 3, 2), (0, 0, 0), (4, 3, 2))
+    assert len(g.verts) == 5 * 4 * 3 and len(g.tets) == 6 * 4 * 3 * 2
+    p = g.verts[g.tets].astype(np.float64)
+    vol = np.einsum("ij,ij->i", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), p[:, 3] - p[:, 0]) / 6
+    assert np.all(vol > 0) and np.isclose(vol.sum(), 24.0)
+    e = g.edges[g.tet_edges]  # (T, 6, 2) must be the tets' local edges
+    loc = np.sort(g.tets[:, [[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]]], axis=2)
+    assert np.array_equal(e, loc)
+
+
+def test_dmtet_sphere_closed_outward_and_differentiable():
+    g = kuhn_tet_grid((24, 24, 24), (-0.5,) * 3, (0.5,) * 3)
+    mt = MarchingTets(g)
+    v = torch.as_tensor(g.verts)
+    radius = torch.tensor([0.3, 0.2], requires_grad=True)
+    sdf = torch.stack([v.norm(dim=1) - radius[0], (v - 0.1).norm(dim=1) - radius[1]])
+    m = mt(v, sdf)
+    assert m.num_objects == 2 and set(m.face_object.tolist()) == {0, 1}
+    for i, r in enumerate((0.3, 0.2)):
+        vv, ff, _ = m.object_mesh(i)
+        tm = trimesh.Trimesh(vv.detach().numpy(), ff.numpy(), process=False)
+        assert tm.is_watertight
+        assert abs(tm.volume / (4 / 3 * np.pi * r**3) - 1) < 0.05  # positive: outward normals
+    m.verts.norm(dim=1).sum().backward()
+    assert radius.grad is not None and torch.all(radius.grad > 0)
+    empty = mt(v, torch.ones(1, len(v)))  # all outside: all-one-sign guard
+    assert len(empty.verts) == 0 and len(empty.faces) == 0
+    full = mt(v, -torch.ones(1, len(v)))
+    assert len(full.faces) == 0
+
+
+# ----------------------------------------------------------------------------------------------- generator
+@pytest.fixture(scope="module")
+def G():
+    from blinr.prior.generator import WEIGHTS_PATH, load_prior
+
+    if not WEIGHTS_PATH.exists():
+        pytest.skip("no shipped prior weights")
+    return load_prior("cpu")
+
+
+def test_api_and_differentiable(G):
+    zs = torch.full((3, G.config["z_dim"]), -0.1)
+    w_s = G.truncate(G.map_shape(zs), psi=0.7)
+    w_t = G.truncate(G.map_texture(torch.full((3, G.config["z_dim"]), 0.1)), psi=0.7)
+    assert w_s.shape == (3, G.ws_dim) and w_t.shape == (3, G.wt_dim)
+    assert G.w_avg_shape.shape == (G.ws_dim,) and G.w_avg_texture.shape == (G.wt_dim,)
+    w_s, w_t = w_s.clone().requires_grad_(True), w_t.clone().requires_grad_(True)
+    m = G.generate(w_s, w_t)
+    assert m.verts.shape[1] == 3 and m.faces.shape[1] == 3 and m.colors.shape == m.verts.shape
+    assert len(m.vert_object) == len(m.verts) and len(m.face_object) == len(m.faces)
+    assert set(m.face_object.tolist()) == {0, 1, 2}
+    assert torch.all(m.face_object == m.vert_object[m.faces[:, 0]])
+    assert float(m.colors.detach().min()) >= 0 and float(m.colors.detach().max()) <= 1
+    assert float(m.verts.detach().abs().max()) <= 0.55
+    (m.verts.square().sum() + m.colors.sum()).backward()
+    assert w_s.grad.abs().sum() > 0 and w_t.grad.abs().sum() > 0
+
+
+def test_texture_latent_does_not_move_geometry(G):
+    g = torch.Generator().manual_seed(4)
+    w_s, w_t = G.sample_w(3, generator=g)
+    _, w_t2 = G.sample_w(3, generator=g)
+    a, b = G.generate(w_s, w_t), G.generate(w_s, w_t2)
+    assert torch.equal(a.verts, b.verts) and torch.equal(a.faces, b.faces)
+    assert not torch.allclose(a.colors, b.colors)
+
+
+def test_shape_latent_keeps_paint_colour(G):
+    g = torch.Generator().manual_seed(5)
+    w_s, w_t = G.sample_w(4, generator=g)
+    w_t = w_t[:1].repeat(4, 1)  # one texture, four shapes
+    with torch.no_grad():
+        m = G.generate(w_s, w_t)
+        paint = G.palette(w_t)[0, PAINT]
+        for i in range(4):
+            v, _, c = m.object_mesh(i)
+            part = G.part_logits(v, torch.zeros(len(v), dtype=torch.long), w_s[i : i + 1]).argmax(1)
+            assert (part == PAINT).float().mean() > 0.3
+            med = c[part == PAINT].median(0).values
+            assert torch.allclose(med, paint, atol=0.03), (i, med, paint)
+
+
+def test_random_samples_closed_fast(G):
+    g = torch.Generator().manual_seed(123)
+    w_s, w_t = G.sample_w(50, generator=g)
+    with torch.no_grad():
+        m = G.geometry(w_s)
+    ok = 0
+    for i in range(50):
+        v, f, _ = m.object_mesh(i)
+        ok += len(f) > 0 and trimesh.Trimesh(v.numpy(), f.numpy(), process=False).is_watertight
+    assert ok >= 49
+
+
+def test_heldout_fit_small(G):
+    from blinr.prior.evaluate import fit_latents, heldout_cars, mesh_metrics
+
+    cars = heldout_cars(3, resolution=0.05)
+    w_s, w_t = fit_latents(G, cars, steps=80, chamfer_steps=10)
+    r = mesh_metrics(G, w_s, w_t, cars, n_samples=4000)
+    assert np.median(r["chamfer_pct"]) <= 2.0
+    assert r["colour_err"].mean() <= 0.06
+    assert r["closed"].all()
+
+
+def test_export_textured_mesh_glb_obj(G, tmp_path):
+    from blinr.io import OutputExistsError
+    from blinr.mesh import TexturedMesh
+    from blinr.prior.export import to_textured_mesh, write_glb, write_obj
+
+    g = torch.Generator().manual_seed(1)
+    w_s, w_t = G.sample_w(2, generator=g)
+    tm = to_textured_mesh(G, w_s[0], w_t[0], texture_size=128)
+    assert isinstance(tm, TexturedMesh) and tm.uvs is not None and tm.texture.shape == (128, 128, 3)
+    assert tm.uvs.min() >= 0 and tm.uvs.max() <= 1
+    assert (tm.texture.reshape(-1, 3).std(0) > 5).any()  # baked, not flat
+    write_glb(tm, tmp_path / "a.glb")
+    write_obj(tm, tmp_path / "a.obj")
+    write_obj(to_textured_mesh(G, w_s[1], w_t[1], texture_size=64), tmp_path / "b.obj")
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == ["a.glb", "a.mtl", "a.obj", "a.png", "b.mtl", "b.obj", "b.png"]
+    assert "mtllib a.mtl" in (tmp_path / "a.obj").read_text() and "b.png" in (tmp_path / "b.mtl").read_text()
+    loaded = trimesh.load(tmp_path / "a.obj", process=False)
+    assert len(loaded.faces) == len(tm.faces) and loaded.visual.kind == "texture"
+    with pytest.raises(OutputExistsError):
+        write_glb(tm, tmp_path / "a.glb")
+
+
+# ----------------------------------------------------------------------------------------------- training, CLI
+def test_training_loop_learns_and_resumes(tmp_path):
+    from blinr.prior.train import TrainConfig, train
+
+    cfg = TrainConfig(n_train=24, steps=40, batch=8, n_pts=64, n_surface=256, chamfer_from=0.9, chamfer_batch=2,
+                      pca_cars=24, ckpt_every=20, log_every=5, lr=3e-3)
+    train(tmp_path, cfg, progress=False)
+    recs = [json.loads(line) for line in (tmp_path / "train_log.jsonl").read_text().splitlines()]
+    first, last = recs[0], [r for r in recs if r["chamfer"] == 0][-1]
+    assert last["sdf"] < first["sdf"] and last["seg"] < first["seg"]
+    assert (tmp_path / "prior.pt").exists() and (tmp_path / "checkpoint.pt").exists()
+    ck = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    assert ck["step"] == 40
+    cfg.steps = 45
+    G = train(tmp_path, cfg, progress=False, weights_out=tmp_path / "prior2.pt")  # resumes at 40
+    assert G.meta["steps_done"] == 45
+
+
+def test_cli_dataset(tmp_path):
+    from blinr.cli import main
+
+    assert main(["prior", "dataset", "--n", "2", "--seed", "7", "--out", str(tmp_path), "--resolution", "0.08"]) == 0
+    index = json.loads((tmp_path / "cars.json").read_text())
+    assert [c["seed"] for c in index["cars"]] == [7, 8] and "params" in index["cars"][0]
+    loaded = trimesh.load(tmp_path / "car_00000007.glb", force="mesh")
+    assert loaded.is_watertight
+    assert main(["prior", "dataset", "--n", "2", "--seed", "7", "--out", str(tmp_path), "--resolution", "0.08"]) == 1
+
+
+def test_cli_sample(G, tmp_path):
+    from blinr.cli import main
+
+    out = tmp_path / "s.png"
+    assert main(["prior", "sample", "--n", "4", "--out", str(out), "--steps", "3", "--size", "64"]) == 0
+    from PIL import Image
+
+    assert Image.open(out).size == (128, 128) and Image.open(tmp_path / "s_interp.png").size == (192, 64)
+    assert main(["prior", "sample", "--n", "4", "--out", str(out), "--size", "64"]) == 1
