@@ -1,7 +1,7 @@
 """Generative car prior: speed, mesh size, held-out reconstruction, closedness of random samples.
 
 - gen_b8_ms: generate 8 textured meshes (random truncated latents) and back-propagate a loss to
-  (w_S, w_T); median over repeats, default torch threads.
+  (w_S, w_T); median over repeats; measured with 1 and 2 torch threads, the faster one reported.
 - faces_mean / closed_frac: over N random samples (z ~ N(0, I), psi 0.7); closed = non-empty and
   watertight.
 - chamfer_heldout_pct / colour_err_heldout: procedural cars with held-out seeds (>= 10_000_000,
@@ -47,18 +47,25 @@ def main(argv=None) -> int:
     wpath = Path(args.weights) if args.weights else WEIGHTS_PATH
     G = load_prior("cpu", wpath)
 
-    # speed: 8 textured meshes + backward to the latents
+    # speed: 8 textured meshes + backward to the latents, with 1 and 2 intra-op threads (on a shared
+    # 2-core machine one thread is often faster); the faster setting is reported and used below
     g = torch.Generator().manual_seed(0)
     w_s0, w_t0 = G.sample_w(8, generator=g)
-    times = []
-    for _ in range(reps + 2):
-        w_s, w_t = w_s0.clone().requires_grad_(True), w_t0.clone().requires_grad_(True)
-        t = time.perf_counter()
-        m = G.generate(w_s, w_t)
-        loss = m.verts.square().mean() + m.colors.mean()
-        loss.backward()
-        times.append(time.perf_counter() - t)
-    gen_ms = float(np.median(times[2:]) * 1000)
+    by_threads = {}
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        times = []
+        for _ in range(reps + 2):
+            w_s, w_t = w_s0.clone().requires_grad_(True), w_t0.clone().requires_grad_(True)
+            t = time.perf_counter()
+            m = G.generate(w_s, w_t)
+            loss = m.verts.square().mean() + m.colors.mean()
+            loss.backward()
+            times.append(time.perf_counter() - t)
+        by_threads[threads] = float(np.median(times[2:]) * 1000)
+    best_threads = min(by_threads, key=by_threads.get)
+    gen_ms = by_threads[best_threads]
+    torch.set_num_threads(best_threads)
 
     # random samples: closed, faces
     t0 = time.time()
@@ -86,7 +93,9 @@ def main(argv=None) -> int:
         "benchmark": "prior",
         "quick": bool(args.quick),
         "gen_b8_ms": round(gen_ms, 1),
-        "torch_threads": torch.get_num_threads(),
+        "gen_b8_ms_1thread": round(by_threads[1], 1),
+        "gen_b8_ms_2threads": round(by_threads[2], 1),
+        "torch_threads": best_threads,
         "faces_mean": round(float(np.mean(faces)), 1),
         "closed_frac": round(float(np.mean(closed)), 4),
         "n_samples": n_samp,
@@ -100,8 +109,12 @@ def main(argv=None) -> int:
         "samples_s": round(samples_s, 1),
     }
     res["targets_met"] = bool(
-        res["gen_b8_ms"] <= 120 and res["chamfer_heldout_pct"] <= 2.0 and res["colour_err_heldout"] <= 0.05
-        and res["closed_frac"] >= 0.99 and res["weights_mb"] <= 20 and (res["train_minutes"] or 1e9) <= 90
+        res["gen_b8_ms"] <= 120
+        and res["chamfer_heldout_pct"] <= 2.0
+        and res["colour_err_heldout"] <= 0.05
+        and res["closed_frac"] >= 0.99
+        and res["weights_mb"] <= 20
+        and (res["train_minutes"] or 1e9) <= 90
     )
     print(json.dumps(res))
     return 0

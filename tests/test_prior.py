@@ -185,8 +185,19 @@ def test_export_textured_mesh_glb_obj(G, tmp_path):
 def test_training_loop_learns_and_resumes(tmp_path):
     from blinr.prior.train import TrainConfig, train
 
-    cfg = TrainConfig(n_train=24, steps=40, batch=8, n_pts=64, n_surface=256, chamfer_from=0.9, chamfer_batch=2,
-                      pca_cars=24, ckpt_every=20, log_every=5, lr=3e-3)
+    cfg = TrainConfig(
+        n_train=24,
+        steps=40,
+        batch=8,
+        n_pts=64,
+        n_surface=256,
+        chamfer_from=0.9,
+        chamfer_batch=2,
+        pca_cars=24,
+        ckpt_every=20,
+        log_every=5,
+        lr=3e-3,
+    )
     train(tmp_path, cfg, progress=False)
     recs = [json.loads(line) for line in (tmp_path / "train_log.jsonl").read_text().splitlines()]
     first, last = recs[0], [r for r in recs if r["chamfer"] == 0][-1]
@@ -219,3 +230,22 @@ def test_cli_sample(G, tmp_path):
 
     assert Image.open(out).size == (128, 128) and Image.open(tmp_path / "s_interp.png").size == (192, 64)
     assert main(["prior", "sample", "--n", "4", "--out", str(out), "--size", "64"]) == 1
+
+
+def test_latent_sampler_matches_seeded_sampler():
+    from blinr.prior.procedural import SHAPE_LATENT_DIM, TEXTURE_LATENT_DIM, car_from_latent
+
+    assert SHAPE_LATENT_DIM <= 32 and TEXTURE_LATENT_DIM <= 32
+    rng = np.random.default_rng(0)
+    a = [car_from_latent(rng.standard_normal(32), rng.standard_normal(32)) for _ in range(600)]
+    b = [make_car(s, resolution=None) for s in range(600)]
+    for key in ("length", "height", "wheel_radius"):
+        va, vb = np.array([c.params[key] for c in a]), np.array([c.params[key] for c in b])
+        assert abs(va.mean() - vb.mean()) < 0.1 * vb.std() + 1e-3, key
+    ta, tb = Counter(c.body_type for c in a), Counter(c.body_type for c in b)
+    assert all(abs(ta[t] - tb[t]) < 60 for t in BODY_TYPES)
+    pa, pb = Counter(c.paint_name for c in a), Counter(c.paint_name for c in b)
+    assert abs(pa["white"] - pb["white"]) < 50
+    z = np.zeros(32)
+    c1, c2 = car_from_latent(z, z, resolution=0.08), car_from_latent(z, z, resolution=0.08)
+    assert np.array_equal(c1.mesh.vertices, c2.mesh.vertices)

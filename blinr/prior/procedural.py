@@ -142,86 +142,153 @@ def sample_paint(rng: np.random.Generator) -> tuple[str, np.ndarray]:
     return name, rgb.astype(np.float32)
 
 
+BASE_RANGES = {  # continuous parameters shared by all body types (length/width/height come from _TYPE_SPECS)
+    "wheelbase_frac": (0.57, 0.63),
+    "front_overhang_frac": (0.42, 0.56),
+    "wheel_radius": (0.30, 0.35),
+    "tyre_width": (0.19, 0.26),
+    "track_inset": (0.02, 0.06),
+    "ground_clearance": (0.13, 0.19),
+    "belt_frac": (0.52, 0.60),  # beltline height / height
+    "nose_frac": (0.40, 0.50),  # hood front height / height
+    "hood_len_frac": (0.22, 0.30),  # windshield base from the front / length
+    "windshield_run": (0.55, 0.85),  # horizontal run of the windshield (metres)
+    "roof_len_frac": (0.26, 0.34),
+    "rear_window_run": (0.45, 0.75),
+    "deck_frac": (0.56, 0.63),  # rear deck height / height
+    "tail_frac": (0.50, 0.58),  # tail (top of rear bumper) height / height
+    "corner_radius": (0.05, 0.11),
+    "cabin_taper": (0.08, 0.18),
+    "rim_frac": (0.55, 0.72),
+    "light_height": (0.08, 0.14),
+}
+TYPE_RANGES = {  # per body type overrides, drawn after the base parameters (in this order)
+    "sedan": {},
+    "hatchback": {
+        "hood_len_frac": (0.20, 0.26),
+        "roof_len_frac": (0.34, 0.42),
+        "rear_window_run": (0.25, 0.45),
+        "wheelbase_frac": (0.60, 0.66),
+    },
+    "suv": {
+        "wheel_radius": (0.34, 0.40),
+        "ground_clearance": (0.19, 0.25),
+        "belt_frac": (0.55, 0.62),
+        "nose_frac": (0.48, 0.56),
+        "roof_len_frac": (0.40, 0.48),
+        "rear_window_run": (0.10, 0.25),
+        "windshield_run": (0.50, 0.70),
+    },
+    "van": {
+        "hood_len_frac": (0.10, 0.16),
+        "windshield_run": (0.55, 0.80),
+        "roof_len_frac": (0.58, 0.66),
+        "rear_window_run": (0.04, 0.12),
+        "belt_frac": (0.48, 0.55),
+        "nose_frac": (0.40, 0.48),
+        "wheel_radius": (0.31, 0.36),
+        "wheelbase_frac": (0.58, 0.64),
+    },
+    "pickup": {
+        "wheel_radius": (0.36, 0.41),
+        "ground_clearance": (0.21, 0.27),
+        "hood_len_frac": (0.24, 0.30),
+        "roof_len_frac": (0.16, 0.22),
+        "windshield_run": (0.50, 0.70),
+        "rear_window_run": (0.04, 0.10),
+        "belt_frac": (0.56, 0.62),
+        "nose_frac": (0.52, 0.58),
+        "bed_depth": (0.35, 0.50),
+    },
+    "wagon": {"roof_len_frac": (0.44, 0.52), "rear_window_run": (0.12, 0.25)},
+    "coupe": {
+        "hood_len_frac": (0.27, 0.34),
+        "windshield_run": (0.80, 1.05),
+        "roof_len_frac": (0.16, 0.22),
+        "rear_window_run": (0.80, 1.10),
+        "belt_frac": (0.55, 0.62),
+        "deck_frac": (0.58, 0.64),
+        "cabin_taper": (0.14, 0.24),
+    },
+}
+
+
+def param_range(body_type: str, key: str) -> tuple[float, float]:
+    """The uniform range of a continuous shape parameter for a body type ((0, 0) if unused)."""
+    spec = _TYPE_SPECS[body_type]
+    if key in ("length", "width", "height"):
+        return spec[key[0].upper()]
+    if key in TYPE_RANGES[body_type]:
+        return TYPE_RANGES[body_type][key]
+    return BASE_RANGES.get(key, (0.0, 0.0))
+
+
 def sample_params(rng: np.random.Generator, body_type: str | None = None) -> tuple[str, dict]:
     """Draw a body type (or use the given one) and its continuous shape parameters."""
     if body_type is None:
         body_type = _pick(rng, list(_TYPE_SPECS), [s["p"] for s in _TYPE_SPECS.values()])
     spec = _TYPE_SPECS[body_type]
-    u = rng.uniform
-    p = {
-        "length": u(*spec["L"]),
-        "width": u(*spec["W"]),
-        "height": u(*spec["H"]),
-        "wheelbase_frac": u(0.57, 0.63),
-        "front_overhang_frac": u(0.42, 0.56),
-        "wheel_radius": u(0.30, 0.35),
-        "tyre_width": u(0.19, 0.26),
-        "track_inset": u(0.02, 0.06),
-        "ground_clearance": u(0.13, 0.19),
-        "belt_frac": u(0.52, 0.60),  # beltline height / height
-        "nose_frac": u(0.40, 0.50),  # hood front height / height
-        "hood_len_frac": u(0.22, 0.30),  # windshield base from the front / length
-        "windshield_run": u(0.55, 0.85),  # horizontal run of the windshield (metres)
-        "roof_len_frac": u(0.26, 0.34),
-        "rear_window_run": u(0.45, 0.75),
-        "deck_frac": u(0.56, 0.63),  # rear deck height / height
-        "tail_frac": u(0.50, 0.58),  # tail (top of rear bumper) height / height
-        "corner_radius": u(0.05, 0.11),
-        "cabin_taper": u(0.08, 0.18),
-        "rim_frac": u(0.55, 0.72),
-        "light_height": u(0.08, 0.14),
-        "bed_depth": 0.0,
-    }
-    if body_type == "hatchback":
-        p.update(
-            hood_len_frac=u(0.20, 0.26), roof_len_frac=u(0.34, 0.42), rear_window_run=u(0.25, 0.45), wheelbase_frac=u(0.60, 0.66)
-        )
-    elif body_type == "suv":
-        p.update(
-            wheel_radius=u(0.34, 0.40),
-            ground_clearance=u(0.19, 0.25),
-            belt_frac=u(0.55, 0.62),
-            nose_frac=u(0.48, 0.56),
-            roof_len_frac=u(0.40, 0.48),
-            rear_window_run=u(0.10, 0.25),
-            windshield_run=u(0.50, 0.70),
-        )
-    elif body_type == "van":
-        p.update(
-            hood_len_frac=u(0.10, 0.16),
-            windshield_run=u(0.55, 0.80),
-            roof_len_frac=u(0.58, 0.66),
-            rear_window_run=u(0.04, 0.12),
-            belt_frac=u(0.48, 0.55),
-            nose_frac=u(0.40, 0.48),
-            wheel_radius=u(0.31, 0.36),
-            wheelbase_frac=u(0.58, 0.64),
-        )
-    elif body_type == "pickup":
-        p.update(
-            wheel_radius=u(0.36, 0.41),
-            ground_clearance=u(0.21, 0.27),
-            hood_len_frac=u(0.24, 0.30),
-            roof_len_frac=u(0.16, 0.22),
-            windshield_run=u(0.50, 0.70),
-            rear_window_run=u(0.04, 0.10),
-            belt_frac=u(0.56, 0.62),
-            nose_frac=u(0.52, 0.58),
-            bed_depth=u(0.35, 0.50),
-        )
-    elif body_type == "wagon":
-        p.update(roof_len_frac=u(0.44, 0.52), rear_window_run=u(0.12, 0.25))
-    elif body_type == "coupe":
-        p.update(
-            hood_len_frac=u(0.27, 0.34),
-            windshield_run=u(0.80, 1.05),
-            roof_len_frac=u(0.16, 0.22),
-            rear_window_run=u(0.80, 1.10),
-            belt_frac=u(0.55, 0.62),
-            deck_frac=u(0.58, 0.64),
-            cabin_taper=u(0.14, 0.24),
-        )
+    p = {"length": rng.uniform(*spec["L"]), "width": rng.uniform(*spec["W"]), "height": rng.uniform(*spec["H"])}
+    p.update({k: rng.uniform(*r) for k, r in BASE_RANGES.items()})
+    p["bed_depth"] = 0.0
+    p.update({k: rng.uniform(*r) for k, r in TYPE_RANGES[body_type].items()})
     return body_type, {k: float(v) for k, v in p.items()}
+
+
+# ------------------------------------------------------------------------- latent-driven sampler (prior training)
+SHAPE_LATENT_DIM = 1 + len(SHAPE_PARAMS)  # body type, then one dimension per continuous parameter
+TEXTURE_LATENT_DIM = 17
+
+
+def _phi(z):
+    from scipy.special import ndtr
+
+    return np.clip(ndtr(np.asarray(z, dtype=np.float64)), 1e-9, 1 - 1e-9)
+
+
+def params_from_latent(z: np.ndarray) -> tuple[str, dict]:
+    """Shape parameters from a standard-normal vector (first ``SHAPE_LATENT_DIM`` entries used).
+
+    z ~ N(0, I) gives exactly the distribution of ``sample_params``: the body type from Phi(z_0)
+    against the cumulative type probabilities, each parameter ``lo + (hi - lo) * Phi(z_k)``."""
+    u = _phi(np.asarray(z)[:SHAPE_LATENT_DIM])
+    types = list(_TYPE_SPECS)
+    probs = np.array([_TYPE_SPECS[t]["p"] for t in types])
+    cdf = np.cumsum(probs / probs.sum())
+    body_type = types[int(min(np.searchsorted(cdf, u[0], side="right"), len(types) - 1))]
+    p = {}
+    for i, k in enumerate(SHAPE_PARAMS):
+        lo, hi = param_range(body_type, k)
+        p[k] = float(lo + (hi - lo) * u[1 + i])
+    return body_type, p
+
+
+def palette_from_latent(z: np.ndarray) -> tuple[str, np.ndarray]:
+    """Paint name and part palette from a standard-normal vector (first ``TEXTURE_LATENT_DIM`` used);
+    z ~ N(0, I) gives exactly the distribution of ``sample_paint`` / ``_palette``."""
+    z = np.asarray(z, dtype=np.float64)[:TEXTURE_LATENT_DIM]
+    probs = np.array([c[1] for c in PAINT_COLOURS])
+    cdf = np.cumsum(probs / probs.sum())
+    k = int(min(np.searchsorted(cdf, _phi(z[0]), side="right"), len(PAINT_COLOURS) - 1))
+    name, _, base, jit = PAINT_COLOURS[k]
+    pal = np.zeros((len(PARTS), 3), np.float32)
+    pal[PAINT] = np.clip(np.asarray(base) + jit * z[1:4] + 0.5 * jit * z[4], 0, 1)
+    pal[GLASS] = np.clip(np.array([0.07, 0.09, 0.11]) + 0.015 * z[5:8], 0, 1)
+    pal[TYRE] = np.clip(0.05 + 0.01 * z[8], 0, 1)
+    rim_cdf = np.cumsum([0.6, 0.25, 0.15])
+    rim_kind = int(min(np.searchsorted(rim_cdf, _phi(z[9]), side="right"), 2))
+    pal[RIM] = [(0.72, 0.72, 0.74), (0.18, 0.18, 0.19), (0.45, 0.45, 0.47)][rim_kind]
+    pal[HEADLIGHT] = np.clip(np.array([0.90, 0.90, 0.86]) + 0.02 * z[10:13], 0, 1)
+    pal[TAILLIGHT] = np.clip(np.array([0.70, 0.06, 0.05]) + 0.03 * z[13:16], 0, 1)
+    pal[TRIM] = np.clip(0.10 + 0.015 * z[16], 0, 1)
+    return name, pal
+
+
+def car_from_latent(z_shape: np.ndarray, z_texture: np.ndarray, resolution: float | None = None, seed: int = -1) -> ProceduralCar:
+    """A procedural car driven by standard-normal vectors (same distribution as ``make_car``)."""
+    body_type, params = params_from_latent(z_shape)
+    paint_name, palette = palette_from_latent(z_texture)
+    return _assemble(seed, body_type, params, paint_name, palette, resolution)
 
 
 def _geometry(body_type: str, p: dict) -> dict:
@@ -445,6 +512,11 @@ def make_car(seed: int, body_type: str | None = None, resolution: float | None =
     body_type, params = sample_params(rng, body_type)
     paint_name, paint = sample_paint(rng)
     palette = _palette(rng, paint)
+    return _assemble(seed, body_type, params, paint_name, palette, resolution)
+
+
+def _assemble(seed, body_type, params, paint_name, palette, resolution) -> ProceduralCar:
+    paint = palette[PAINT]
     g = _geometry(body_type, params)
     size = (g["L"], g["W"], g["H"])
     car = ProceduralCar(

@@ -10,8 +10,16 @@ import torch
 
 
 @torch.no_grad()
-def render_objects(G, w_s: torch.Tensor, w_t: torch.Tensor, size: int = 192, azimuth_deg: float = 35.0,
-                   elevation_deg: float = 18.0, distance: float = 2.2, background=(1.0, 1.0, 1.0)) -> np.ndarray:
+def render_objects(
+    G,
+    w_s: torch.Tensor,
+    w_t: torch.Tensor,
+    size: int = 192,
+    azimuth_deg: float = 35.0,
+    elevation_deg: float = 18.0,
+    distance: float = 2.2,
+    background=(1.0, 1.0, 1.0),
+) -> np.ndarray:
     """One image (N, size, size, 3) float in [0, 1] per car, Lambert-shaded, three-quarter front view."""
     import diffrender as dr
 

@@ -1,17 +1,21 @@
 """Training of the generator G on procedural cars only (``blinr prior train``).
 
-Recipe (a VAE over the procedural parameters, decoded by G):
-1. Data: ``n_train`` procedural cars (seeds ``seed_offset .. seed_offset + n_train - 1``; held-out
-   seeds start at ``HELDOUT_SEED``). Per car: the exact SDF at the tet-grid vertices (normalised
-   frame, truncated at ``trunc``), and surface points with part labels and colours from the zero
-   crossings of the SDF on a 1.5x finer tet grid.
+Recipe (a generator with a known latent; no adversary, no encoder):
+1. Data: ``n_train`` procedural cars. Car i draws z_S, z_T ~ N(0, I) (32-d each) from
+   ``default_rng(seed_offset + i)`` and is built by ``procedural.car_from_latent``, which turns the
+   standard-normal vectors into procedural parameters with exactly the distribution of
+   ``procedural.make_car`` (body type and paint colour from Phi(z) against their cumulative
+   probabilities, each shape parameter ``lo + (hi - lo) * Phi(z_k)``, colour jitters = z). The unused
+   latent dimensions are noise G learns to ignore. Held-out cars are ``make_car(seed)`` with seeds
+   >= ``HELDOUT_SEED`` (the other sampler; never seen). Per car: the exact SDF at the tet-grid
+   vertices (normalised frame, truncated at ``trunc``) and surface points with part labels from the
+   zero crossings of the SDF on a 1.5x finer tet grid.
 2. The SDF basis is initialised from a PCA of the training SDFs.
-3. Encoders (training only) map the shape parameters (body type one-hot + continuous params) and the
-   part palette to Gaussians over z_S and z_T; ``w = mapping(z)``; G decodes. Losses: truncated L1 on
-   the grid SDF, part cross-entropy and colour L1 at surface points, palette L1, KL to N(0, I) (so
-   z ~ N(0, I) gives cars), and from ``chamfer_from`` of the steps on, a Chamfer loss between the
-   DMTet surface and the surface points that also trains the bounded deformation.
-Checkpoints every ``ckpt_every`` steps (and on Ctrl-C); rerunning resumes.
+3. ``w = mapping(z)``; G decodes. Losses: truncated L1 on the grid SDF (near-surface vertices x5),
+   part cross-entropy and colour L1 at surface points, palette L1, and from ``chamfer_from`` of the
+   steps on, a Chamfer loss between the DMTet surface and the surface points, which also trains the
+   bounded deformation. So z ~ N(0, I) maps to the procedural car distribution by construction.
+Checkpoints every ``ckpt_every`` steps (and on Ctrl-C); rerunning the same command resumes.
 """
 
 from __future__ import annotations
@@ -27,8 +31,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from blinr.prior.generator import Generator, mlp, save_weights
-from blinr.prior.procedural import PARTS, SHAPE_PARAMS, make_car
+from blinr.prior.generator import Generator, save_weights
+from blinr.prior.procedural import PARTS, SHAPE_PARAMS, car_from_latent
 from blinr.prior.tetgrid import kuhn_tet_grid
 
 log = logging.getLogger(__name__)
@@ -45,8 +49,6 @@ class TrainConfig:
     lr: float = 2e-3
     n_pts: int = 128
     n_surface: int = 2048
-    beta_shape: float = 5e-4
-    beta_texture: float = 5e-4
     chamfer_from: float = 0.85
     chamfer_batch: int = 8
     chamfer_weight: float = 20.0
@@ -56,15 +58,20 @@ class TrainConfig:
     threads: int = 1  # one intra-op thread: far faster than two on a shared, loaded 2-core machine
 
 
-def car_targets(seed: int, grid_verts: np.ndarray, fine, mt_fine, trunc: float, n_surface: int, rng: np.random.Generator):
-    """(sdf at grid verts, surface points, labels, shape vector, palette) of one procedural car."""
-    car = make_car(seed, resolution=None)
+def training_latents(index: int, z_dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """(z_S, z_T) of training car ``index`` (drawn from ``default_rng(index)``)."""
+    rng = np.random.default_rng(int(index))
+    return rng.standard_normal(z_dim).astype(np.float32), rng.standard_normal(z_dim).astype(np.float32)
+
+
+def car_targets(car, grid_verts: np.ndarray, fine, mt_fine, trunc: float, n_surface: int, rng: np.random.Generator):
+    """(sdf at grid verts, surface points, labels, palette) of one procedural car."""
     sdf = np.clip(car.sdf(grid_verts, normalised=True), -trunc, trunc).astype(np.float32)
     fs = torch.as_tensor(car.sdf(fine.verts, normalised=True), dtype=torch.float32)[None]
     pts = mt_fine(torch.as_tensor(fine.verts), fs).verts.numpy()
     pts = pts[rng.choice(len(pts), n_surface, replace=len(pts) < n_surface)]
     labels = car.labels_at(pts, normalised=True)
-    return sdf, pts.astype(np.float32), labels.astype(np.int8), car.shape_vector(), car.palette.astype(np.float32)
+    return sdf, pts.astype(np.float32), labels.astype(np.int8), car.palette.astype(np.float32)
 
 
 def build_data(cfg: TrainConfig, G: Generator, cache: Path | None = None, progress: bool = True) -> dict:
@@ -81,12 +88,16 @@ def build_data(cfg: TrainConfig, G: Generator, cache: Path | None = None, progre
     mt_fine = MarchingTets(fine)
     gv = G.grid_verts.cpu().numpy()
     rng = np.random.default_rng(cfg.seed + 7)
-    out = {k: [] for k in ("sdf", "pts", "labels", "shape", "palette")}
+    t0 = time.time()
+    out = {k: [] for k in ("sdf", "pts", "labels", "palette", "zs", "zt")}
     seeds = range(cfg.seed_offset, cfg.seed_offset + cfg.n_train)
     for s in tqdm(seeds, desc="procedural cars", disable=not progress, mininterval=2.0):
-        for k, v in zip(out, car_targets(s, gv, fine, mt_fine, c["trunc"], cfg.n_surface, rng), strict=True):
+        zs, zt = training_latents(s, c["z_dim"])
+        car = car_from_latent(zs, zt, seed=s)
+        for k, v in zip(out, car_targets(car, gv, fine, mt_fine, c["trunc"], cfg.n_surface, rng) + (zs, zt), strict=True):
             out[k].append(v)
     d = {k: np.stack(v) for k, v in out.items()}
+    d["build_minutes"] = np.array((time.time() - t0) / 60)
     d["sdf"] = d["sdf"].astype(np.float16)
     d["pts"] = d["pts"].astype(np.float16)
     if cache is not None:
@@ -95,29 +106,6 @@ def build_data(cfg: TrainConfig, G: Generator, cache: Path | None = None, progre
         np.savez(tmp, **d)
         tmp.replace(cache)
     return d
-
-
-class Encoders(nn.Module):
-    """Training-only amortised posteriors q(z_S | shape params), q(z_T | palette)."""
-
-    def __init__(self, shape_dim: int, tex_dim: int, z_dim: int):
-        super().__init__()
-        self.shape = mlp([shape_dim, 256, 256, 2 * z_dim])
-        self.texture = mlp([tex_dim, 128, 128, 2 * z_dim])
-        self.register_buffer("shape_mean", torch.zeros(shape_dim))
-        self.register_buffer("shape_std", torch.ones(shape_dim))
-
-    def encode_shape(self, x):
-        mu, lv = self.shape((x - self.shape_mean) / self.shape_std).chunk(2, -1)
-        return mu, lv.clamp(-10, 4)
-
-    def encode_texture(self, pal):
-        mu, lv = self.texture(pal.flatten(1) * 2 - 1).chunk(2, -1)
-        return mu, lv.clamp(-10, 4)
-
-
-def _kl(mu, lv):
-    return (-0.5 * (1 + lv - mu.square() - lv.exp()).sum(-1)).mean()
 
 
 def pca_init(G: Generator, sdf: np.ndarray, n: int, seed: int) -> None:
@@ -172,12 +160,9 @@ def train(
         torch.set_num_threads(cfg.threads)
     G = Generator().to(device)
     t_start = time.time()
-    data = build_data(cfg, G, out / f"data_{cfg.n_train}_{cfg.seed_offset}.npz", progress)
-    data_minutes = (time.time() - t_start) / 60
-    enc = Encoders(data["shape"].shape[1], len(PARTS) * 3, G.config["z_dim"]).to(device)
-    enc.shape_mean.copy_(torch.as_tensor(data["shape"].mean(0)))
-    enc.shape_std.copy_(torch.as_tensor(data["shape"].std(0) + 1e-3))
-    params = list(G.parameters()) + list(enc.parameters())
+    data = build_data(cfg, G, out / f"data_latent_{cfg.n_train}_{cfg.seed_offset}.npz", progress)
+    data_minutes = max(float(data["build_minutes"]), (time.time() - t_start) / 60)
+    params = list(G.parameters())
     opt = torch.optim.Adam(params, lr=cfg.lr)
     ckpt_path = out / "checkpoint.pt"
     step, elapsed = 0, 0.0
@@ -185,7 +170,6 @@ def train(
     if resume and ckpt_path.exists():
         ck = torch.load(ckpt_path, map_location=device, weights_only=False)
         G.load_state_dict(ck["G"])
-        enc.load_state_dict(ck["enc"])
         opt.load_state_dict(ck["opt"])
         step, elapsed = ck["step"], ck.get("elapsed", 0.0)
         rng.bit_generator.state = ck["rng"]
@@ -203,7 +187,6 @@ def train(
         torch.save(
             {
                 "G": G.state_dict(),
-                "enc": enc.state_dict(),
                 "opt": opt.state_dict(),
                 "step": step,
                 "elapsed": elapsed + time.time() - t0,
@@ -218,7 +201,8 @@ def train(
     sdf_all = torch.as_tensor(data["sdf"])
     pts_all = torch.as_tensor(data["pts"])
     lab_all = torch.as_tensor(data["labels"].astype(np.int64))
-    shape_all = torch.as_tensor(data["shape"])
+    zs_all = torch.as_tensor(data["zs"])
+    zt_all = torch.as_tensor(data["zt"])
     pal_all = torch.as_tensor(data["palette"])
     trunc = G.config["trunc"]
     cell = float(G.grid.cell_size.min())
@@ -237,11 +221,7 @@ def train(
                 gparam["lr"] = lr
             idx = torch.as_tensor(rng.choice(len(sdf_all), cfg.batch, replace=False))
             B = len(idx)
-            mu_s, lv_s = enc.encode_shape(shape_all[idx].to(device))
-            mu_t, lv_t = enc.encode_texture(pal_all[idx].to(device))
-            z_s = mu_s + torch.randn_like(mu_s) * (0.5 * lv_s).exp()
-            z_t = mu_t + torch.randn_like(mu_t) * (0.5 * lv_t).exp()
-            w_s, w_t = G.map_shape(z_s), G.map_texture(z_t)
+            w_s, w_t = G.map_shape(zs_all[idx].to(device)), G.map_texture(zt_all[idx].to(device))
             coeffs = G.shape_coeffs(w_s)
             gt = sdf_all[idx].to(device).float()
             pred = G.sdf_grid(w_s, coeffs).clamp(-trunc, trunc)
@@ -258,8 +238,7 @@ def train(
             l_pal = (pal - gt_pal).abs().mean()
             col = (torch.softmax(logits, -1).unsqueeze(-1) * pal[obj]).sum(1)
             l_col = (col - gt_pal[obj, lab]).abs().mean()
-            l_kl = cfg.beta_shape * _kl(mu_s, lv_s) + cfg.beta_texture * _kl(mu_t, lv_t)
-            loss = l_sdf + 0.5 * l_seg + l_pal + l_col + l_kl
+            loss = l_sdf + 0.5 * l_seg + l_pal + l_col
             l_ch = torch.zeros(())
             if step >= ch_start:
                 nb = cfg.chamfer_batch
@@ -282,7 +261,6 @@ def train(
                     seg=l_seg.item(),
                     pal=l_pal.item(),
                     col=l_col.item(),
-                    kl=l_kl.item(),
                     chamfer=l_ch.item(),
                     lr=lr,
                     minutes=(elapsed + time.time() - t0) / 60,
