@@ -142,3 +142,15 @@ def test_replay_generates_meshes_from_latents(tmp_path, monkeypatch):
     assert len(made) == 2  # one per distinct latent pair (track 1 on frames 0 and 1)
     assert sum("missing" in p for p in out["problems"]) == 2
     assert any(o.name.startswith("track_0001_mesh") for o in bpy.data.objects)
+
+
+def test_blinr_synth_and_build_addon_commands(tmp_path, capsys):
+    from blinr.cli import main
+
+    out = tmp_path / "seq"
+    assert main(["synth", "--seed", "4", "--frames", "1", "--width", "32", "--height", "24", "--samples", "1", "--max-cars", "2",
+                 "--no-visibility", "--out", str(out)]) == 0
+    assert (out / "sequence.json").is_file() and (out / "masks" / "front" / "000000.png").is_file()
+    assert main(["blender", "build-addon", "--out", str(tmp_path / "zip")]) == 0
+    assert main(["blender", "build-addon", "--out", str(tmp_path / "zip")]) == 2  # exists: refused
+    assert "--overwrite" in capsys.readouterr().err

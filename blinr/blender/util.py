@@ -19,6 +19,17 @@ def script_args(argv: list[str] | None = None) -> list[str]:
     return argv[1:]
 
 
+def have_bpy(script: str) -> bool:
+    """Whether the bpy module imports; if not, say on stderr how to get it or to run ``script`` in Blender."""
+    try:
+        import bpy  # noqa: F401
+    except ImportError:
+        print(f"blinr: error: bpy is not installed (pip install -e '.[blender]'), or run `blender -b --python {script}`",
+              file=sys.stderr)
+        return False
+    return True
+
+
 def reset_blender() -> None:
     """Empty the bpy session (``read_factory_settings(use_empty=True)``)."""
     import bpy

@@ -38,13 +38,10 @@ def _build_addon(args) -> int:
 
 
 def _replay(args) -> int:
-    try:
-        import bpy  # noqa: F401
-    except ImportError:
-        print("blinr: error: bpy is not installed (pip install -e '.[blender]'), or run "
-              "`blender -b --python blinr/blender/replay.py -- RUN --out DIR`", file=sys.stderr)
+    from blinr.blender.util import have_bpy, run_job
+
+    if not have_bpy("blinr/blender/replay.py -- RUN --out DIR"):
         return 2
     from blinr.blender import replay
-    from blinr.blender.util import run_job
 
     return run_job(lambda _argv: replay.run_args(args), [])

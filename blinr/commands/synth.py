@@ -3,8 +3,6 @@
 
 from __future__ import annotations
 
-import sys
-
 
 def register(subparsers) -> None:
     from blinr.blender.synth import add_arguments  # bpy-free at import
@@ -16,13 +14,10 @@ def register(subparsers) -> None:
 
 
 def _run(args) -> int:
-    try:
-        import bpy  # noqa: F401
-    except ImportError:
-        print("blinr: error: bpy is not installed (pip install -e '.[blender]'), or run "
-              "`blender -b --python blinr/blender/synth.py -- --seed N --frames F --out DIR`", file=sys.stderr)
+    from blinr.blender.util import have_bpy, run_job
+
+    if not have_bpy("blinr/blender/synth.py -- --seed N --frames F --out DIR"):
         return 2
     from blinr.blender import synth
-    from blinr.blender.util import run_job
 
     return run_job(lambda _argv: synth.run_args(args), [])
