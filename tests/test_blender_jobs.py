@@ -42,6 +42,11 @@ def test_replay_over_photos(tmp_path):
     assert np.abs(img[-2, 2].astype(int) - 60).max() < 30
     # labels and box wireframes exist and are keyframed with the tracks
     assert "track_0001_label" in bpy.data.objects and "track_0002_box" in bpy.data.objects
+    # the .blend shows each frame's photo behind the camera on that frame only, packed
+    bgs = bpy.context.scene.camera.data.background_images
+    assert len(bgs) == 3 and all(b.image.packed_file for b in bgs)
+    bpy.context.scene.frame_set(1)
+    assert [round(b.alpha) for b in bgs] == [0, 1, 0]
 
 
 def test_replay_script_and_bad_input(tmp_path):

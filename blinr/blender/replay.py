@@ -205,19 +205,30 @@ def _ground_z(run) -> float:
 
 
 def _camera_backgrounds(cam_obj, run, cam_name):
-    """Show the photos behind the camera in the viewport (an image sequence is not assumed: the
-    first frame's photo; the renders are composited per frame by :func:`render_replay`)."""
+    """The photos behind the camera in the viewport: one background image per frame, shown only on
+    its frame (alpha keyed, constant), packed into the .blend."""
     import bpy
 
-    for s in run.scenes:
-        cam = next((c for c in s.cameras if c.name == cam_name), None)
-        if cam is not None and cam.image_path is not None and Path(cam.image_path).is_file():
+    cam_obj.data.show_background_images = True
+    prefs = bpy.context.preferences.edit
+    old = prefs.keyframe_new_interpolation_type
+    prefs.keyframe_new_interpolation_type = "CONSTANT"
+    try:
+        frames = [s.frame_index for s in run.scenes]
+        for s in run.scenes:
+            cam = next((c for c in s.cameras if c.name == cam_name), None)
+            if cam is None or cam.image_path is None or not Path(cam.image_path).is_file():
+                continue
             img = bpy.data.images.load(str(cam.image_path), check_existing=True)
-            cam_obj.data.show_background_images = True
+            img.pack()
             bg = cam_obj.data.background_images.new()
             bg.image = img
-            bg.alpha = 1.0
-            return
+            bg.display_depth = "BACK"
+            for fi in frames:
+                bg.alpha = 1.0 if fi == s.frame_index else 0.0
+                bg.keyframe_insert("alpha", frame=fi)
+    finally:
+        prefs.keyframe_new_interpolation_type = old
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
