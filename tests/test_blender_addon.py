@@ -48,6 +48,14 @@ def test_zip_is_an_extension(addon_zip):
     assert {"blender_manifest.toml", "__init__.py"} <= names
     m = read_manifest()
     assert m["type"] == "add-on" and m["blender_version_min"] >= "4.2"
+    # Blender's own extension validator (what `blender --command extension validate` runs)
+    import subprocess
+    from pathlib import Path
+
+    tool = Path(bpy.utils.system_resource("SCRIPTS")) / "addons_core" / "bl_pkg" / "cli" / "blender_ext.py"
+    if tool.is_file():
+        out = subprocess.run([sys.executable, str(tool), "validate", str(addon_zip)], capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0 and "Success" in out.stdout, out.stdout + out.stderr
 
 
 def test_register_unregister(addon):
