@@ -52,10 +52,13 @@ def test_replay_over_photos(tmp_path):
 def test_replay_script_and_bad_input(tmp_path):
     run = write_demo_run(tmp_path / "run", frames=2, width=32, height=24, meshes=False)
     script = REPO / "blinr" / "blender" / "replay.py"
-    out = subprocess.run([sys.executable, str(script), "--", str(run), "--out", str(tmp_path / "r"), "--samples", "1"],
-                         capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    args = [str(run), "--out", str(tmp_path / "r"), "--samples", "1", "--scale", "50"]
+    out = subprocess.run([sys.executable, str(script), "--", *args], capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     assert (tmp_path / "r" / "replay.mp4").is_file()
+    import cv2
+
+    assert cv2.imread(str(tmp_path / "r" / "frames" / "000000.png")).shape == (12, 16, 3)  # --scale 50
     bad = subprocess.run([sys.executable, "-m", "blinr.blender.replay", str(tmp_path / "nope"), "--out", str(tmp_path / "x")],
                          capture_output=True, text=True, timeout=120, cwd=REPO)
     assert bad.returncode == 2 and "run folder not found" in bad.stderr

@@ -71,7 +71,6 @@ def configure_cycles(scene=None, *, samples: int = 8, seed: int = 0, filter_widt
     if threads:
         scene.render.threads_mode = "FIXED"
         scene.render.threads = int(threads)
-    scene.render.resolution_percentage = 100
     scene.render.use_persistent_data = False
 
 
@@ -85,6 +84,7 @@ def render_passes(scene=None, *, out_path: str | Path | None = None, samples: in
     if scene.camera is None:
         raise ValueError("render_passes: the scene has no active camera")
     configure_cycles(scene, samples=samples, seed=seed, filter_width=filter_width, threads=threads, transparent=transparent)
+    scene.render.resolution_percentage = 100  # masks and depth at the camera's own pixel grid
     if frame is not None:
         scene.frame_set(int(frame))
     vl = scene.view_layers[0]
