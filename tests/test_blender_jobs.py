@@ -162,3 +162,22 @@ def test_blinr_synth_and_build_addon_commands(tmp_path, capsys):
     assert main(["blender", "build-addon", "--out", str(tmp_path / "zip")]) == 0
     assert main(["blender", "build-addon", "--out", str(tmp_path / "zip")]) == 2  # exists: refused
     assert "--overwrite" in capsys.readouterr().err
+
+
+def test_replay_of_a_real_nuscenes_run(nuscenes_scene_dir, tmp_path):
+    """AB3DMOT on 3 keyframes of scene-0916 (CAM_FRONT), replayed over the real photos at 5 %."""
+    from blinr.blender.replay import render_replay
+    from blinr.cli import main
+
+    run = tmp_path / "run"
+    rc = main(["track", "nuscenes", "--dataroot", str(nuscenes_scene_dir), "--scene", "scene-0916", "--detections",
+               str(nuscenes_scene_dir / "detections" / "centerpoint_val.json"), "--cameras", "CAM_FRONT", "--frames", "0:3",
+               "--method", "ab3dmot", "--out", str(run)])
+    assert rc == 0
+    out = render_replay(run, tmp_path / "replay", samples=1, photos=True, resolution_percentage=5, save_blend=False)
+    assert out["problems"] == [] and len(out["frames"]) == 3
+    import cv2
+
+    img = cv2.imread(str(out["frames"][0]))
+    assert img.shape == (45, 80, 3) and img.std() > 10  # the photo shows through
+    assert sum(o.name.endswith("_box") for o in bpy.data.objects) >= 3
