@@ -75,7 +75,7 @@ def test_synth_is_deterministic_and_readable(tmp_path):
     from blinr.blender.synth import CAR_SEED_BASE, render_sequence
     from blinr.blender.synth_format import read_mask, read_sequence
 
-    kw = dict(width=48, height=32, samples=2, max_cars=3, layout="road")
+    kw = dict(width=48, height=32, samples=2, max_cars=3, layout="road", detections=True)
     a = render_sequence(7, 2, tmp_path / "a", **kw)
     reset_blender()
     b = render_sequence(7, 2, tmp_path / "b", **kw)
@@ -93,6 +93,10 @@ def test_synth_is_deterministic_and_readable(tmp_path):
         assert (mask == ann["mask_id"]).sum() == ann["mask_pixels"]
     assert {a.instance_id for a in seq.frames[0].annotations} <= {i["instance_id"] for i in da["instances"]}
     assert seq.frames[0].cameras[0].image_path.is_file()
+    from blinr.datasets.sequence import read_sequence as read_blinr_sequence
+
+    _, dets = read_blinr_sequence(tmp_path / "a")  # the tracker's reader, with the simulated detections
+    assert dets is not None and len(dets) == 2
     # another seed is another sequence
     reset_blender()
     c = render_sequence(8, 1, tmp_path / "c", **kw)

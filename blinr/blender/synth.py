@@ -295,6 +295,7 @@ def render_sequence(
     overwrite: bool = False,
     max_cars: int = 14,
     visibility: bool = True,
+    detections: bool = False,
 ) -> Path:
     """Render sequence ``seed`` with ``frames`` frames into ``out``; returns the sequence.json path."""
     import bpy
@@ -427,7 +428,18 @@ def render_sequence(
         "frames": doc_frames,
         "seconds": time.perf_counter() - t_start,
     }
-    return atomic_write_json(out / "sequence.json", doc, indent=1)
+    path = atomic_write_json(out / "sequence.json", doc, indent=1)
+    if detections:  # simulated monocular detections, seeded by the sequence seed, so `blinr track sequence` runs as is
+        from blinr.blender.synth_format import read_sequence
+        from blinr.detections.simulate import simulate_detections
+
+        dets = simulate_detections(read_sequence(out), seed=seed)
+        for f, ds in zip(doc_frames, dets, strict=True):
+            f["detections"] = [{"box": [float(v) for v in d.box], "score": float(d.score), "label": d.label,
+                                **({"camera": d.camera} if getattr(d, "camera", None) else {})} for d in ds]
+        doc["detections"] = "blinr.detections.simulate (default config), seed = sequence seed"
+        path = atomic_write_json(out / "sequence.json", doc, indent=1)
+    return path
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -444,6 +456,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--max-cars", type=int, default=14)
     ap.add_argument("--no-visibility", action="store_true", help="skip the visible-fraction estimate (diffrender)")
+    ap.add_argument("--detections", action="store_true", help="also store simulated detections (blinr.detections.simulate)")
     ap.add_argument("--overwrite", action="store_true")
     return ap
 
@@ -454,7 +467,8 @@ def run_args(args: argparse.Namespace) -> int:
     try:
         path = render_sequence(args.seed, args.frames, args.out, width=args.width, height=args.height, samples=args.samples,
                                dt=args.dt, layout=args.layout, depth=args.depth, threads=args.threads, overwrite=args.overwrite,
-                               max_cars=args.max_cars, visibility=not args.no_visibility)
+                               max_cars=args.max_cars, visibility=not args.no_visibility,
+                               detections=args.detections)
     except OutputExistsError as exc:
         raise BlenderInputError(str(exc)) from None
     print(path)
