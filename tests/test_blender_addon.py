@@ -213,9 +213,11 @@ def test_fit_job_drives_the_fitter(addon, demo_run, monkeypatch):
 
     def fake_fit_frame(frame, detections, config=None, prior=None):
         calls.append((frame.index, [c.name for c in frame.cameras], len(detections)))
-        d = detections[0]
-        return [fitter.FitResult(detection_index=0, box_init=np.asarray(d.box), box=np.asarray(d.box) + 0.1, label=d.label,
-                                 score=d.score, scale=4.0, losses=[2.0, 1.0])]
+        from types import SimpleNamespace
+
+        d = detections[0]  # the FitResult fields the job reads
+        return [SimpleNamespace(detection_index=0, fitted=True, skip_reason="", box=np.asarray(d.box) + 0.1, scale=4.0,
+                                losses=[2.0, 1.0], w_shape=None, w_texture=None)]
 
     monkeypatch.setattr(fitter, "fit_frame", fake_fit_frame)
     monkeypatch.setattr(blinr.prior, "load_prior", lambda *a, **k: object())
