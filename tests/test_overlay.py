@@ -29,3 +29,14 @@ def test_write_mp4_round_trip(tmp_path):
     n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
     cap.release()
     assert n == 5 and not list(tmp_path.glob(".*"))
+
+
+def test_atomic_writes_get_normal_permissions(tmp_path):
+    import os
+
+    from blinr.io import atomic_write_text
+
+    p = atomic_write_text(tmp_path / "x.txt", "hi")
+    mask = os.umask(0)
+    os.umask(mask)
+    assert (p.stat().st_mode & 0o777) == (0o666 & ~mask)

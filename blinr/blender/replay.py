@@ -190,7 +190,6 @@ def render_replay(run_path, out_dir, *, camera: str | None = None, samples: int 
         images.append(rgb)
     fps = scene.render.fps
     mp4 = write_mp4(images, out_dir / "replay.mp4", fps=float(fps))
-    mp4.chmod(0o644)
     blend = None
     if save_blend:
         blend = out_dir / "replay.blend"
