@@ -285,7 +285,7 @@ def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Te
         pix_bary = torch.stack([1 - b1 - b2, b1, b2], -1)
         pix_depth = gather(nv0, pix_face) / tn
     else:
-        zero = verts_cam.sum() * 0 if verts_cam.numel() else verts_cam.new_zeros(())
+        zero = verts_cam.sum() * 0  # keeps the graph connected (backward works on an empty render)
         pix_bary = verts_cam.new_zeros((0, 3)) + zero
         pix_depth = verts_cam.new_zeros((0,)) + zero
     bary = pix_bary.new_zeros((npix, 3)).index_put((pix,), pix_bary)

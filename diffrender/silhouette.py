@@ -103,11 +103,21 @@ def antialias(color: torch.Tensor, rast: Raster, verts_cam: torch.Tensor, faces:
         eid, ev, seg = _filter(seg[..., 2].amax(1) >= near, eid, ev, seg)
         fa_c = fa[eid]
         img = face_image[fa_c]
-        fverts = faces[fa_c]
-        opp_mask = (fverts != ev[:, :1]) & (fverts != ev[:, 1:])
-        opp = (fverts * opp_mask).sum(1)
         m = torch.linalg.cross(seg[:, 0], seg[:, 1])  # normal of the plane through the camera and the edge
-        side = torch.sign((m * v[opp]).sum(-1))
+        m = m / m.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+
+        def opposite_side(fc):  # signed distance of the face's third vertex to that plane (0 if degenerate)
+            fv = faces[fc.clamp_min(0)]
+            om = (fv != ev[:, :1]) & (fv != ev[:, 1:])
+            x = v[(fv * om).sum(1)]
+            sd = (m * x).sum(-1) / x.norm(dim=-1).clamp_min(1e-30)
+            return torch.where((om.sum(1) == 1) & (fc >= 0), sd, torch.zeros_like(sd))
+
+        # the object lies on the side of the adjacent faces' third vertices (the same side for both at a fold);
+        # take the face that is less edge-on, since a face seen edge-on has its third vertex on the plane
+        sd_a, sd_b = opposite_side(fa_c), opposite_side(fb[eid])
+        side = torch.sign(torch.where(sd_a.abs() >= sd_b.abs(), sd_a, sd_b))
+        agree = (sd_a * sd_b >= 0) | (fb[eid] < 0)
         ab, _ = _clip_project(seg, Kb[img], near)
         a, b = ab[:, 0], ab[:, 1]
         dvec = b - a
@@ -116,34 +126,27 @@ def antialias(color: torch.Tensor, rast: Raster, verts_cam: torch.Tensor, faces:
         q_test = torch.cat([a + perp, torch.ones_like(a[:, :1])], -1)
         ray = (torch.linalg.inv(Kb[img].double()).to(v.dtype) @ q_test[:, :, None])[:, :, 0]
         sgn = side * torch.sign((m * ray).sum(-1))
-        good = (opp_mask.sum(1) == 1) & (length > 1e-6) & (sgn != 0) & torch.isfinite(ab).all(-1).all(-1)
+        good = agree & (length > 1e-6) & (sgn != 0) & torch.isfinite(ab).all(-1).all(-1)
         lo = torch.minimum(a, b) - 0.5
         hi = torch.maximum(a, b) + 0.5
         x0 = torch.ceil(lo[:, 0]).clamp(0, w).long()
         y0 = torch.ceil(lo[:, 1]).clamp(0, h).long()
         x1 = torch.where(good, torch.floor(hi[:, 0]).clamp(-1, w - 1).long(), x0 - 1)
         y1 = torch.floor(hi[:, 1]).clamp(-1, h - 1).long()
-        buf = torch.full((nb * h * w,), _KEY_EMPTY, dtype=torch.long, device=v.device)
+        cand = []
         for e, px, py in enumerate_boxes(x0, y0, x1, y1, chunk):
             q = torch.stack([px, py], -1).to(v.dtype) - a[e]
             de = dvec[e]
             t = (q * de).sum(-1) / length[e].square()
-            d = (de[:, 0] * q[:, 1] - de[:, 1] * q[:, 0]) / length[e] * sgn[e]
-            keep = (d.abs() < 0.5) & (t >= 0) & (t <= 1)
-            e, px, py, d = e[keep], px[keep], py[keep], d[keep]
-            key = (d.abs().float().view(torch.int32).long() << 32) | e
-            buf.scatter_reduce_(0, img[e] * (h * w) + py * w + px, key, reduce="amin", include_self=True)
-        pix = torch.nonzero(buf != _KEY_EMPTY).flatten()
-        if pix.numel() == 0:
+            d = _segment_distance(q, de, length[e], t) * sgn[e]
+            keep = d.abs() < 0.5
+            cand.append((e[keep], px[keep], py[keep], d[keep], t[keep]))
+        if not cand:
             return base
-        e = buf[pix] & 0xFFFFFFFF
-        rem = pix % (h * w)
-        px, py = rem % w, rem // w
-        # no-grad geometry of the winners: side of the pixel, neighbour across the edge, edge depth
-        ae, de, le = a[e], dvec[e], length[e]
-        qv = torch.stack([px, py], -1).to(v.dtype) - ae
-        d0 = (de[:, 0] * qv[:, 1] - de[:, 1] * qv[:, 0]) / le * sgn[e]
-        t = ((qv * de).sum(-1) / le.square()).clamp(0, 1)
+        e, px, py, d0, t = (torch.cat(c) for c in zip(*cand, strict=True))
+        pix = img[e] * (h * w) + py * w + px
+        # validity of every (pixel, edge) candidate: the pixel on the inside shows the edge's object, the one
+        # on the outside (one step across the edge) shows the background or something behind the edge
         _, zab = _clip_project(seg[e], Kb[img[e]], near)
         z_edge = 1.0 / ((1 - t) / zab[:, 0] + t / zab[:, 1])
         n_in = perp[e] * sgn[e][:, None]
@@ -151,41 +154,76 @@ def antialias(color: torch.Tensor, rast: Raster, verts_cam: torch.Tensor, faces:
         sx = torch.where(horiz, torch.sign(n_in[:, 0]), torch.zeros_like(t)).long()
         sy = torch.where(horiz, torch.zeros_like(t), torch.sign(n_in[:, 1])).long()
         inside = d0 >= 0
-        step = torch.where(inside, -1, 1)
-        nx, ny = px + step * sx, py + step * sy
-        in_bounds = (nx >= 0) & (nx < w) & (ny >= 0) & (ny < h)
-        nbr = pix - rem + ny.clamp(0, h - 1) * w + nx.clamp(0, w - 1)
-        p_in = torch.where(inside, pix, nbr)
-        p_out = torch.where(inside, nbr, pix)
+
+        def neighbour(sign):
+            nx, ny = px + sign * sx, py + sign * sy
+            ok = (nx >= 0) & (nx < w) & (ny >= 0) & (ny < h)
+            return pix - py * w - px + ny.clamp(0, h - 1) * w + nx.clamp(0, w - 1), ok
+
+        p_fwd, fwd_in = neighbour(1)  # one step further into the object
+        p_bwd, bwd_in = neighbour(-1)  # one step out
         face_flat, obj_flat = rast.face.reshape(-1), rast.object.reshape(-1)
         depth_flat, mask_flat = rast.depth.detach().reshape(-1), rast.mask.reshape(-1)
         e_v = ev[e]
+        e_obj = face_object[fa_c[e]]
 
-        def touches(p):
+        def shows_object(p):  # the edge's object (an occluder in front of a hidden edge fails shows_behind)
+            return mask_flat[p] & (obj_flat[p] == e_obj)
+
+        def shows_behind(p):  # background, or something behind the edge that is not the surface continuing past it
             fv = faces[face_flat[p].clamp_min(0)]
-            hit = ((fv == e_v[:, :1]) | (fv == e_v[:, 1:])).any(1)
-            return hit & mask_flat[p]
+            touch = ((fv == e_v[:, :1]) | (fv == e_v[:, 1:])).any(1)
+            return ~mask_flat[p] | ((depth_flat[p] > z_edge * (1 + 1e-4)) & ~touch)
 
-        # inside: the edge's object (an occluder in front of a hidden edge fails the outside test below);
-        # outside: background, or something behind the edge that is not the surface continuing past it
-        ok_in = mask_flat[p_in] & (obj_flat[p_in] == face_object[fa_c[e]])
-        ok_out = ~mask_flat[p_out] | ((depth_flat[p_out] > z_edge * (1 + 1e-4)) & ~touches(p_out))
-        ok = in_bounds & ok_in & ok_out
-        pix, e, p_in, p_out = pix[ok], e[ok], p_in[ok], p_out[ok]
-        px, py = px[ok], py[ok]
-        if pix.numel() == 0:
+        fwd_ok = fwd_in & shows_object(p_fwd)
+        bwd_ok = bwd_in & shows_behind(p_bwd)
+        # both neighbours across the edge must agree with it (object one step in, something behind one step out);
+        # the pixel's own content does not enter, so validity does not flip when the edge crosses its centre
+        valid = fwd_ok & bwd_ok
+        ok = torch.nonzero(valid).flatten()
+        if ok.numel() == 0:
             return base
+        # per pixel, the closest valid edge wins
+        key = (d0[ok].abs().float().view(torch.int32).long() << 32) | torch.arange(ok.numel(), device=ok.device)
+        buf = torch.full((nb * h * w,), _KEY_EMPTY, dtype=torch.long, device=v.device)
+        buf.scatter_reduce_(0, pix[ok], key, reduce="amin", include_self=True)
+        win = ok[buf[torch.unique(pix[ok])] & 0xFFFFFFFF]
+        pix, e, px, py, t_win = pix[win], e[win], px[win], py[win], t[win]
+        p_fwd, p_bwd, inside = p_fwd[win], p_bwd[win], inside[win]
         sel_edges = eid[e]
 
-    # differentiable signed distance for the winners
+    # differentiable signed distance d (pixels, > 0 inside) of the winners; coverage c = 0.5 + d.
+    # Pixel = c * S + (1 - c) * B with the object colour S and the colour behind B estimated so that the result
+    # is continuous when the edge crosses the pixel centre (where the hard raster flips):
+    #   inside  (d >= 0): S = 2d col(q) + (1 - 2d) col(q + step),  B = col(q - step)
+    #   outside (d <  0): S = col(q + step),  B = -2d col(q) + (1 + 2d) col(q - step)
+    # (at d = 0 both give (col(q + step) + col(q - step)) / 2; at |d| = 0.5 the hard colour col(q)).
     seg_g = gather(verts_cam, gather(topo.verts, sel_edges))
     ab_g, _ = _clip_project(seg_g, Kb[img[e]], near)
     a_g, d_g = ab_g[:, 0], ab_g[:, 1] - ab_g[:, 0]
     q_g = torch.stack([px, py], -1).to(verts_cam.dtype) - a_g
-    dist = (d_g[:, 0] * q_g[:, 1] - d_g[:, 1] * q_g[:, 0]) / d_g.norm(dim=-1) * sgn[e]
-    cov = (0.5 + dist).clamp(0, 1)[:, None].to(flat.dtype)
-    new = cov * gather(flat, p_in) + (1 - cov) * gather(flat, p_out)
-    return flat.index_put((pix,), new).view(nb, h, w, c_dim)
+    dist = (_segment_distance(q_g, d_g, d_g.norm(dim=-1), t_win) * sgn[e]).clamp(-0.5, 0.5)
+    dist = dist.to(flat.dtype)[:, None]
+    a1 = torch.where(inside[:, None], 2 * dist, 0 * dist)
+    a2 = torch.where(inside[:, None], 0 * dist, -2 * dist)
+    col_q = gather(flat, pix)
+    S = a1 * col_q + (1 - a1) * gather(flat, p_fwd)
+    B = a2 * col_q + (1 - a2) * gather(flat, p_bwd)
+    cov = 0.5 + dist
+    return flat.index_put((pix,), cov * S + (1 - cov) * B).view(nb, h, w, c_dim)
+
+
+def _segment_distance(q: torch.Tensor, dvec: torch.Tensor, length: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """Distance of points q (relative to the segment start) to segments ``dvec``, signed by the side of the line.
+
+    Beyond an end (t outside [0, 1]) it is the distance to that endpoint, so that coverage has no gaps at the
+    vertices of the silhouette polyline. ``t`` (the foot-point parameter) only selects the branch.
+    """
+    perp = (dvec[:, 0] * q[:, 1] - dvec[:, 1] * q[:, 0]) / length
+    sign = torch.where(perp >= 0, 1.0, -1.0).to(q.dtype)
+    d0 = (q.square().sum(-1) + 1e-12).sqrt()
+    d1 = ((q - dvec).square().sum(-1) + 1e-12).sqrt()
+    return torch.where(t < 0, sign * d0, torch.where(t > 1, sign * d1, perp))
 
 
 def _filter(keep: torch.Tensor, *ts: torch.Tensor):

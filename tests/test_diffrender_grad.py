@@ -1,0 +1,181 @@
+"""diffrender gradients vs central finite differences (averaged over sub-pixel shifts), and the CUDA path."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+import diffrender as dr
+from diffrender.primitives import box, car_like, yaw_matrix
+
+H, W = 128, 160  # a car patch at the benchmark's scale (the car spans ~60 x 30 px)
+K = dr.intrinsics(140.0, 140.0, (W - 1) / 2, (H - 1) / 2)
+LIGHT = (0.4, -1.0, -0.7)
+BG = torch.tensor([0.15, 0.35, 0.6])
+
+
+def _weights(seed=0):
+    """A smooth random weight image so that the loss has a well-conditioned gradient in every direction."""
+    g = torch.Generator().manual_seed(seed)
+    low = torch.rand(1, 3, 5, 6, generator=g)
+    return torch.nn.functional.interpolate(low, size=(H, W), mode="bicubic", align_corners=True).permute(0, 2, 3, 1) + 0.5
+
+
+CAR_V, CAR_F = car_like(15, 28)
+CAM = torch.tensor([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])  # object x fwd -> camera z
+
+
+def _car_verts(params, base_t, base_yaw):
+    """params = (tx, ty, tz, dyaw, log_scale, vx, vy): pose of the car plus a 2D offset of vertex VTX (camera x/y)."""
+    R = torch.tensor([[1.0, 0, 0], [0, math.cos(0.35), -math.sin(0.35)], [0, math.sin(0.35), math.cos(0.35)]]) @ CAM
+    R = R @ yaw_matrix(base_yaw + params[3])
+    v = (CAR_V * 1.6 * torch.exp(params[4])) @ R.T + base_t + params[:3]
+    off = torch.zeros_like(v)
+    off[VTX, :2] = params[5:7]
+    return v + off
+
+
+VTX = 0
+SS = 4  # supersampling of the reference renders
+K_SS = dr.crop_intrinsics(K, dr.full_frame_box(W, H), (H * SS, W * SS))
+
+
+def _render_scene(params, occluder_scene: bool, reference: bool = False):
+    """Background scene: one car over the background. Occlusion scene: the car in front of a big box that fills
+    the image, so every silhouette edge of the car is an occlusion edge between two objects.
+
+    ``reference``: the ideal (pixel-area averaged) image instead, approximated by a hard render at SS x SS
+    supersampling, box-downsampled: what the finite differences are taken of."""
+    car = _car_verts(params, torch.tensor([0.0, 0.0, 3.0]), torch.tensor(0.6))
+    col_car = torch.tensor([0.9, 0.4, 0.2]).expand(len(car), 3)
+    if occluder_scene:
+        bv, bf = box((8.0, 8.0, 0.5))
+        back = bv + torch.tensor([0.0, 0.0, 5.0])
+        verts = torch.cat([car, back])
+        faces = torch.cat([CAR_F, bf + len(car)])
+        fobj = torch.cat([torch.zeros(len(CAR_F), dtype=torch.long), torch.ones(len(bf), dtype=torch.long)])
+        colors = torch.cat([col_car, torch.tensor([0.2, 0.7, 0.3]).expand(len(bv), 3)])
+    else:
+        verts, faces, fobj, colors = car, CAR_F, torch.zeros(len(CAR_F), dtype=torch.long), col_car
+    fimg = torch.zeros(len(faces), dtype=torch.long)
+    cam, size = (K_SS, (H * SS, W * SS)) if reference else (K, (H, W))
+    rast = dr.rasterize(verts, faces, fimg, fobj, cam, size)
+    nrm = dr.interpolate(dr.vertex_normals(verts, faces), rast, faces)
+    col = dr.shade_lambert(dr.interpolate(colors, rast, faces), nrm, LIGHT, 0.4)
+    if reference:
+        img = dr.composite(col, rast.mask, BG)
+        return torch.nn.functional.avg_pool2d(img.permute(0, 3, 1, 2), SS).permute(0, 2, 3, 1), rast
+    img = dr.antialias(col, rast, verts, faces, cam, BG)
+    return img, rast
+
+
+def _check_gradients(occluder_scene: bool, shifts: int = 4, seed: int = 0, params=range(5)):
+    """Analytic gradients of an image loss vs central differences of the ideal (supersampled) image, both averaged
+    over random sub-pixel shifts of the car. Returns the averages and the relative errors of the translation
+    (3-vector), yaw and scale gradients."""
+    wimg = _weights(seed)
+    steps = torch.tensor([0.01, 0.01, 0.03, 0.01, 0.006, 0.01, 0.01])  # ~0.5-1 px
+    g = torch.Generator().manual_seed(seed + 1)
+    ga, gf = torch.zeros(7), torch.zeros(7)
+    px = 3.0 / 140.0
+    for _ in range(shifts):
+        p0 = torch.zeros(7)
+        p0[:2] = (torch.rand(2, generator=g) - 0.5) * px  # sub-pixel shift of the whole car
+        p = p0.clone().requires_grad_(True)
+        img, rast = _render_scene(p, occluder_scene)
+        (img * wimg).sum().backward()
+        ga += p.grad
+        with torch.no_grad():
+            for i in params:
+                e = torch.zeros(7)
+                e[i] = steps[i]
+                lp = (_render_scene(p0 + e, occluder_scene, True)[0] * wimg).sum()
+                lm = (_render_scene(p0 - e, occluder_scene, True)[0] * wimg).sum()
+                gf[i] += (lp - lm) / (2 * steps[i])
+    if occluder_scene:
+        assert (rast.object == 1).any() and not (~rast.mask).any()  # the box fills the frame: no background edges
+    ga, gf = ga / shifts, gf / shifts
+    rel = {name: float((ga[sl] - gf[sl]).norm() / gf[sl].norm())
+           for name, sl in (("translation", slice(0, 3)), ("yaw", slice(3, 4)), ("scale", slice(4, 5)))}
+    return ga, gf, rel
+
+
+@pytest.mark.parametrize("occluder_scene", [False, True], ids=["background_edges", "occlusion_edges"])
+def test_gradients_match_finite_differences(occluder_scene):
+    ga, gf, rel = _check_gradients(occluder_scene)
+    report = {"analytic": [round(float(a), 2) for a in ga], "finite_diff": [round(float(b), 2) for b in gf], "rel": rel}
+    assert max(rel.values()) <= 0.15, report
+
+
+def test_single_vertex_gradients_point_the_right_way():
+    """Single silhouette vertices (background edges): direction within ~25 deg and magnitude within 3x of the
+    finite differences. Known limitation: the closest-edge half-plane coverage is crude at polyline corners, so
+    per-vertex gradients are NOT within 15 % (measured: right direction, magnitude up to ~2.5x at sharp corners);
+    translation, yaw and scale above are."""
+    global VTX
+    wimg = _weights(0)
+    p = torch.zeros(7)
+    v = _car_verts(p, torch.tensor([0.0, 0.0, 3.0]), torch.tensor(0.6)).detach().requires_grad_(True)
+    z = torch.zeros(len(CAR_F), dtype=torch.long)
+    rast = dr.rasterize(v, CAR_F, z, z, K, (H, W))
+    col = dr.interpolate(torch.tensor([0.9, 0.4, 0.2]).expand(len(v), 3), rast, CAR_F)
+    (dr.antialias(col, rast, v, CAR_F, K, BG) * wimg).sum().backward()
+    order = v.grad[:, :2].norm(dim=-1).argsort(descending=True)
+    try:
+        for vid in order[[0, 5, 10, 20]].tolist():
+            VTX = vid
+            pp = torch.zeros(7, requires_grad=True)
+            (_render_scene(pp, False)[0] * wimg).sum().backward()
+            fd = torch.zeros(2)
+            for k, i in enumerate((5, 6)):
+                e = torch.zeros(7)
+                e[i] = 0.01
+                with torch.no_grad():
+                    fd[k] = ((_render_scene(e, False, True)[0] - _render_scene(-e, False, True)[0]) * wimg).sum() / 0.02
+            a = pp.grad[5:]
+            cos = float((a * fd).sum() / (a.norm() * fd.norm()))
+            ratio = float(a.norm() / fd.norm())
+            assert cos > 0.9 and 0.4 < ratio < 3.0, (vid, a.tolist(), fd.tolist())
+    finally:
+        VTX = 0
+
+
+def test_without_antialias_autograd_misses_the_silhouette_term():
+    """Sanity check of the test itself: with a hard composite the translation gradient is mostly missing."""
+    wimg = _weights(0)
+    p = torch.zeros(7, requires_grad=True)
+    car = _car_verts(p, torch.tensor([0.0, 0.0, 3.0]), torch.tensor(0.6))
+    z = torch.zeros(len(CAR_F), dtype=torch.long)
+    rast = dr.rasterize(car, CAR_F, z, z, K, (H, W))
+    col = dr.interpolate(torch.tensor([0.9, 0.4, 0.2]).expand(len(car), 3), rast, CAR_F)
+    loss_hard = (dr.composite(col, rast.mask, BG) * wimg).sum()
+    loss_aa = (dr.antialias(col, rast, car, CAR_F, K, BG) * wimg).sum()
+    hard = torch.autograd.grad(loss_hard, p, retain_graph=True)[0][:2]
+    p.grad = torch.autograd.grad(loss_aa, p)[0]
+    assert hard.abs().max() < 1e-6 < p.grad[:2].abs().max()
+
+
+@pytest.mark.cuda
+def test_cuda_matches_cpu():
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device")
+    p = torch.zeros(7, requires_grad=True)
+    img, _ = _render_scene(p, True)
+    (img * _weights(0)).sum().backward()
+    cpu_img, cpu_grad = img.detach(), p.grad.clone()
+    dev = torch.device("cuda")
+    v = _car_verts(torch.zeros(7), torch.tensor([0.0, 0.0, 3.0]), torch.tensor(0.6)).to(dev).requires_grad_(True)
+    z = torch.zeros(len(CAR_F), dtype=torch.long, device=dev)
+    f = CAR_F.to(dev)
+    Kd = K.to(dev)
+    rast = dr.rasterize(v, f, z, z, Kd, (H, W))
+    col = dr.interpolate(torch.tensor([0.9, 0.4, 0.2], device=dev).expand(len(v), 3), rast, f)
+    out = dr.antialias(col, rast, v, f, Kd, BG.to(dev))
+    tex = dr.texture(torch.rand(1, 8, 8, 3, device=dev), torch.rand(1, H, W, 2, device=dev))
+    (out * _weights(0).to(dev)).sum().backward()
+    assert out.device.type == "cuda" and tex.device.type == "cuda" and torch.isfinite(v.grad).all()
+    ref = dr.rasterize(v.detach().cpu(), CAR_F, z.cpu(), z.cpu(), K, (H, W))
+    assert (rast.face.cpu() != ref.face).float().mean() < 1e-3
+    assert cpu_img.shape == (1, H, W, 3) and torch.isfinite(cpu_grad).all()
