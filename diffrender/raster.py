@@ -251,8 +251,12 @@ def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Te
                     e_ = gather(E, fid)
                     bad = (flat_edge[fid] & (e_[:, :, 1] * yy[:, None] + e_[:, :, 2] < 0)).any(1)
                     upper = torch.where(bad, -inf, upper)
-                xl = torch.ceil(lower - 1e-4).clamp_min(0).long()
-                xr = torch.floor(upper + 1e-4).clamp_max(w - 1).long()
+                # degenerate (sliver) faces can give inf - inf = NaN bounds: make those spans empty
+                bad_span = torch.isnan(lower) | torch.isnan(upper)
+                lower = torch.where(bad_span, inf, lower)
+                upper = torch.where(bad_span, -inf, upper)
+                xl = torch.ceil(lower - 1e-4).clamp(0, w).long()
+                xr = torch.floor(upper + 1e-4).clamp(-1, w - 1).long()
                 span = (xr - xl + 1).clamp_min(0)
                 iz = inv_z[fid]
                 z_row = iz[:, 0] * xl.to(dtype) + iz[:, 1] * yy + iz[:, 2]  # 1/depth at the span start, slope iz_x
