@@ -132,36 +132,42 @@ def time_frame(reps: int, seed: int = 3) -> tuple[float, int]:
     return statistics.median(times), int(rast.object.unique().numel() - 1)
 
 
-def grad_rel_err(shifts: int = 6, h: float = 0.01) -> float:
-    """|g - g_fd| / |g_fd| for the translation gradient of an L2 image loss, averaged over sub-pixel shifts."""
+def grad_rel_err(shifts: int = 6, h: float = 0.01, ss: int = 4) -> float:
+    """|g - g_fd| / |g_fd| for the translation gradient of a weighted image loss: analytic (antialiased render) vs
+    central differences of the ideal image (hard render at ss x ss supersampling, box-downsampled), both averaged
+    over sub-pixel shifts."""
     v, f, yaw, trans, K = patch_scene(1, seed=5)
     faces, fimg, fobj = packed(v, f, 1)
     colors = car_colors(v.shape[0], 1)
-    with torch.no_grad():
-        target = render(pose_verts(v, yaw + 0.15, trans + torch.tensor([0.1, -0.05, 0.3])), faces, fimg, fobj, K,
-                        (RES, RES), colors)[0]
-
-    def loss_at(t):
-        img, _ = render(pose_verts(v, yaw, t), faces, fimg, fobj, K, (RES, RES), colors)
-        return (img - target).square().sum()
-
     g = torch.Generator().manual_seed(7)
+    low = torch.rand(1, 3, 6, 6, generator=g)
+    wimg = torch.nn.functional.interpolate(low, size=(RES, RES), mode="bicubic", align_corners=True).permute(0, 2, 3, 1) + 0.5
+    K_ss = dr.crop_intrinsics(K, dr.full_frame_box(RES, RES)[None], (RES * ss, RES * ss))
+
+    def ideal(t):
+        img, _ = render(pose_verts(v, yaw, t), faces, fimg, fobj, K_ss, (RES * ss, RES * ss), colors, aa=False)
+        return torch.nn.functional.avg_pool2d(img.permute(0, 3, 1, 2), ss).permute(0, 2, 3, 1)
+
     px = float(trans[0, 2] / K[0, 0, 0])  # metres per pixel at the car
     ga, gf = torch.zeros(3), torch.zeros(3)
     for _ in range(shifts):
-        t = trans + torch.cat([torch.rand(1, 2, generator=g) * px, torch.zeros(1, 1)], -1)
+        t = trans + torch.cat([(torch.rand(1, 2, generator=g) - 0.5) * px, torch.zeros(1, 1)], -1)
         tt = t.clone().requires_grad_(True)
-        loss_at(tt).backward()
+        img, _ = render(pose_verts(v, yaw, tt), faces, fimg, fobj, K, (RES, RES), colors)
+        (img * wimg).sum().backward()
         ga += tt.grad[0]
         with torch.no_grad():
             for ax in range(3):
                 e = torch.zeros(1, 3)
-                e[0, ax] = h
-                gf[ax] += (loss_at(t + e) - loss_at(t - e)) / (2 * h)
+                e[0, ax] = h * (3 if ax == 2 else 1)
+                gf[ax] += ((ideal(t + e) - ideal(t - e)) * wimg).sum() / (2 * e[0, ax])
     return float((ga - gf).norm() / gf.norm())
 
 
-def mitsuba_b1(reps: int) -> float | None:
+def mitsuba_b1(reps: int, guiding: str = "none") -> float | None:
+    """Mitsuba 3 peer: same mesh/camera/res, llvm_ad_rgb, direct_projective at 4 spp, fwd+bwd to the vertex
+    positions (through a translation offset). ``guiding`` is the integrator's guiding structure for indirect
+    visibility (its default "octree" is rebuilt on every render; nothing here needs it: no shadow receivers)."""
     try:
         import drjit
         import mitsuba as mi
@@ -169,6 +175,7 @@ def mitsuba_b1(reps: int) -> float | None:
         print(f"mitsuba not available: {exc}", file=sys.stderr)
         return None
     mi.set_variant("llvm_ad_rgb")
+    mi.set_log_level(mi.LogLevel.Error)
     v, f, yaw, trans, K = patch_scene(1)
     vc = pose_verts(v, yaw, trans)
     fx = float(K[0, 0, 0])
@@ -182,7 +189,7 @@ def mitsuba_b1(reps: int) -> float | None:
     params0.update()
     scene = mi.load_dict({
         "type": "scene",
-        "integrator": {"type": "direct_projective"},
+        "integrator": {"type": "direct_projective", "guiding": guiding},
         "sensor": {"type": "perspective", "fov": fov, "fov_axis": "x",
                    "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, 0], target=[0, 0, 1], up=[0, 1, 0]),
                    "film": {"type": "hdrfilm", "width": RES, "height": RES, "rfilter": {"type": "box"}},
@@ -203,12 +210,13 @@ def mitsuba_b1(reps: int) -> float | None:
         p = drjit.unravel(mi.Point3f, initial) + offset
         params[key] = drjit.ravel(p)
         params.update()
-        img = mi.render(scene, params, spp=4, seed=i)
+        img = mi.render(scene, params, spp=4, seed=0)
         loss = drjit.mean(drjit.square(img - target))
         drjit.backward(loss)
         _ = drjit.grad(offset)
         drjit.eval(_)
         dt = time.perf_counter() - t0
+        print(f"mitsuba iteration {i}: {dt * 1e3:.0f} ms", file=sys.stderr)
         if i >= 2:
             times.append(dt * 1e3)
     return statistics.median(times)
@@ -242,7 +250,8 @@ def main(argv: list[str] | None = None) -> dict:
             out["speedup_vs_mitsuba"] = round(mi_ms / out["b1_ms"], 1)
     for k, val in out.items():
         print(f"{k:>20}: {val}", file=sys.stderr)
-    print(json.dumps(out))
+    sys.stdout.flush()
+    print("\n" + json.dumps(out), flush=True)
     return out
 
 
