@@ -1,0 +1,88 @@
+"""``blinr demo``: the main job on built-in data, no download.
+
+A seeded synthetic street sequence (:mod:`blinr.synthetic`) -> simulated monocular detections
+(:mod:`blinr.detections.simulate`) -> INR tracking (fit every detection, then track with latents)
+and the AB3DMOT baseline on the same detections -> nuScenes-style metrics against the ground
+truth -> an overlay video with track-coloured 3D boxes. Everything lands in one run folder:
+
+    OUT/images/NNNNNN.png     rendered frames          OUT/inr/, OUT/ab3dmot/   run folders
+    OUT/detections.json       simulated detections     OUT/metrics.json         both methods
+    OUT/inr_tracks.mp4        overlay video            OUT/summary.json         what was printed
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from blinr.io import atomic_write_json
+
+log = logging.getLogger(__name__)
+
+
+def default_out() -> Path:
+    return Path("runs") / f"demo-{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}"
+
+
+def run_demo(out: Path, seed: int = 0, frames: int = 8, width: int = 480, height: int = 270,
+             methods: tuple[str, ...] = ("ab3dmot", "inr"), progress: bool = True) -> dict[str, Any]:
+    """Run the demo into ``out`` (resumable: rerunning continues the run folders there)."""
+    from PIL import Image
+
+    from blinr.detections.simulate import simulate_detections
+    from blinr.metrics.sequence import evaluate_sequence
+    from blinr.overlay import draw_tracks, write_mp4
+    from blinr.run import RunFolder
+    from blinr.synthetic import make_scenario, make_sequence
+    from blinr.track.pipeline import run_tracking
+
+    t0 = time.perf_counter()
+    out = Path(out)
+    scenario = make_scenario(seed, frames=frames, width=width, height=height)
+    sequence = make_sequence(scenario, out / "images", progress=progress)
+    detections = simulate_detections(sequence, seed=seed)
+    atomic_write_json(out / "detections.json", [[{"box": d.box.tolist(), "score": d.score, "label": d.label} for d in fd]
+                                                for fd in detections])
+    metrics: dict[str, Any] = {}
+    seconds: dict[str, float] = {}
+    reported_by_method = {}
+    for method in methods:
+        run = RunFolder.create(out / method, command="demo", config={"seed": seed, "frames": frames, "width": width,
+                                                                      "height": height, "method": method},
+                               dataset="blinr", sequence=sequence.name, method=method, cameras=["CAM_FRONT"])
+        result = run_tracking(sequence, detections, method=method, run=run, progress=progress)
+        reported_by_method[method] = result.reported
+        seconds[method] = round(result.seconds, 2)
+        metrics[method] = evaluate_sequence(sequence, result.reported)
+    atomic_write_json(out / "metrics.json", metrics, indent=2)
+
+    show = "inr" if "inr" in reported_by_method else methods[0]
+    video = []
+    for frame, tracks in zip(sequence.frames, reported_by_method[show], strict=True):
+        img = np.asarray(Image.open(frame.cameras[0].image_path).convert("RGB"))
+        video.append(draw_tracks(img, frame.cameras[0], [(t.track_id, t.box) for t in tracks]))
+    write_mp4(video, out / f"{show}_tracks.mp4", fps=2.0)
+    summary = {
+        "out": str(out),
+        "frames": frames,
+        "detections": int(sum(len(d) for d in detections)),
+        **{f"{m}_{k}": metrics[m][k] for m in methods for k in ("amota", "amotp", "mota", "recall", "ids")},
+        **{f"{m}_s": seconds[m] for m in methods},
+        "total_s": round(time.perf_counter() - t0, 1),
+    }
+    atomic_write_json(out / "summary.json", summary, indent=2)
+    return summary
+
+
+def format_table(summary: dict[str, Any], methods: tuple[str, ...]) -> str:
+    rows = [f"{'method':<10}{'AMOTA':>8}{'AMOTP':>8}{'MOTA':>8}{'recall':>8}{'IDS':>6}{'time s':>8}"]
+    for m in methods:
+        rows.append(f"{m:<10}{summary[f'{m}_amota']:>8.3f}{summary[f'{m}_amotp']:>8.3f}{summary[f'{m}_mota']:>8.3f}"
+                    f"{summary[f'{m}_recall']:>8.3f}{summary[f'{m}_ids']:>6d}{summary[f'{m}_s']:>8.1f}")
+    return "\n".join(rows) + "\n" + json.dumps(summary)

@@ -1,0 +1,53 @@
+import json
+from types import SimpleNamespace
+
+import pytest
+
+from blinr.demo import run_demo
+from blinr.metrics.sequence import evaluate_sequence
+from blinr.synthetic import make_scenario, make_sequence
+
+
+@pytest.fixture(scope="module")
+def small_sequence(tmp_path_factory):
+    sc = make_scenario(seed=1, frames=4, width=192, height=108, n_parked=3, n_moving=2)
+    return make_sequence(sc, tmp_path_factory.mktemp("seq"))
+
+
+def _gt_tracks(sequence, drop_instance=None, swap_at=None):
+    ids = {}
+    out = []
+    for f in sequence.frames:
+        frame = []
+        for a in f.annotations:
+            if a.instance_id == drop_instance:
+                continue
+            tid = ids.setdefault(a.instance_id, len(ids))
+            if swap_at is not None and f.index >= swap_at and tid in (0, 1):
+                tid = 1 - tid
+            frame.append(SimpleNamespace(track_id=tid, box=a.box, score=0.9, label="car", velocity=None))
+        out.append(frame)
+    return out
+
+
+def test_ground_truth_scores_perfectly_and_errors_cost(small_sequence):
+    perfect = evaluate_sequence(small_sequence, _gt_tracks(small_sequence))
+    assert perfect["amota"] > 0.99 and perfect["ids"] == 0 and perfect["amotp"] < 0.01
+    first = small_sequence.frames[0].annotations[0].instance_id
+    missing = evaluate_sequence(small_sequence, _gt_tracks(small_sequence, drop_instance=first))
+    assert missing["recall"] < 1.0 and missing["fn"] > 0
+    swapped = evaluate_sequence(small_sequence, _gt_tracks(small_sequence, swap_at=2))
+    assert swapped["ids"] >= 1
+
+
+def test_demo_writes_a_complete_run_folder(tmp_path):
+    summary = run_demo(tmp_path / "demo", seed=0, frames=3, width=192, height=108, methods=("ab3dmot",), progress=False)
+    out = tmp_path / "demo"
+    for name in ("summary.json", "metrics.json", "detections.json", "ab3dmot_tracks.mp4", "ab3dmot/run.json"):
+        assert (out / name).is_file(), name
+    assert len(list((out / "ab3dmot" / "frames").glob("*.json"))) == 3
+    assert json.loads((out / "summary.json").read_text()) == summary
+    assert 0.0 <= summary["ab3dmot_amota"] <= 1.0 and summary["detections"] > 0
+    # rerunning resumes the same run folders and gives the same numbers
+    again = run_demo(out, seed=0, frames=3, width=192, height=108, methods=("ab3dmot",), progress=False)
+    assert again["ab3dmot_amota"] == summary["ab3dmot_amota"]
