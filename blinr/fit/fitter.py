@@ -57,6 +57,10 @@ class FitConfig:
     ``gradpyr`` offline default, ``lpips`` with ImageNet VGG16 weights from ``vgg_weights`` /
     ``$BLINR_VGG16_WEIGHTS`` / torchvision's cache, ``auto`` = lpips when found, or ``random_vgg``,
     ``randconv``, ``ssim``, ``l2``) + ``w_embed_shape`` / ``w_embed_texture`` x Eq. 9 with ``alpha``.
+    ``min_visible_px``: objects with fewer own pixels (working resolution) in all views at the first
+    step are not refined (reported unfitted, "occluded"). ``min_rotation_px``: the heading of objects
+    whose projected box is smaller than this (larger side, source pixels) is kept from the detection
+    (measured on nuScenes: refining it from fewer pixels makes it worse).
     Rendering: ``patch_size`` (working resolution of each object-centred patch), ``pad_frac`` /
     ``pad_image_frac`` (window padding), ``background`` (``photo``: renders are composited over the
     photo patch, ``black``), ``shading`` (Lambert blend). ``labels``: detection classes fitted
@@ -84,6 +88,7 @@ class FitConfig:
     pad_image_frac: float = 0.005
     min_px: float = 6.0
     min_visible_px: float = 24.0
+    min_rotation_px: float = 300.0
     background: str = "plate"
     shading: float = 0.0
     latent_init: str = "reference"
@@ -427,6 +432,10 @@ def fit_frame(
     hist: list[torch.Tensor] = []
     terms_hist: dict[str, list[torch.Tensor]] = {"rgb": [], "perceptual": [], "embed": []}
     frozen: torch.Tensor | None = None
+    extent = torch.zeros(n)
+    for v in vs.views:
+        extent[v.obj] = max(float(extent[v.obj]), v.extent_px)
+    small_rot = extent < cfg.min_rotation_px  # heading is not refined from too few pixels
     LAST_TIMINGS.update(setup=time.perf_counter() - t_start, views=len(vs.views), objects=n)
     for k_step, step in enumerate(sched.steps):
         t_step = time.perf_counter()
@@ -452,6 +461,8 @@ def fit_frame(
             for g in groups:
                 if objs.params[g].grad is not None:
                     objs.params[g].grad[frozen] = 0.0
+        if small_rot.any() and objs.params["rotation"].grad is not None:
+            objs.params["rotation"].grad[small_rot] = 0.0
         opt.step()
         LAST_TIMINGS["steps"].append(time.perf_counter() - t_step)
     t_final = time.perf_counter()

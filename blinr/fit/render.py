@@ -44,6 +44,7 @@ class View:
     box: np.ndarray
     draw: list[int]
     visible_px: float = 0.0
+    extent_px: float = 0.0  # larger side of the projected box inside the image (source pixels)
 
 
 @dataclass
@@ -83,6 +84,13 @@ def visibility(camera: Camera, box7: np.ndarray, min_px: float = 6.0) -> tuple[n
     if x1 - x0 < min_px or y1 - y0 < min_px:
         return None, 0.0, "outside the image" if (x1 <= x0 or y1 <= y0) else "too small in the image"
     return bb, float((x1 - x0) * (y1 - y0)), ""
+
+
+def clipped_extent(camera: Camera, bb: np.ndarray) -> float:
+    """Larger side (pixels) of a projected box clipped to the image."""
+    x0, y0 = max(bb[0], -0.5), max(bb[1], -0.5)
+    x1, y1 = min(bb[2], camera.width - 0.5), min(bb[3], camera.height - 0.5)
+    return float(max(x1 - x0, y1 - y0))
 
 
 def crop_window(camera: Camera, bb: np.ndarray, pad_frac: float, pad_image_frac: float) -> np.ndarray:
@@ -175,7 +183,7 @@ def build_views(
         for (j, c2), (bb2, _) in sorted(vis.items()):
             if c2 == c and j != i and bb2[0] < win[2] and bb2[2] > win[0] and bb2[1] < win[3] and bb2[3] > win[1]:
                 draw.append(j)
-        views.append(View(obj=i, cam=c, box=win, draw=draw, visible_px=area))
+        views.append(View(obj=i, cam=c, box=win, draw=draw, visible_px=area, extent_px=clipped_extent(cameras[c], bb)))
     no_view = {i: ("; ".join(r) if r else "no camera image") for i, r in reasons.items() if not any(v.obj == i for v in views)}
     pyramids = {name: image_pyramid(img, 6) for name, img in images.items()}
     dtype = torch.float32

@@ -67,7 +67,7 @@ class Schedule:
 
 
 _LR_REFERENCE = {"texture": 0.3, "shape": 0.06, "scale": 1e-6, "rotation": 0.03, "translation": 0.03, "depth": 0.002}
-_LR_BLINR = {"texture": 0.1, "shape": 0.03, "scale": 0.01, "rotation": 0.04, "translation": 0.04, "depth": 0.015}
+_LR_BLINR = {"texture": 0.1, "shape": 0.03, "scale": 0.01, "rotation": 0.04, "translation": 0.04, "depth": 0.004}
 
 PRESETS = ("blinr", "paper", "reference", "none")
 
