@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from blinr.datasets.types import Annotation, Frame, Sequence
+from blinr.datasets.types import Annotation, Frame, Sequence, visibility_level
 from blinr.frames import rigid_transform, transform_points, yaw_rotation
 from blinr.prior.procedural import ProceduralCar, generate_car
 from blinr.scene import Camera
@@ -146,11 +146,6 @@ def render_frame(scenario: Scenario, index: int) -> tuple[np.ndarray, np.ndarray
     inst = rast.object[0].clone()
     inst[inst == len(scenario.cars)] = -1
     return img[0].clamp(0, 1).numpy().astype(np.float32), inst.numpy()
-
-
-def visibility_level(fraction: float) -> int:
-    """nuScenes visibility level (1: 0-40 %, 2: 40-60 %, 3: 60-80 %, 4: 80-100 %) of a visible fraction."""
-    return 1 if fraction < 0.4 else 2 if fraction < 0.6 else 3 if fraction < 0.8 else 4
 
 
 def make_sequence(scenario: Scenario, image_dir: Path, progress: bool = False) -> Sequence:

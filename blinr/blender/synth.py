@@ -30,6 +30,7 @@ import numpy as np  # noqa: E402
 
 from blinr.blender.synth_format import FORMAT, FORMAT_VERSION  # noqa: E402
 from blinr.blender.util import BlenderInputError, run_job  # noqa: E402
+from blinr.datasets.types import visibility_level  # noqa: E402
 from blinr.frames import obj_to_world  # noqa: E402
 
 CAR_SEED_BASE = 1_000_000  # the prior trains on seeds below this
@@ -151,13 +152,6 @@ def plan_sequence(
         "ego": ego,
         "ground_color": [float(v) for v in rng.uniform(0.25, 0.4, 3)],
     }
-
-
-def visibility_level(fraction: float | None) -> int:
-    """nuScenes visibility level of a visible fraction (1: 0-40 %, 2: 40-60 %, 3: 60-80 %, 4: 80-100 %; -1 unknown)."""
-    if fraction is None:
-        return -1
-    return 1 if fraction < 0.4 else 2 if fraction < 0.6 else 3 if fraction < 0.8 else 4
 
 
 def ego_pose(plan: dict, t: float) -> np.ndarray:

@@ -65,3 +65,10 @@ class Sequence:
         for a, b, f in zip(ts, ts[1:], self.frames[1:], strict=False):
             if not b > a:
                 raise ValueError(f"sequence {self.name!r}: timestamps not strictly increasing at frame {f.index} ({a} -> {b})")
+
+
+def visibility_level(fraction: float | None) -> int:
+    """nuScenes visibility level of a visible fraction (1: 0-40 %, 2: 40-60 %, 3: 60-80 %, 4: 80-100 %; -1 unknown)."""
+    if fraction is None:
+        return -1
+    return 1 if fraction < 0.4 else 2 if fraction < 0.6 else 3 if fraction < 0.8 else 4
