@@ -61,9 +61,8 @@ def pose_verts(v: torch.Tensor, yaw: torch.Tensor, trans: torch.Tensor, scale: t
 def render(vc, faces, face_image, face_object, K, size, colors, topology=None, aa=True):
     rast = dr.rasterize(vc, faces, face_image, face_object, K, size)
     normals = dr.vertex_normals(vc, faces)
-    albedo = dr.interpolate(colors, rast, faces)
-    nrm = dr.interpolate(normals, rast, faces)
-    col = dr.shade_lambert(albedo, nrm, LIGHT, 0.35)
+    attr = dr.interpolate(torch.cat([colors, normals], -1), rast, faces)  # albedo and normals in one pass
+    col = dr.shade_lambert(attr[..., :3], attr[..., 3:], LIGHT, 0.35)
     bg = torch.tensor(BG)
     if aa:
         return dr.antialias(col, rast, vc, faces, K, bg, topology=topology), rast

@@ -63,8 +63,8 @@ def shade_lambert(albedo: torch.Tensor, normals: torch.Tensor, light_dir, ambien
         diffuse = 1.0 - ambient
     light = torch.as_tensor(light_dir, dtype=normals.dtype, device=normals.device)
     light = light / light.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    n = normals / normals.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    ndl = (n * light).sum(-1, keepdim=True)
+    # n . l / |n| on one channel instead of normalising the 3-channel normals (fewer full-size ops)
+    ndl = (normals * light).sum(-1, keepdim=True) / normals.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     ndl = ndl.abs() if two_sided else ndl.clamp_min(0)
     return albedo * (ambient + diffuse * ndl)
 

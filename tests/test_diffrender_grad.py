@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import sys
 
 import pytest
 import torch
@@ -38,8 +39,7 @@ def _car_verts(params, base_t, base_yaw):
 
 
 VTX = 0
-SS = 4  # supersampling of the reference renders
-K_SS = dr.crop_intrinsics(K, dr.full_frame_box(W, H), (H * SS, W * SS))
+SS = 3  # supersampling of the reference renders (the slow test uses 4)
 
 
 def _render_scene(params, occluder_scene: bool, reference: bool = False):
@@ -60,7 +60,7 @@ def _render_scene(params, occluder_scene: bool, reference: bool = False):
     else:
         verts, faces, fobj, colors = car, CAR_F, torch.zeros(len(CAR_F), dtype=torch.long), col_car
     fimg = torch.zeros(len(faces), dtype=torch.long)
-    cam, size = (K_SS, (H * SS, W * SS)) if reference else (K, (H, W))
+    cam, size = (dr.crop_intrinsics(K, dr.full_frame_box(W, H), (H * SS, W * SS)), (H * SS, W * SS)) if reference else (K, (H, W))
     rast = dr.rasterize(verts, faces, fimg, fobj, cam, size)
     nrm = dr.interpolate(dr.vertex_normals(verts, faces), rast, faces)
     col = dr.shade_lambert(dr.interpolate(colors, rast, faces), nrm, LIGHT, 0.4)
@@ -104,7 +104,16 @@ def _check_gradients(occluder_scene: bool, shifts: int = 4, seed: int = 0, param
 
 @pytest.mark.parametrize("occluder_scene", [False, True], ids=["background_edges", "occlusion_edges"])
 def test_gradients_match_finite_differences(occluder_scene):
-    ga, gf, rel = _check_gradients(occluder_scene)
+    ga, gf, rel = _check_gradients(occluder_scene, shifts=3)
+    report = {"analytic": [round(float(a), 2) for a in ga], "finite_diff": [round(float(b), 2) for b in gf], "rel": rel}
+    assert max(rel.values()) <= 0.15, report
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("occluder_scene", [False, True], ids=["background_edges", "occlusion_edges"])
+def test_gradients_match_finite_differences_thorough(occluder_scene, monkeypatch):
+    monkeypatch.setattr(sys.modules[__name__], "SS", 4)
+    ga, gf, rel = _check_gradients(occluder_scene, shifts=8, seed=3)
     report = {"analytic": [round(float(a), 2) for a in ga], "finite_diff": [round(float(b), 2) for b in gf], "rel": rel}
     assert max(rel.values()) <= 0.15, report
 
