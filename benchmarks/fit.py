@@ -39,8 +39,10 @@ from blinr.fit import FitConfig, fit_frame  # noqa: E402
 from blinr.fit import fitter as fitter_mod  # noqa: E402
 from blinr.frames import transform_points, wrap_angle  # noqa: E402
 
-DATA = Path(os.environ.get("BLINR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")) / "nuscenes" / "scene-0916"
+SHARED = Path(os.environ.get("BLINR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+DATA = SHARED / "nuscenes" / "scene-0916"
 BINS = ((0.0, 15.0), (15.0, 30.0), (30.0, 50.0))
+CONFIG_KEYS = ("preset", "repeat", "perceptual", "patch_size", "background", "min_rotation_px")
 
 
 def load_prior(kind: str):
@@ -218,7 +220,8 @@ def main(argv=None) -> int:
                 fit_frame(fr, front, config=cfg, prior=prior)
                 frame_s = round(time.perf_counter() - t1, 3)
                 break
-    print(f"# prepared {len(seq.frames)} frames in {t_prep:.1f} s; fitted {len(frame_ids)} frames ({args.cameras}), prior {prior_kind}")
+    print(f"# prepared {len(seq.frames)} frames in {t_prep:.1f} s; fitted {len(frame_ids)} frames ({args.cameras})")
+    print(f"# prior {prior_kind}")
     print("# bin      n   centre before -> after (m)   yaw before -> after (deg)")
     for k, b in s["bins"].items():
         print(f"# {k:7s} {b['n']:4d}   {b['centre_before']} -> {b['centre_after']}   {b['yaw_before']} -> {b['yaw_after']}")
@@ -228,10 +231,10 @@ def main(argv=None) -> int:
         "step_ms_8obj": None if step_ms is None else round(step_ms, 1),
         "frame_s": frame_s,
         **{k: s[k] for k in ("centre_err_before_m", "centre_err_after_m", "yaw_err_before_deg", "yaw_err_after_deg")},
-        "good_init_before_m": s["good_init_before_m"], "good_init_after_m": s["good_init_after_m"], "good_init_n": s["good_init_n"],
+        **{k: s[k] for k in ("good_init_before_m", "good_init_after_m", "good_init_n")},
         "n": s["n"], "n_unfitted": s["n_unfitted"], "bins": s["bins"],
         "cameras": args.cameras, "frames": len(frame_ids), "prior": prior_kind,
-        "config": {k: v for k, v in dataclasses.asdict(cfg).items() if k in ("preset", "repeat", "perceptual", "patch_size", "background")},
+        "config": {k: v for k, v in dataclasses.asdict(cfg).items() if k in CONFIG_KEYS},
     }
     print(json.dumps(out))
     return 0

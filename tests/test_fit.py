@@ -339,5 +339,6 @@ def test_malformed_intrinsics_and_config():
 def test_so3_rotation_mode(synthetic, prior):
     frame, photo, _ = synthetic
     dets = [Detection(box=_perturbed()[0], score=0.9, label="car")]
-    r = fit_frame(frame, dets, {"CAM": photo}, FitConfig(preset="none", steps=2, rotation="so3", translation="world"), prior=prior)[0]
+    cfg = FitConfig(preset="none", steps=2, rotation="so3", translation="world")
+    r = fit_frame(frame, dets, {"CAM": photo}, cfg, prior=prior)[0]
     assert r.fitted and np.isfinite(r.box).all() and -np.pi <= r.box[6] < np.pi

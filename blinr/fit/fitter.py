@@ -19,6 +19,7 @@ psi 0.7 (``latent_init="avg"`` starts from the average latents instead).
 
 from __future__ import annotations
 
+import copy
 import logging
 import math
 import time
@@ -91,6 +92,7 @@ class FitConfig:
     min_rotation_px: float = 300.0
     background: str = "plate"
     shading: float = 0.0
+    cull_backfaces: bool = True
     latent_init: str = "reference"
     labels: tuple[str, ...] = ("car",)
     size_from: str = "detection"
@@ -293,7 +295,8 @@ def _metric_target(metric, photo: torch.Tensor, layers, cache: dict):
 
 
 def _generate(G, objs: _Objects, step, cache: dict):
-    """G.generate, reusing the extracted geometry while w_S is frozen (texture-only steps)."""
+    """G.generate, reusing the extracted geometry while w_S is frozen (texture-only and pose-only
+    steps) and the colours too while w_T is frozen as well."""
     ws, wt = objs.params["shape"], objs.params["texture"]
     if step is None or "shape" in step.groups or not (hasattr(G, "geometry") and hasattr(G, "colors_at")):
         cache.pop("geometry", None)
@@ -303,20 +306,32 @@ def _generate(G, objs: _Objects, step, cache: dict):
         with torch.no_grad():
             geo = G.geometry(ws)
         cache["geometry"], cache["geometry_ws"] = geo, ws.detach().clone()
-    import copy
-
+        cache.pop("colors", None)
     m = copy.copy(geo)
-    m.colors = G.colors_at(geo.verts, geo.vert_object, ws, wt)
+    if "texture" in step.groups:
+        m.colors = G.colors_at(geo.verts, geo.vert_object, ws, wt)
+        cache.pop("colors", None)
+    else:
+        if "colors" not in cache or not torch.equal(cache["colors_wt"], wt.detach()):
+            with torch.no_grad():
+                cache["colors"] = G.colors_at(geo.verts, geo.vert_object, ws, wt)
+            cache["colors_wt"] = wt.detach().clone()
+        m.colors = cache["colors"]
     return m
 
 
 def _losses(G, objs: _Objects, vs: ViewSet, metric, step, cfg: FitConfig, cache: dict, obj_of_view: torch.Tensor, n: int):
     """Per-object total loss (n,) and the per-object terms."""
+    t0 = time.perf_counter()
     mesh = _generate(G, objs, step, cache)
+    t1 = time.perf_counter()
     R, t, s = objs.pose()
     bg = {"plate": vs.plate, "photo": vs.photo}.get(cfg.background)
-    out = render_views(mesh, R, t, s, vs, background=bg, shading=cfg.shading)
+    out = render_views(mesh, R, t, s, vs, background=bg, shading=cfg.shading, cull_backfaces=cfg.cull_backfaces)
+    t2 = time.perf_counter()
     perc = metric(out.rgb, _metric_target(metric, vs.photo, step.layers, cache), layers=step.layers, valid=vs.valid)
+    for key, dt in (("generate", t1 - t0), ("render", t2 - t1), ("perceptual", time.perf_counter() - t2)):
+        LAST_TIMINGS[key] = LAST_TIMINGS.get(key, 0.0) + dt
     rgb = masked_rgb_l2(out.rgb, vs.photo, out.alpha, vs.valid) if step.rgb else torch.zeros_like(perc)
     per_view = cfg.w_rgb * rgb + cfg.w_perc * perc
     nviews = torch.bincount(obj_of_view, minlength=n).clamp_min(1).float()
@@ -350,7 +365,7 @@ def fit_frame(
     torch.manual_seed(cfg.seed)
     t_start = time.perf_counter()
     LAST_TIMINGS.clear()
-    LAST_TIMINGS.update(setup=0.0, steps=[], final=0.0, views=0, objects=0)
+    LAST_TIMINGS.update(setup=0.0, steps=[], final=0.0, views=0, objects=0, generate=0.0, render=0.0, perceptual=0.0, faces=0)
     results: list[FitResult] = []
     todo: list[int] = []
     for i, d in enumerate(detections):
@@ -477,7 +492,7 @@ def fit_frame(
         for k, v in terms.items():
             terms_hist[k].append(v)
         R, t, s = objs.pose()
-        out = render_views(mesh, R, t, s, vs, background=None, shading=cfg.shading)
+        out = render_views(mesh, R, t, s, vs, background=None, shading=cfg.shading, cull_backfaces=cfg.cull_backfaces)
         yaw = objs.yaw()
         extent = _mesh_extent(mesh, n) if cfg.size_from == "mesh" else None
 

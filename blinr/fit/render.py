@@ -140,7 +140,8 @@ def background_plate(photo: torch.Tensor, known: torch.Tensor, levels: int = 6) 
         xs.append(F.avg_pool2d(xs[-1], 2, ceil_mode=True))
         ws.append(F.avg_pool2d(ws[-1], 2, ceil_mode=True))
     w_top = ws[-1].sum(dim=(2, 3), keepdim=True)
-    est = torch.where(w_top > 0, xs[-1].sum(dim=(2, 3), keepdim=True) / w_top.clamp_min(1e-6), photo.mean(dim=(2, 3), keepdim=True))
+    top = xs[-1].sum(dim=(2, 3), keepdim=True) / w_top.clamp_min(1e-6)
+    est = torch.where(w_top > 0, top, photo.mean(dim=(2, 3), keepdim=True))
     est = est.expand_as(xs[-1])
     for x, w in zip(reversed(xs), reversed(ws), strict=True):
         up = F.interpolate(est, size=x.shape[-2:], mode="bilinear", align_corners=False)
@@ -280,6 +281,7 @@ def render_views(
     background: torch.Tensor | None = None,
     shading: float = 0.0,
     light_dir=(0.3, -1.0, -0.4),
+    cull_backfaces: bool = False,
 ) -> Rendered:
     """Render every view in one rasterize call.
 
@@ -287,7 +289,8 @@ def render_views(
     ``vert_object`` (V,), ``face_object`` (F,), ``colors`` (V, 3)); ``R`` (N, 3, 3), ``t`` (N, 3)
     world, ``s`` (N,) per object; ``background`` (B, 3, S, S) drawn where no object is (default
     black). ``shading`` in [0, 1] blends Lambertian shading (camera-space light ``light_dir``)
-    into the albedo."""
+    into the albedo. ``cull_backfaces`` drops faces turned away from the camera before rasterizing
+    (for closed meshes with outward normals, as the prior's DMTet and procedural meshes are)."""
     Hs, Ws = vs.size
     B = len(vs.views)
     dev, dtype = R.device, R.dtype
@@ -330,7 +333,15 @@ def render_views(
     faces = faces_local[fsrc] + pv_start[vp_pair][owner, None]
     face_image = vp_view[owner]
     face_object = p_obj[vp_pair][owner]
+    if cull_backfaces:
+        # closed, outward-oriented meshes: back faces are never visible; their silhouette edges become
+        # boundary edges of the front faces, which the antialiasing treats as contours as well
+        with torch.no_grad():
+            tri = verts_cam.detach()[faces]
+            front = (torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]) * tri[:, 0]).sum(-1) < 0
+        faces, face_image, face_object = faces[front], face_image[front], face_object[front]
 
+    render_views.last_faces = int(faces.shape[0])
     rast = dr.rasterize(verts_cam, faces, face_image, face_object, vs.K.to(dev, dtype), size=(Hs, Ws), num_images=B)
     attr = colors
     if shading > 0:
@@ -366,7 +377,8 @@ def render_camera(mesh, R, t, s, camera: Camera, objects: list[int], size: tuple
     image at ``size`` = (H, W) (default: the camera's size) with the given objects."""
     H, W = size or (camera.height, camera.width)
     box = np.array([-0.5, -0.5, camera.width - 0.5, camera.height - 0.5])
-    K = dr.crop_intrinsics(torch.as_tensor(camera.K, dtype=torch.float32)[None], torch.tensor(box, dtype=torch.float32)[None], (H, W))
+    K0 = torch.as_tensor(camera.K, dtype=torch.float32)[None]
+    K = dr.crop_intrinsics(K0, torch.tensor(box, dtype=torch.float32)[None], (H, W))
     vs = ViewSet(
         views=[View(obj=objects[0] if objects else 0, cam=0, box=box, draw=list(objects))], size=(H, W), K=K,
         T_wc=torch.tensor(camera.T_world_to_cam, dtype=torch.float32)[None], photo=torch.zeros(1, 3, H, W),
