@@ -239,7 +239,7 @@ def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Te
             zinv_max = 1.0 / near
             rows = (y1 - y0 + 1).clamp_min(0)
             inf = float("inf")
-            for fid, dy in expand(rows, 1 << 62):
+            for fid, dy in expand(rows, chunk):
                 yy = (y0[fid] + dy).to(dtype)
                 c = gather(coef, fid)
                 q = c[:, 0] * yy[:, None] + c[:, 1]

@@ -347,4 +347,5 @@ def test_huge_faces_are_chunked_and_match():
     K = dr.intrinsics(100, 100, 99.5, 74.5)
     a = dr.rasterize(v, f, z, z, K, (150, 200))
     b = dr.rasterize(v, f, z, z, K, (150, 200), chunk=1000)
-    assert a.mask.all() and torch.equal(a.face, b.face)
+    c = dr.rasterize(v, f, z, z, K, (150, 200), chunk=64)  # rows are chunked too
+    assert a.mask.all() and torch.equal(a.face, b.face) and torch.equal(a.face, c.face)
