@@ -279,15 +279,16 @@ def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Te
 
     # differentiable part: only covered pixels
     if pix.numel():
-        tri = gather(verts_cam, faces)
-        G, nv0, _ = _face_planes(tri, gather(Kinv, face_image))
+        vis, slot = torch.unique(pix_face, return_inverse=True)  # planes with autograd only for visible faces
+        tri = gather(verts_cam, gather(faces, vis))
+        G, nv0, _ = _face_planes(tri, gather(Kinv, gather(face_image, vis)))
         rem = pix % (h * w)
         p = torch.stack([(rem % w).to(dtype), (rem // w).to(dtype), torch.ones(pix.numel(), dtype=dtype, device=device)], -1)
-        t = (gather(G, pix_face) * p[:, None, :]).sum(-1)
+        t = (gather(G, slot) * p[:, None, :]).sum(-1)
         tn = t[:, 2]
         b1, b2 = t[:, 0] / tn, t[:, 1] / tn
         pix_bary = torch.stack([1 - b1 - b2, b1, b2], -1)
-        pix_depth = gather(nv0, pix_face) / tn
+        pix_depth = gather(nv0, slot) / tn
     else:
         zero = verts_cam.sum() * 0  # keeps the graph connected (backward works on an empty render)
         pix_bary = verts_cam.new_zeros((0, 3)) + zero
