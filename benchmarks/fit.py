@@ -162,6 +162,67 @@ def step_time_8obj(seq, dets, cfg: FitConfig, prior, reps: int = 3) -> float | N
     return None
 
 
+def perceptual_study(metrics=("gradpyr", "ssim", "randconv", "l2", "random_vgg"), seeds=(0, 1, 2, 3), cars: int = 5) -> dict:
+    """Pose recovery on synthetic frames (stand-in prior, procedural background texture): cars at
+    9-30 m, init perturbed like the simulator (depth 0.2 m + 5 %, 0.1 m across, heading 6 deg), the
+    target paint differs from the init paint. Median centre / heading error after the default fit
+    (heading refined for every size here, min_rotation_px=0),
+    per perceptual metric."""
+    import torch
+
+    from blinr.datasets.types import Detection, Frame
+    from blinr.fit.render import render_camera, yaw_matrix
+    from blinr.fit.standin import TemplatePrior
+    from blinr.frames import rigid_transform
+    from blinr.scene import Camera
+
+    G = TemplatePrior()
+    Wd, Hd = 800, 450
+    K = np.array([[640.0, 0, (Wd - 1) / 2], [0, 640.0, (Hd - 1) / 2], [0, 0, 1]])
+    R = np.array([[0, -1.0, 0], [0, 0, -1.0], [1.0, 0, 0]])
+    cam = Camera("SYN", K, rigid_transform(R, -R @ np.array([0, 0, 1.5])), Wd, Hd)
+    res = {m: {"ctr": [], "yaw": [], "s": 0.0} for m in metrics}
+    before = {"ctr": [], "yaw": []}
+    for seed in seeds:
+        rng = np.random.default_rng(100 + seed)
+        gt = []
+        while len(gt) < cars:
+            x, y = rng.uniform(9, 30), rng.uniform(-8, 8)
+            if abs(y) < 0.35 * x and all(np.hypot(x - g[0], y - g[1]) > 5.5 for g in gt):
+                gt.append([x, y, 0.75, rng.uniform(4.2, 4.8), 1.85, 1.5, rng.uniform(-np.pi, np.pi)])
+        gt = np.array(gt)
+        ws = torch.zeros(cars, G.config["ws_dim"])
+        wt = torch.zeros(cars, G.config["wt_dim"])
+        wt[:, :3] = torch.tensor(rng.normal(0, 1.5, (cars, 3)), dtype=torch.float32)
+        m = G.generate(ws, wt)
+        rgb, inst = render_camera(
+            m, yaw_matrix(torch.tensor(gt[:, 6], dtype=torch.float32)), torch.tensor(gt[:, :3], dtype=torch.float32),
+            torch.tensor(gt[:, 3:6].max(1) / 0.9, dtype=torch.float32), cam, list(range(cars)),
+        )
+        tex = np.kron(0.3 + 0.4 * rng.random((Hd // 10 + 1, Wd // 10 + 1, 3)), np.ones((10, 10, 1)))[:Hd, :Wd]
+        photo = np.where(inst[..., None] >= 0, rgb, tex).astype(np.float32)
+        init = gt.copy()
+        rr = np.linalg.norm(gt[:, :2], axis=1)
+        ray = gt[:, :2] / rr[:, None]
+        init[:, :2] += ray * ((0.2 + 0.05 * rr) * rng.normal(size=cars))[:, None] + 0.1 * rng.normal(size=(cars, 2))
+        init[:, 6] += np.radians(6.0) * rng.normal(size=cars)
+        dets = [Detection(box=b, score=0.9, label="car") for b in init]
+        frame = Frame(index=seed, timestamp=0.0, token="syn", cameras=[cam])
+        seen = [k for k in range(cars) if (inst == k).sum() > 100]
+        before["ctr"] += [float(np.linalg.norm(init[k, :2] - gt[k, :2])) for k in seen]
+        before["yaw"] += [math.degrees(abs(wrap_angle(init[k, 6] - gt[k, 6]))) for k in seen]
+        for name in metrics:
+            t0 = time.perf_counter()
+            out = fit_frame(frame, dets, {"SYN": photo}, FitConfig(perceptual=name, min_rotation_px=0.0), prior=G)
+            res[name]["s"] += time.perf_counter() - t0
+            res[name]["ctr"] += [float(np.linalg.norm(out[k].box[:2] - gt[k, :2])) for k in seen]
+            res[name]["yaw"] += [math.degrees(abs(wrap_angle(out[k].box[6] - gt[k, 6]))) for k in seen]
+    table = {"before": {"centre_m": _med(before["ctr"]), "yaw_deg": _med(before["yaw"]), "n": len(before["ctr"])}}
+    for name, r in res.items():
+        table[name] = {"centre_m": _med(r["ctr"]), "yaw_deg": _med(r["yaw"]), "fit_s": round(r["s"] / len(seeds), 2)}
+    return table
+
+
 def _parse_set(items):
     out = {}
     for it in items or []:
@@ -185,8 +246,15 @@ def main(argv=None) -> int:
     ap.add_argument("--set", nargs="*", help="other FitConfig fields as key=value (JSON values)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--rows", default=None, help="write per-detection rows as JSON here")
+    ap.add_argument("--perceptual-study", action="store_true", help="only the synthetic pose-recovery comparison of the metrics")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
+    if args.perceptual_study:
+        table = perceptual_study()
+        for k, v in table.items():
+            print(f"# {k:10s} {v}")
+        print(json.dumps(table))
+        return 0
     if not DATA.is_dir():
         print(json.dumps({"error": f"nuScenes scene-0916 not found at {DATA}"}))
         return 1

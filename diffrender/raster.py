@@ -41,6 +41,7 @@ class Raster:
     face_object: torch.Tensor
     size: tuple[int, int]
     near: float
+    facing: torch.Tensor | None = None  # (F,) sign of n . v0 per face (-1 towards the camera for CCW-outward meshes)
 
     @property
     def num_images(self) -> int:
@@ -211,6 +212,7 @@ def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Te
 
     with torch.no_grad():
         buf = torch.full((npix,), _KEY_EMPTY, dtype=torch.long, device=device)
+        sgn = torch.zeros(faces.shape[0], dtype=dtype, device=device)
         if faces.shape[0]:
             tri = gather(verts_cam.detach(), faces)
             G, nv0, n = _face_planes(tri, gather(Kinv, face_image))
@@ -297,7 +299,8 @@ def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Te
     depth = pix_depth.new_zeros((npix,)).index_put((pix,), pix_depth)
     return Raster(face=face.view(nb, h, w), object=obj.view(nb, h, w), bary=bary.view(nb, h, w, 3),
                   depth=depth.view(nb, h, w), mask=covered.view(nb, h, w), pix=pix, pix_face=pix_face,
-                  pix_bary=pix_bary, K=K, face_image=face_image, face_object=face_object, size=(h, w), near=near)
+                  pix_bary=pix_bary, K=K, face_image=face_image, face_object=face_object, size=(h, w), near=near,
+                  facing=sgn)
 
 
 def interpolate(attr: torch.Tensor, rast: Raster, faces: torch.Tensor) -> torch.Tensor:

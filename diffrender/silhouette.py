@@ -53,6 +53,20 @@ def edge_topology(faces: torch.Tensor) -> EdgeTopology:
     return EdgeTopology(torch.stack([uniq // nv, uniq % nv], -1), face_a, face_b)
 
 
+_TOPOLOGY_CACHE: list = []  # [(faces copy, topology)] of the last call: fits often keep one topology
+
+
+def _cached_topology(faces: torch.Tensor) -> EdgeTopology:
+    """edge_topology(faces), reusing the previous call's result when ``faces`` is equal (an O(F) check)."""
+    if _TOPOLOGY_CACHE:
+        f0, topo = _TOPOLOGY_CACHE[0]
+        if f0.shape == faces.shape and f0.device == faces.device and torch.equal(f0, faces):
+            return topo
+    topo = edge_topology(faces)
+    _TOPOLOGY_CACHE[:] = [(faces.clone(), topo)]
+    return topo
+
+
 def _clip_project(seg: torch.Tensor, K: torch.Tensor, near: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Clip segments (E, 2, 3) to z >= near (at least one endpoint in front) and project -> (E, 2, 2), depth (E, 2)."""
     p0, p1 = seg[:, 0], seg[:, 1]
@@ -86,13 +100,16 @@ def antialias(color: torch.Tensor, rast: Raster, verts_cam: torch.Tensor, faces:
         return base
     Kb = rast.K if K is None else (K.expand(nb, 3, 3) if K.dim() == 2 else K).to(verts_cam)
     near = rast.near
-    topo = edge_topology(faces) if topology is None else topology
+    topo = _cached_topology(faces) if topology is None else topology
     face_image, face_object = rast.face_image, rast.face_object
 
     with torch.no_grad():
         v = verts_cam.detach()
-        tri = v[faces]
-        facing = torch.sign((torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]) * tri[:, 0]).sum(-1))
+        if rast.facing is not None and rast.facing.shape[0] == faces.shape[0]:
+            facing = rast.facing  # same verts as the rasterization
+        else:
+            tri = v[faces]
+            facing = torch.sign((torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]) * tri[:, 0]).sum(-1))
         fa, fb = topo.face_a, topo.face_b
         sa = facing[fa]
         sb = torch.where(fb >= 0, facing[fb.clamp_min(0)], torch.zeros_like(sa))

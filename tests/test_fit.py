@@ -342,3 +342,18 @@ def test_so3_rotation_mode(synthetic, prior):
     cfg = FitConfig(preset="none", steps=2, rotation="so3", translation="world")
     r = fit_frame(frame, dets, {"CAM": photo}, cfg, prior=prior)[0]
     assert r.fitted and np.isfinite(r.box).all() and -np.pi <= r.box[6] < np.pi
+
+
+def test_fit_with_the_shipped_prior(synthetic):
+    """Whatever ``blinr.prior.load_prior`` returns works with the fitter (no quality asserted)."""
+    from blinr.prior import load_prior
+
+    try:
+        G = load_prior()
+    except (FileNotFoundError, RuntimeError) as e:
+        pytest.skip(f"no shipped prior weights: {e}")
+    frame, photo, _ = synthetic
+    dets = [Detection(box=_perturbed()[0], score=0.9, label="car")]
+    r = fit_frame(frame, dets, {"CAM": photo}, FitConfig(preset="paper"), prior=G)[0]
+    assert r.fitted and np.isfinite(r.box).all() and len(r.losses) == 6
+    assert r.embedding.shape == (G.config["ws_dim"] + G.config["wt_dim"],)

@@ -61,7 +61,10 @@ class FitConfig:
     ``min_visible_px``: objects with fewer own pixels (working resolution) in all views at the first
     step are not refined (reported unfitted, "occluded"). ``min_rotation_px``: the heading of objects
     whose projected box is smaller than this (larger side, source pixels) is kept from the detection
-    (measured on nuScenes: refining it from fewer pixels makes it worse).
+    (measured on nuScenes: refining it from fewer pixels makes it worse). ``w_anchor`` > 0 adds a
+    Gaussian prior of the detector's errors, 0.5 w ((log d/d0 / sigma_d)^2 + (log s/s0 / scale_sigma)^2),
+    sigma_d = depth_sigma_abs / range + depth_sigma_rel (relative), so that a change of apparent size is
+    shared between depth and scale by their uncertainties (the image alone cannot tell them apart).
     Rendering: ``patch_size`` (working resolution of each object-centred patch), ``pad_frac`` /
     ``pad_image_frac`` (window padding), ``background`` (``photo``: renders are composited over the
     photo patch, ``black``), ``shading`` (Lambert blend). ``labels``: detection classes fitted
@@ -90,6 +93,10 @@ class FitConfig:
     min_px: float = 6.0
     min_visible_px: float = 24.0
     min_rotation_px: float = 300.0
+    w_anchor: float = 0.0
+    depth_sigma_abs: float = 0.2
+    depth_sigma_rel: float = 0.05
+    scale_sigma: float = 0.07
     background: str = "plate"
     shading: float = 0.0
     cull_backfaces: bool = True
@@ -260,6 +267,7 @@ class _Objects:
             self.uv0 = pc[:, :2] / self.z0[:, None]
             self.params["translation"] = torch.zeros(n, 2)
             self.params["depth"] = torch.zeros(n)
+            self.sigma_depth = cfg.depth_sigma_abs / pc.norm(dim=1).clamp_min(1.0) + cfg.depth_sigma_rel
         for p in self.params.values():
             p.requires_grad_(False)
 
@@ -339,6 +347,15 @@ def _losses(G, objs: _Objects, vs: ViewSet, metric, step, cfg: FitConfig, cache:
     emb_s = embedding_regulariser(objs.params["shape"], torch.as_tensor(G.w_avg_shape).float().reshape(-1), cfg.alpha)
     emb_t = embedding_regulariser(objs.params["texture"], torch.as_tensor(G.w_avg_texture).float().reshape(-1), cfg.alpha)
     emb = cfg.w_embed_shape * emb_s + cfg.w_embed_texture * emb_t
+    anchor = torch.zeros(n)
+    if cfg.w_anchor > 0:
+        # detector-uncertainty prior: the image pins the apparent size (scale / depth); how a change of it is
+        # shared between depth and scale follows the detector's relative errors of the two
+        anchor = (objs.params["scale"] / cfg.scale_sigma) ** 2
+        if "depth" in objs.params:
+            anchor = anchor + (objs.params["depth"] / objs.sigma_depth) ** 2
+        anchor = 0.5 * cfg.w_anchor * anchor
+    emb = emb + anchor
     terms = {
         "rgb": torch.zeros(n).index_add(0, obj_of_view, rgb.detach()) / nviews,
         "perceptual": torch.zeros(n).index_add(0, obj_of_view, perc.detach()) / nviews,
