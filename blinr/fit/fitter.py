@@ -92,7 +92,7 @@ class FitConfig:
     pad_image_frac: float = 0.005
     min_px: float = 6.0
     min_visible_px: float = 24.0
-    min_rotation_px: float = 300.0
+    min_rotation_px: float = 400.0
     w_anchor: float = 0.0
     depth_sigma_abs: float = 0.2
     depth_sigma_rel: float = 0.05

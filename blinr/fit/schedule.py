@@ -15,7 +15,10 @@ Presets (see ../shared/REFERENCE.md sections 1-2):
 - ``none``: every group from the first step, all levels, RGB term on (the ablation).
 - ``blinr``: tuned here for the CPU working resolution and our prior (2 texture steps, then pose,
   shape and scale together for 4 steps, then pose and scale for 2; RGB term only in the texture
-  steps; learning rates decayed (cosine) to 0.2x by the last step); the default.
+  steps; learning rates decayed (cosine) to 0.2x by the last step); the default. Its depth
+  learning rate is 0: on nuScenes scene-0916 every depth step we tried made the median centre
+  error worse (the image fixes only the apparent size, scale / depth, and with the simulator's
+  size noise that is no better a depth cue than the detection's own depth; see docs/benchmarks.md).
 
 ``repeat`` multiplies every step (a preset of n steps runs n x repeat steps, in the same order).
 """
@@ -67,7 +70,7 @@ class Schedule:
 
 
 _LR_REFERENCE = {"texture": 0.3, "shape": 0.06, "scale": 1e-6, "rotation": 0.03, "translation": 0.03, "depth": 0.002}
-_LR_BLINR = {"texture": 0.1, "shape": 0.03, "scale": 0.01, "rotation": 0.04, "translation": 0.04, "depth": 0.004}
+_LR_BLINR = {"texture": 0.1, "shape": 0.03, "scale": 0.01, "rotation": 0.04, "translation": 0.04, "depth": 0.0}
 
 PRESETS = ("blinr", "paper", "reference", "none")
 
