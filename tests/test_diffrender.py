@@ -349,3 +349,25 @@ def test_huge_faces_are_chunked_and_match():
     b = dr.rasterize(v, f, z, z, K, (150, 200), chunk=1000)
     c = dr.rasterize(v, f, z, z, K, (150, 200), chunk=64)  # rows are chunked too
     assert a.mask.all() and torch.equal(a.face, b.face) and torch.equal(a.face, c.face)
+
+
+def test_sliver_faces_do_not_break_rasterization():
+    """Near-degenerate faces (NaN/inf scanline bounds) rasterize to nothing or a few pixels; others unaffected."""
+    g = torch.Generator().manual_seed(4)
+    a = torch.rand(200, 3, generator=g) * torch.tensor([2.0, 2.0, 1.0]) + torch.tensor([-1.0, -1.0, 2.0])
+    b = a + torch.randn(200, 3, generator=g) * 0.3
+    t = torch.rand(200, 1, generator=g)
+    c = a + t * (b - a) + torch.randn(200, 3, generator=g) * torch.tensor([1e-7, 1e-4, 1e-9])[torch.randint(0, 3, (1,))]
+    slivers = torch.stack([a, b, c], 1).reshape(-1, 3)
+    sv, sf = uv_sphere(8, 14)
+    verts = torch.cat([_place(sv, 0, (0.0, 0.0, 3.0), 0.8), slivers]).requires_grad_(True)
+    faces = torch.cat([sf, torch.arange(600).view(200, 3) + len(sv)])
+    fo = torch.cat([torch.zeros(len(sf), dtype=torch.long), torch.ones(200, dtype=torch.long)])
+    z = torch.zeros(len(faces), dtype=torch.long)
+    K = dr.intrinsics(30.0, 30.0, 23.5, 23.5)
+    r = dr.rasterize(verts, faces, z, fo, K, (48, 48))
+    img = dr.antialias(dr.interpolate(torch.rand(len(verts), 3), r, faces), r, verts, faces, K, torch.zeros(3))
+    img.sum().backward()
+    assert torch.isfinite(img).all() and torch.isfinite(verts.grad).all() and torch.isfinite(r.bary).all()
+    ref, _ = brute_force(verts, faces, z, fo, K[None], (48, 48))
+    assert _iou(r.object.numpy() == 0, ref == 0) >= 0.99
