@@ -3,7 +3,8 @@
 Prints a human-readable table and, as its last stdout line, one JSON object:
 faces, res, b1_ms, b8_ms, b32_ms (128x128 patches, one ~2k-face closed car each, covering ~1/4 of the
 patch), frame_ms (1600x900, 10 cars, depth-composited), peak_mb (process peak RSS after the b32 runs),
-grad_rel_err (translation gradient vs central finite differences averaged over sub-pixel shifts), and,
+grad_rel_err (translation gradient vs central finite differences of the supersampled ideal image, averaged
+over sub-pixel shifts), *_cpu_ms (process CPU time, a load-robust companion of each wall time), and,
 when mitsuba is importable, mitsuba_b1_ms (llvm_ad_rgb, direct_projective, 4 spp, same mesh/camera/res)
 and speedup_vs_mitsuba = mitsuba_b1_ms / b1_ms. Timings are medians.
 
@@ -88,19 +89,20 @@ def time_patches(batch: int, reps: int) -> tuple[float, float]:
     colors = car_colors(v.shape[0], batch)
     with torch.no_grad():
         target = render(pose_verts(v, yaw + 0.1, trans + 0.05), faces, fimg, fobj, K, (RES, RES), colors)[0]
-    times, cover = [], 0.0
+    times, cpu, cover = [], [], 0.0
     for i in range(reps + 2):
         t = trans.clone().requires_grad_(True)
         y = yaw.clone().requires_grad_(True)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         img, rast = render(pose_verts(v, y, t), faces, fimg, fobj, K, (RES, RES), colors)
         loss = (img - target).square().mean()
         loss.backward()
-        dt = time.perf_counter() - t0
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
         if i >= 2:
             times.append(dt * 1e3)
+            cpu.append(dc * 1e3)
         cover = float(rast.mask.float().mean())
-    return statistics.median(times), cover
+    return statistics.median(times), cover, statistics.median(cpu)
 
 
 def time_frame(reps: int, seed: int = 3) -> tuple[float, int]:
@@ -118,17 +120,18 @@ def time_frame(reps: int, seed: int = 3) -> tuple[float, int]:
     colors = car_colors(v.shape[0], n)
     with torch.no_grad():
         target = render(pose_verts(v, yaw + 0.05, trans + 0.05), faces, fimg, fobj, K, (900, 1600), colors)[0]
-    times = []
+    times, cpu = [], []
     for i in range(reps + 1):
         t = trans.clone().requires_grad_(True)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         img, rast = render(pose_verts(v, yaw, t), faces, fimg, fobj, K, (900, 1600), colors)
         loss = (img - target).square().mean()
         loss.backward()
-        dt = time.perf_counter() - t0
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
         if i >= 1:
             times.append(dt * 1e3)
-    return statistics.median(times), int(rast.object.unique().numel() - 1)
+            cpu.append(dc * 1e3)
+    return statistics.median(times), int(rast.object.unique().numel() - 1), statistics.median(cpu)
 
 
 def grad_rel_err(shifts: int = 6, h: float = 0.01, ss: int = 4) -> float:
@@ -233,13 +236,15 @@ def main(argv: list[str] | None = None) -> dict:
     out: dict = {"faces": int(car_like()[1].shape[0]), "res": RES, "threads": torch.get_num_threads(),
                  "load_avg_1m": round(os.getloadavg()[0], 2)}
     for b in (1, 8, 32):
-        ms, cover = time_patches(b, reps if b < 32 else max(3, reps // 3))
+        ms, cover, cpu_ms = time_patches(b, reps if b < 32 else max(3, reps // 3))
         out[f"b{b}_ms"] = round(ms, 2)
+        out[f"b{b}_cpu_ms"] = round(cpu_ms, 2)  # process CPU time: less sensitive to other processes' load
         print(f"b{b}: {ms:.1f} ms  (mask coverage {cover:.2f})", file=sys.stderr)
     out["coverage"] = round(cover, 3)
     out["peak_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
-    ms, visible = time_frame(max(2, reps // 2))
+    ms, visible, cpu_ms = time_frame(max(2, reps // 2))
     out["frame_ms"] = round(ms, 1)
+    out["frame_cpu_ms"] = round(cpu_ms, 1)
     out["frame_visible_cars"] = visible
     out["grad_rel_err"] = round(grad_rel_err(4 if args.quick else 8), 4)
     if not args.no_mitsuba:
