@@ -1,12 +1,16 @@
 """Analytic silhouette coverage: vertex-position gradients at object/background and occlusion edges.
 
 Contour edges are mesh edges between a front- and a back-facing face, and boundary edges. Every pixel
-whose centre lies within half a pixel of a visible contour edge gets the coverage
-``c = clamp(0.5 + d, 0, 1)`` (d: signed distance in pixels, positive on the object's side) and the colour
-``c * inside + (1 - c) * outside``, where the outside colour is what is seen just across the edge: the
-background, another (farther) object, or a farther part of the same object. The image is then a
-continuous, piecewise smooth function of the vertex positions, and autograd gives the silhouette terms
-of the gradient that a hard rasterizer misses.
+whose centre lies within half a pixel of a visible contour edge (distance to the segment, so polyline
+corners have no gaps) gets the coverage ``c = clamp(0.5 + d, 0, 1)`` (d: signed distance in pixels,
+positive on the object's side) and the colour ``c * S + (1 - c) * B``: S is the object's colour and B the
+colour seen just across the edge (background, another farther object, or a farther part of the same
+object), both read from the neighbouring pixels one step in / out and blended with the pixel's own
+colour so that the image stays continuous when the edge crosses the pixel centre. An edge counts at a
+pixel only if its inner neighbour shows the edge's object and its outer neighbour something behind the
+edge (hidden edges and edges covered by an occluder drop out); the closest such edge wins. The image is
+then a continuous, piecewise smooth function of the vertex positions and autograd gives the silhouette
+terms of the gradient that a hard rasterizer misses.
 """
 
 from __future__ import annotations
