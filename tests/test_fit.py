@@ -357,3 +357,13 @@ def test_fit_with_the_shipped_prior(synthetic):
     r = fit_frame(frame, dets, {"CAM": photo}, FitConfig(preset="paper"), prior=G)[0]
     assert r.fitted and np.isfinite(r.box).all() and len(r.losses) == 6
     assert r.embedding.shape == (G.config["ws_dim"] + G.config["wt_dim"],)
+
+
+def test_flip_test_turns_a_pi_flipped_heading(synthetic, prior):
+    frame, photo, _ = synthetic
+    box = GT[0].copy()
+    box[6] = np.arctan2(np.sin(box[6] + np.pi), np.cos(box[6] + np.pi))
+    dets = [Detection(box=box, score=0.9, label="car")]
+    cfg = FitConfig(preset="none", steps=1, flip_test=True, lr={"rotation": 0.0})
+    r = fit_frame(frame, dets, {"CAM": photo}, cfg, prior=prior)[0]
+    assert abs(np.arctan2(np.sin(r.box[6] - GT[0, 6]), np.cos(r.box[6] - GT[0, 6]))) < 0.2
