@@ -351,10 +351,10 @@ def panel_explanation(context) -> list[tuple[str, str]]:
         return [("run", "no run folder open")]
     try:
         run = _loaded_run(context)
-        from blinr.blender.runs import explain_track
+        from blinr.explain import explain_track
     except Exception as exc:  # noqa: BLE001 - drawing must never raise
         return [("error", str(exc)[:120])]
-    return explain_track(run, context.scene.frame_current, tid)
+    return explain_track(run.records, context.scene.frame_current, tid)
 
 
 CLASSES = (BlinrPreferences, BlinrSceneSettings, BLINR_OT_open_run, BLINR_OT_build_scene, BLINR_OT_step_frame,

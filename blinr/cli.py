@@ -20,6 +20,7 @@ COMMAND_MODULES = [
     "blinr.commands.detections",
     "blinr.commands.track",
     "blinr.commands.eval",
+    "blinr.commands.explain",
     "blinr.commands.synth",
     "blinr.commands.blender",
 ]

@@ -51,3 +51,20 @@ def test_demo_writes_a_complete_run_folder(tmp_path):
     # rerunning resumes the same run folders and gives the same numbers
     again = run_demo(out, seed=0, frames=3, width=192, height=108, methods=("ab3dmot",), progress=False)
     assert again["ab3dmot_amota"] == summary["ab3dmot_amota"]
+
+
+def test_explain_reads_affinity_terms_from_a_demo_run(tmp_path, capsys):
+    from blinr.cli import main
+    from blinr.explain import explain_track, load_records
+
+    run_demo(tmp_path / "d", seed=0, frames=3, width=192, height=108, methods=("ab3dmot",), progress=False)
+    records = load_records(tmp_path / "d" / "ab3dmot")
+    assert sorted(records) == [0, 1, 2]
+    matched = [t for t in records[2]["tracks"] if t.get("affinity")]
+    assert matched, "some track is matched at frame 2"
+    lines = dict(explain_track(records, 2, matched[0]["track_id"]))
+    assert float(lines["affinity total"]) == pytest.approx(matched[0]["affinity"]["total"], rel=1e-3)
+    assert lines["state"] == matched[0]["state"]
+    assert "not alive" in dict(explain_track(records, 2, 10_000))["track"]
+    assert main(["explain", str(tmp_path / "d" / "ab3dmot"), "--frame", "2"]) == 0
+    assert "affinity iou" in capsys.readouterr().out

@@ -1,6 +1,6 @@
 """Reading a run folder (``docs/run_format.md``) for the Blender layer, bpy-free: frame records ->
 :class:`blinr.scene.Scene` per frame (objects = tracks, with the matched fit's mesh and scale),
-and the explanation lines the add-on shows for a selected object.
+the explanation lines the add-on shows come from :mod:`blinr.explain`.
 
 Missing or broken files raise :class:`BlenderInputError` naming the file; a missing optional asset
 (a mesh GLB, a photo) is collected in ``LoadedRun.problems`` and the rest still loads.
@@ -9,7 +9,6 @@ Missing or broken files raise :class:`BlenderInputError` naming the file; a miss
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -201,64 +200,3 @@ def generate_meshes(scenes: list[Scene], problems: list[str], *, texture_size: i
                                           texture_size=texture_size, name=f"gen_{len(cache):04d}")
         o.mesh = cache[key]
     return len(cache)
-
-
-def _fmt(v) -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, float):
-        return "nan" if math.isnan(v) else f"{v:.4g}"
-    return str(v)
-
-
-def latent_distance(a: dict | None, b: dict | None) -> float | None:
-    """Euclidean distance between two fits' ``[w_shape, w_texture]`` latents (None if either lacks them)."""
-    if not a or not b or a.get("w_shape") is None or b.get("w_shape") is None:
-        return None
-    va = np.concatenate([np.asarray(a["w_shape"], float), np.asarray(a.get("w_texture") or [], float)])
-    vb = np.concatenate([np.asarray(b["w_shape"], float), np.asarray(b.get("w_texture") or [], float)])
-    if va.shape != vb.shape:
-        return None
-    return float(np.linalg.norm(va - vb))
-
-
-def explain_track(run: LoadedRun, frame_index: int, track_id: int) -> list[tuple[str, str]]:
-    """(label, value) lines explaining track ``track_id`` at ``frame_index``: state, score, the matched
-    detection, each affinity term, the fit's final losses and the latent distance to the track's
-    previous fit."""
-    rec = run.records.get(int(frame_index))
-    if rec is None:
-        return [("frame", f"{frame_index}: no record")]
-    track = next((t for t in rec["tracks"] if int(t["track_id"]) == int(track_id)), None)
-    if track is None:
-        return [("track", f"{track_id} not alive at frame {frame_index}")]
-    lines = [("frame", str(frame_index)), ("track", str(track_id)), ("state", track.get("state", "-")),
-             ("score", _fmt(track.get("score"))), ("age / hits / lost", f"{track.get('age', '-')} / {track.get('hits', '-')} / "
-                                                                         f"{track.get('lost_count', '-')}")]
-    det = track.get("detection_index")
-    lines.append(("matched detection", _fmt(det)))
-    if det is not None and 0 <= int(det) < len(rec.get("detections", [])):
-        d = rec["detections"][int(det)]
-        lines.append(("detection score", _fmt(d.get("score"))))
-    aff = track.get("affinity") or {}
-    for term in ("iou", "latent", "centroid", "total"):
-        lines.append((f"affinity {term}", _fmt(aff.get(term))))
-    fit = next((f for f in rec.get("fits", []) if det is not None and f.get("detection_index") == det), None)
-    if fit:
-        losses = fit.get("losses") or []
-        if losses:
-            last = losses[-1]
-            for k, v in last.items():
-                if k != "step":
-                    lines.append((f"loss {k}", _fmt(v)))
-            lines.append(("fit steps", str(len(losses))))
-        prev = None
-        for fi in sorted(i for i in run.records if i < int(frame_index)):
-            r = run.records[fi]
-            t = next((t for t in r["tracks"] if int(t["track_id"]) == int(track_id)), None)
-            if t and t.get("detection_index") is not None:
-                prev = next((f for f in r.get("fits", []) if f.get("detection_index") == t["detection_index"]), prev)
-        lines.append(("latent distance to previous fit", _fmt(latent_distance(fit, prev))))
-    if track.get("removed_reason"):
-        lines.append(("removed because", track["removed_reason"]))
-    return lines
