@@ -118,37 +118,103 @@ def test_gradients_match_finite_differences_thorough(occluder_scene, monkeypatch
     assert max(rel.values()) <= 0.15, report
 
 
-def test_single_vertex_gradients_point_the_right_way():
-    """Single silhouette vertices (background edges): direction within ~25 deg and magnitude within 3x of the
-    finite differences. Known limitation: the closest-edge half-plane coverage is crude at polyline corners, so
-    per-vertex gradients are NOT within 15 % (measured: right direction, magnitude up to ~2.5x at sharp corners);
-    translation, yaw and scale above are."""
+# silhouette vertices of the test car (ranks 0, 2, 5, 10, 15, 30, 40 by |analytic gradient| of the background scene;
+# rank 20 sits on a long edge that leaves the reference window below)
+SILHOUETTE_VERTICES = (266, 288, 104, 267, 129, 131, 142)
+
+
+def _flat_scene(params, occluder_scene: bool, cam, size, reference: bool):
+    """The car (constant colour: the coverage geometry alone, see below) over the background or in front of the box."""
+    car = _car_verts(params, torch.tensor([0.0, 0.0, 3.0]), torch.tensor(0.6))
+    verts, faces, fobj = car, CAR_F, torch.zeros(len(CAR_F), dtype=torch.long)
+    colors = torch.tensor([0.9, 0.4, 0.2]).expand(len(car), 3)
+    if occluder_scene:
+        bv, bf = box((8.0, 8.0, 0.5))
+        verts = torch.cat([car, bv + torch.tensor([0.0, 0.0, 5.0])])
+        faces = torch.cat([CAR_F, bf + len(car)])
+        fobj = torch.cat([fobj, torch.ones(len(bf), dtype=torch.long)])
+        colors = torch.cat([colors, torch.tensor([0.2, 0.7, 0.3]).expand(len(bv), 3)])
+    rast = dr.rasterize(verts, faces, torch.zeros(len(faces), dtype=torch.long), fobj, cam, size)
+    col = dr.interpolate(colors, rast, faces)
+    if reference:
+        return dr.composite(col, rast.mask, BG)
+    return dr.antialias(col, rast, verts, faces, cam, BG)
+
+
+def _single_vertex_errors(occluder_scene: bool, shifts: int = 12, ss: int = 16, step: float = 0.003, r: int = 10):
+    """Gradient of a weighted image loss w.r.t. the camera-plane (x, y) offset of single silhouette vertices:
+    analytic (antialiased render) vs central differences of the ideal image, both averaged over sub-pixel shifts
+    of the car. The ideal image is a hard render at ss x ss supersampling of a (2r + 1)^2-pixel window around the
+    vertex (the loss weights are restricted to that window for both). The step is small (0.003 m ~ 0.14 px):
+    at folds of the car the silhouette strips are sub-pixel, and a half-pixel step measures a secant over a change
+    of which faces form the outline (the earlier test's 0.01 m step read up to 2.5x "overestimates" that were not).
+    Returns the per-vertex and the stacked (all vertices) relative errors and the stacked vectors."""
     global VTX
     wimg = _weights(0)
-    p = torch.zeros(7)
-    v = _car_verts(p, torch.tensor([0.0, 0.0, 3.0]), torch.tensor(0.6)).detach().requires_grad_(True)
-    z = torch.zeros(len(CAR_F), dtype=torch.long)
-    rast = dr.rasterize(v, CAR_F, z, z, K, (H, W))
-    col = dr.interpolate(torch.tensor([0.9, 0.4, 0.2]).expand(len(v), 3), rast, CAR_F)
-    (dr.antialias(col, rast, v, CAR_F, K, BG) * wimg).sum().backward()
-    order = v.grad[:, :2].norm(dim=-1).argsort(descending=True)
+    g = torch.Generator().manual_seed(11)
+    px = 3.0 / 140.0
+    ga, gf, per = [], [], {}
     try:
-        for vid in order[[0, 5, 10, 20]].tolist():
+        for vid in SILHOUETTE_VERTICES:
             VTX = vid
-            pp = torch.zeros(7, requires_grad=True)
-            (_render_scene(pp, False)[0] * wimg).sum().backward()
-            fd = torch.zeros(2)
-            for k, i in enumerate((5, 6)):
-                e = torch.zeros(7)
-                e[i] = 0.01
+            with torch.no_grad():
+                uvw = _car_verts(torch.zeros(7), torch.tensor([0.0, 0.0, 3.0]), torch.tensor(0.6))[vid] @ K.T
+            cx, cy = int(round(float(uvw[0] / uvw[2]))), int(round(float(uvw[1] / uvw[2])))
+            assert r <= cx < W - r and r <= cy < H - r
+            win = (slice(None), slice(cy - r, cy + r + 1), slice(cx - r, cx + r + 1))
+            wmask = torch.zeros_like(wimg)
+            wmask[win] = wimg[win]
+            box_ = torch.tensor([cx - r - 0.5, cy - r - 0.5, cx + r + 0.5, cy + r + 0.5])
+            size = ((2 * r + 1) * ss,) * 2
+            cam_ss = dr.crop_intrinsics(K, box_, size)
+
+            def ideal(p, cam_ss=cam_ss, size=size):
+                img = _flat_scene(p, occluder_scene, cam_ss, size, True)
+                return torch.nn.functional.avg_pool2d(img.permute(0, 3, 1, 2), ss).permute(0, 2, 3, 1)
+
+            a, fd = torch.zeros(2), torch.zeros(2)
+            for _ in range(shifts):
+                p0 = torch.zeros(7)
+                p0[:2] = (torch.rand(2, generator=g) - 0.5) * px
+                p = p0.clone().requires_grad_(True)
+                (_flat_scene(p, occluder_scene, K, (H, W), False) * wmask).sum().backward()
+                a += p.grad[5:]
                 with torch.no_grad():
-                    fd[k] = ((_render_scene(e, False, True)[0] - _render_scene(-e, False, True)[0]) * wimg).sum() / 0.02
-            a = pp.grad[5:]
-            cos = float((a * fd).sum() / (a.norm() * fd.norm()))
-            ratio = float(a.norm() / fd.norm())
-            assert cos > 0.9 and 0.4 < ratio < 3.0, (vid, a.tolist(), fd.tolist())
+                    for k in range(2):
+                        e = torch.zeros(7)
+                        e[5 + k] = step
+                        fd[k] += ((ideal(p0 + e) - ideal(p0 - e)) * wmask[win]).sum() / (2 * step)
+            a, fd = a / shifts, fd / shifts
+            assert fd.norm() > 1.0, (vid, fd)  # a vertex that really moves the silhouette in the window
+            per[vid] = float((a - fd).norm() / fd.norm())
+            ga.append(a)
+            gf.append(fd)
     finally:
         VTX = 0
+    ga, gf = torch.cat(ga), torch.cat(gf)
+    return per, float((ga - gf).norm() / gf.norm()), ga, gf
+
+
+@pytest.mark.parametrize("occluder_scene", [False, True], ids=["background_edges", "occlusion_edges"])
+def test_single_vertex_gradients_match_finite_differences(occluder_scene):
+    """Single silhouette vertices: every vertex's 2D gradient within 15 % of the finite differences (measured: worst
+    vertex 9 %, all 7 stacked 4.5 % / 4.7 % at background / occlusion edges), direction within ~18 deg.
+
+    Constant-colour car, so that this measures the coverage geometry. With Lambert shading, at folds whose shading
+    changes within a pixel of the outline (vertices 266, 267, 288 here) the colour read one pixel inside is not the
+    colour at the edge, and single-vertex gradients there are off by up to several x (translation, yaw and scale
+    above are not); see docs/benchmarks.md."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # ~20 s with one thread; the many small renders get much slower with two
+    try:
+        per, stacked, ga, gf = _single_vertex_errors(occluder_scene)
+    finally:
+        torch.set_num_threads(threads)
+    report = {"per_vertex": {k: round(v, 3) for k, v in per.items()}, "stacked": round(stacked, 3)}
+    assert max(per.values()) <= 0.15, report
+    assert stacked <= 0.15, report
+    cos = torch.nn.functional.cosine_similarity(ga.view(-1, 2), gf.view(-1, 2), dim=-1)
+    assert bool((cos > 0.95).all()), (report, cos.tolist())
 
 
 def test_without_antialias_autograd_misses_the_silhouette_term():
