@@ -60,7 +60,8 @@ def pose_verts(v: torch.Tensor, yaw: torch.Tensor, trans: torch.Tensor, scale: t
 
 
 def render(vc, faces, face_image, face_object, K, size, colors, topology=None, aa=True):
-    rast = dr.rasterize(vc, faces, face_image, face_object, K, size)
+    # closed, outward-wound cars: back faces are never visible (the fitter culls them too, blinr/fit/render.py)
+    rast = dr.rasterize(vc, faces, face_image, face_object, K, size, cull_backfaces=True)
     normals = dr.vertex_normals(vc, faces)
     attr = dr.interpolate(torch.cat([colors, normals], -1), rast, faces)  # albedo and normals in one pass
     col = dr.shade_lambert(attr[..., :3], attr[..., 3:], LIGHT, 0.35)

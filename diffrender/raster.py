@@ -188,7 +188,7 @@ def _face_planes(tri: torch.Tensor, Kinv: torch.Tensor) -> tuple[torch.Tensor, t
 
 def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Tensor, face_object: torch.Tensor,
               K: torch.Tensor, size: tuple[int, int], near: float = 0.05, *, num_images: int | None = None,
-              chunk: int = 1 << 20, check: bool = True) -> Raster:
+              chunk: int = 1 << 20, check: bool = True, cull_backfaces: bool = False) -> Raster:
     """Rasterize packed meshes into B images with one shared depth test per image.
 
     verts_cam (V, 3) float in the OpenCV camera frame of the image each vertex is drawn in; faces (F, 3)
@@ -197,6 +197,9 @@ def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Te
     size (H, W). Faces are two-sided; the parts closer than ``near`` are clipped (exactly, per pixel);
     zero-area faces are skipped. ``chunk`` bounds the candidate pixels processed at once (memory).
     Raises ValueError on malformed or non-finite input (``check=False`` skips those checks).
+    ``cull_backfaces``: skip the faces whose counter-clockwise side faces away from the camera (n . v0 >= 0):
+    for closed meshes with outward (CCW) winding the image is the same and about half the faces are skipped
+    (``antialias`` still finds the contours: ``facing`` keeps every face's side). Default: two-sided faces.
     """
     h, w = int(size[0]), int(size[1])
     device, dtype = verts_cam.device, verts_cam.dtype
@@ -215,12 +218,19 @@ def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Te
         sgn = torch.zeros(faces.shape[0], dtype=dtype, device=device)
         if faces.shape[0]:
             tri = gather(verts_cam.detach(), faces)
-            G, nv0, n = _face_planes(tri, gather(Kinv, face_image))
-            lo, hi, any_front = clipped_bbox(tri, gather(K, face_image), near)
-            sgn = torch.sign(nv0)
+            fimg_s, gid = face_image, None  # the faces rasterized (all, or the front faces) and their global ids
+            if cull_backfaces:
+                sgn = torch.sign((torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]) * tri[:, 0]).sum(-1))
+                gid = torch.nonzero(sgn < 0).flatten()
+                tri, fimg_s = tri[gid], face_image[gid]
+            G, nv0, n = _face_planes(tri, gather(Kinv, fimg_s))
+            lo, hi, any_front = clipped_bbox(tri, gather(K, fimg_s), near)
+            sgn_s = torch.sign(nv0)
+            if gid is None:
+                sgn = sgn_s
             # skip zero-area faces (|n| = 2 area, relative to the squared edge length) and faces seen edge-on
             size2 = (tri[:, 1] - tri[:, 0]).square().sum(-1) + (tri[:, 2] - tri[:, 0]).square().sum(-1)
-            ok = any_front & (n.square().sum(-1) > 1e-14 * size2.square()) & (sgn != 0)
+            ok = any_front & (n.square().sum(-1) > 1e-14 * size2.square()) & (sgn_s != 0)
             y0 = torch.ceil(lo[:, 1]).clamp(0, h).long()
             y1 = torch.floor(hi[:, 1]).clamp(-1, h - 1).long()
             y1 = torch.where(ok, y1, y0 - 1)
@@ -229,7 +239,7 @@ def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Te
             # functions of the pixel p = (u, v, 1); per row that is a span u in [lower, upper]:
             # E_k = a u + b v + c >= 0 gives u >= -(b v + c) / a if a > 0, u <= ... if a < 0
             g1, g2, gn = G[:, 0], G[:, 1], G[:, 2]
-            E = torch.stack([g1, g2, gn - g1 - g2], 1) * sgn[:, None, None]
+            E = torch.stack([g1, g2, gn - g1 - g2], 1) * sgn_s[:, None, None]
             a_ = E[:, :, 0]
             flat_edge = a_.abs() <= 1e-7 * E[:, :, :2].abs().amax(-1)  # horizontal edges: a row is in or out
             a_safe = torch.where(flat_edge, torch.ones_like(a_), a_)
@@ -237,7 +247,7 @@ def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Te
             is_lower = (a_ > 0) & ~flat_edge
             is_upper = (a_ < 0) & ~flat_edge
             has_flat = torch.nonzero(flat_edge.any(1)).flatten()
-            inv_z = gn / torch.where(sgn != 0, nv0, torch.ones_like(nv0))[:, None]  # 1 / depth = inv_z . p
+            inv_z = gn / torch.where(sgn_s != 0, nv0, torch.ones_like(nv0))[:, None]  # 1 / depth = inv_z . p
             zinv_max = 1.0 / near
             rows = (y1 - y0 + 1).clamp_min(0)
             inf = float("inf")
@@ -262,14 +272,14 @@ def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Te
                 span = (xr - xl + 1).clamp_min(0)
                 iz = inv_z[fid]
                 z_row = iz[:, 0] * xl.to(dtype) + iz[:, 1] * yy + iz[:, 2]  # 1/depth at the span start, slope iz_x
-                base = face_image[fid] * (h * w) + yy.long() * w + xl
+                base = fimg_s[fid] * (h * w) + yy.long() * w + xl
                 for pid, dx in expand(span, chunk):
                     zinv = z_row[pid] + iz[pid, 0] * dx.to(dtype)
                     f_, lin = fid[pid], base[pid] + dx
                     good = (zinv > 0) & (zinv <= zinv_max)
                     if not bool(good.all()):
                         f_, lin, zinv = f_[good], lin[good], zinv[good]
-                    key = ((1.0 / zinv).float().view(torch.int32).long() << 32) | f_
+                    key = ((1.0 / zinv).float().view(torch.int32).long() << 32) | (f_ if gid is None else gid[f_])
                     buf.scatter_reduce_(0, lin, key, reduce="amin", include_self=True)
         covered = buf != _KEY_EMPTY
         pix = torch.nonzero(covered).flatten()

@@ -64,7 +64,12 @@ def shade_lambert(albedo: torch.Tensor, normals: torch.Tensor, light_dir, ambien
     light = torch.as_tensor(light_dir, dtype=normals.dtype, device=normals.device)
     light = light / light.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     # n . l / |n| on one channel instead of normalising the 3-channel normals (fewer full-size ops)
-    ndl = (normals * light).sum(-1, keepdim=True) / normals.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    # (a matmul for the dot product and rsqrt of the squared norm: cheaper backward than a generic norm)
+    if light.dim() == 1 and normals.dim() >= 1:
+        dot = normals @ light[:, None]
+    else:
+        dot = (normals * light).sum(-1, keepdim=True)
+    ndl = dot * torch.rsqrt((normals * normals).sum(-1, keepdim=True).clamp_min(1e-24))
     ndl = ndl.abs() if two_sided else ndl.clamp_min(0)
     return albedo * (ambient + diffuse * ndl)
 

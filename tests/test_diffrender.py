@@ -371,3 +371,25 @@ def test_sliver_faces_do_not_break_rasterization():
     assert torch.isfinite(img).all() and torch.isfinite(verts.grad).all() and torch.isfinite(r.bary).all()
     ref, _ = brute_force(verts, faces, z, fo, K[None], (48, 48))
     assert _iou(r.object.numpy() == 0, ref == 0) >= 0.99
+
+
+def test_cull_backfaces_gives_the_same_render_for_closed_meshes():
+    """``cull_backfaces=True`` skips about half the faces of closed outward-wound meshes and changes nothing else."""
+    v, f = car_like()
+    R = torch.tensor([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]) @ yaw_matrix(torch.tensor(0.7))
+    verts = torch.cat([(v * 4.5) @ R.T + torch.tensor([0.3, 0.2, 9.0]), (v * 4.5) @ R.T + torch.tensor([-1.5, 0.4, 14.0])])
+    faces = torch.cat([f, f + len(v)])
+    fobj = torch.arange(2).repeat_interleave(len(f))
+    fimg = torch.zeros_like(fobj)
+    K = dr.intrinsics(150.0, 150.0, 63.5, 47.5)
+    verts = verts.requires_grad_(True)
+    out = []
+    for cull in (False, True):
+        rast = dr.rasterize(verts, faces, fimg, fobj, K, (96, 128), cull_backfaces=cull)
+        img = dr.antialias(dr.interpolate(torch.rand(len(verts), 3, generator=torch.Generator().manual_seed(0)), rast, faces),
+                           rast, verts, faces, K, torch.tensor([0.2, 0.3, 0.4]))
+        (grad,) = torch.autograd.grad(img.square().sum(), verts)
+        out.append((rast, img, grad))
+    (r0, i0, g0), (r1, i1, g1) = out
+    assert r0.mask.sum() > 1000 and torch.equal(r0.face, r1.face) and torch.equal(r0.facing, r1.facing)
+    assert torch.allclose(i0, i1) and torch.allclose(g0, g1, atol=1e-5)
