@@ -9,7 +9,7 @@ are then recomputed with autograd only for the covered pixels.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -30,8 +30,6 @@ class Raster:
 
     face: torch.Tensor
     object: torch.Tensor
-    bary: torch.Tensor
-    depth: torch.Tensor
     mask: torch.Tensor
     pix: torch.Tensor
     pix_face: torch.Tensor
@@ -42,6 +40,30 @@ class Raster:
     size: tuple[int, int]
     near: float
     facing: torch.Tensor | None = None  # (F,) sign of n . v0 per face (-1 towards the camera for CCW-outward meshes)
+    pix_depth: torch.Tensor | None = None  # (M,) camera z of the covered pixels (differentiable)
+    _dense: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def _scatter(self, name: str, packed: torch.Tensor) -> torch.Tensor:
+        # the dense (B, H, W, ...) views are built on first use only (a fit's pipeline reads the packed fields)
+        if name not in self._dense:
+            nb, (h, w) = self.face.shape[0], self.size
+            out = packed.new_zeros((nb * h * w, *packed.shape[1:])).index_put((self.pix,), packed)
+            self._dense[name] = out.view(nb, h, w, *packed.shape[1:])
+        return self._dense[name]
+
+    @property
+    def bary(self) -> torch.Tensor:
+        """(B, H, W, 3) perspective-correct barycentrics (0 on background), differentiable."""
+        return self._scatter("bary", self.pix_bary)
+
+    @property
+    def depth(self) -> torch.Tensor:
+        """(B, H, W) camera z (0 on background), differentiable."""
+        return self._scatter("depth", self.pix_depth)
+
+    def depth_detached(self) -> torch.Tensor:
+        """``depth`` without autograd (what visibility tests need)."""
+        return self._scatter("depth_nograd", self.pix_depth.detach())
 
     @property
     def num_images(self) -> int:
@@ -291,7 +313,11 @@ def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Te
 
     # differentiable part: only covered pixels
     if pix.numel():
-        vis, slot = torch.unique(pix_face, return_inverse=True)  # planes with autograd only for visible faces
+        # planes with autograd only for the visible faces (a mark / cumsum compaction: no sort)
+        seen = torch.zeros(faces.shape[0], dtype=torch.bool, device=device)
+        seen[pix_face] = True
+        vis = torch.nonzero(seen).flatten()
+        slot = (torch.cumsum(seen, 0) - 1)[pix_face]
         tri = gather(verts_cam, gather(faces, vis))
         G, nv0, _ = _face_planes(tri, gather(Kinv, gather(face_image, vis)))
         rem = pix % (h * w)
@@ -305,12 +331,9 @@ def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Te
         zero = verts_cam.sum() * 0  # keeps the graph connected (backward works on an empty render)
         pix_bary = verts_cam.new_zeros((0, 3)) + zero
         pix_depth = verts_cam.new_zeros((0,)) + zero
-    bary = pix_bary.new_zeros((npix, 3)).index_put((pix,), pix_bary)
-    depth = pix_depth.new_zeros((npix,)).index_put((pix,), pix_depth)
-    return Raster(face=face.view(nb, h, w), object=obj.view(nb, h, w), bary=bary.view(nb, h, w, 3),
-                  depth=depth.view(nb, h, w), mask=covered.view(nb, h, w), pix=pix, pix_face=pix_face,
-                  pix_bary=pix_bary, K=K, face_image=face_image, face_object=face_object, size=(h, w), near=near,
-                  facing=sgn)
+    return Raster(face=face.view(nb, h, w), object=obj.view(nb, h, w), mask=covered.view(nb, h, w), pix=pix,
+                  pix_face=pix_face, pix_bary=pix_bary, K=K, face_image=face_image, face_object=face_object,
+                  size=(h, w), near=near, facing=sgn, pix_depth=pix_depth)
 
 
 def interpolate(attr: torch.Tensor, rast: Raster, faces: torch.Tensor) -> torch.Tensor:

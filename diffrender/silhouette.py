@@ -184,7 +184,7 @@ def antialias(color: torch.Tensor, rast: Raster, verts_cam: torch.Tensor, faces:
         p_fwd, fwd_in = neighbour(1)  # one step further into the object
         p_bwd, bwd_in = neighbour(-1)  # one step out
         face_flat, obj_flat = rast.face.reshape(-1), rast.object.reshape(-1)
-        depth_flat, mask_flat = rast.depth.detach().reshape(-1), rast.mask.reshape(-1)
+        depth_flat, mask_flat = rast.depth_detached().reshape(-1), rast.mask.reshape(-1)
         e_v = ev[e]
         e_obj = face_object[fa_c[e]]
 
