@@ -57,9 +57,13 @@ class Scenario:
     height: int
     focal: float
 
+    def ego_pose(self, index: int) -> np.ndarray:
+        """``T_ego_to_world`` at frame ``index``: the ego on the ground (z = 0), facing world +x."""
+        return rigid_transform(np.eye(3), [self.ego_speed * index * self.dt, 0.0, 0.0])
+
     def camera(self, index: int, image_path: Path | None = None) -> Camera:
         """The ego's front camera at frame ``index`` (OpenCV intrinsics, principal point at the image centre)."""
-        eye = np.array([self.ego_speed * index * self.dt, 0.0, CAMERA_HEIGHT])
+        eye = self.ego_pose(index)[:3, 3] + [0.0, 0.0, CAMERA_HEIGHT]
         T = rigid_transform(R_WORLD_TO_FORWARD_CAM, -R_WORLD_TO_FORWARD_CAM @ eye)
         K = np.array([[self.focal, 0, (self.width - 1) / 2], [0, self.focal, (self.height - 1) / 2], [0, 0, 1]])
         return Camera("CAM_FRONT", K, T, self.width, self.height, image_path)
@@ -155,6 +159,8 @@ def make_sequence(scenario: Scenario, image_dir: Path, progress: bool = False) -
     visible; ``visibility`` compares its visible pixels with its unoccluded projected area,
     and ``num_pts`` is its visible pixel count (a stand-in for lidar points: 0 = unseen).
     """
+    import io
+
     from PIL import Image
 
     from blinr.io import atomic_write_bytes
@@ -170,8 +176,6 @@ def make_sequence(scenario: Scenario, image_dir: Path, progress: bool = False) -
     for i in it:
         img, inst = render_frame(scenario, i)
         path = image_dir / f"{i:06d}.png"
-        import io
-
         buf = io.BytesIO()
         Image.fromarray((img * 255 + 0.5).astype(np.uint8)).save(buf, format="PNG")
         atomic_write_bytes(path, buf.getvalue())
@@ -187,7 +191,7 @@ def make_sequence(scenario: Scenario, image_dir: Path, progress: bool = False) -
             anns.append(Annotation(box=box, label="car", instance_id=sc.instance_id, num_pts=visible,
                                    visibility=visibility_level(visible / max(full, 1.0))))
         frames.append(Frame(index=i, timestamp=i * scenario.dt, token=f"syn{scenario.seed}-{i:06d}", cameras=[cam],
-                            annotations=anns))
+                            T_ego_to_world=scenario.ego_pose(i), annotations=anns))
     return Sequence(name=f"synthetic-{scenario.seed}", frames=frames)
 
 

@@ -31,7 +31,7 @@ import numpy as np  # noqa: E402
 from blinr.blender.synth_format import FORMAT, FORMAT_VERSION  # noqa: E402
 from blinr.blender.util import BlenderInputError, run_job  # noqa: E402
 from blinr.datasets.types import visibility_level  # noqa: E402
-from blinr.frames import obj_to_world  # noqa: E402
+from blinr.frames import obj_to_world, wrap_angle  # noqa: E402
 
 CAR_SEED_BASE = 1_000_000  # the prior trains on seeds below this
 LAYOUTS = ("road", "parking")
@@ -52,7 +52,7 @@ class CarPlan:
         l, w, h = self.car.size_lwh
         x = self.x0 + self.speed * t * math.cos(self.yaw)
         y = self.y0 + self.speed * t * math.sin(self.yaw)
-        return np.array([x, y, h / 2, l, w, h, (self.yaw + math.pi) % (2 * math.pi) - math.pi])
+        return np.array([x, y, h / 2, l, w, h, wrap_angle(self.yaw)])
 
 
 def plan_sequence(

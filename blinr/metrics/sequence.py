@@ -19,12 +19,6 @@ from blinr.datasets.types import Sequence
 from blinr.frames import nuscenes_from_box7
 
 
-def _ego_xyz(frame) -> np.ndarray:
-    if frame.cameras:
-        return frame.cameras[0].T_cam_to_world[:3, 3]
-    return frame.T_ego_to_world[:3, 3]
-
-
 def _box_fields(token: str, box: np.ndarray, ego: np.ndarray) -> dict[str, Any]:
     nb = nuscenes_from_box7(box)
     return dict(sample_token=token, translation=tuple(nb["translation"]), size=tuple(nb["size"]),
@@ -49,7 +43,7 @@ def evaluate_sequence(sequence: Sequence, reported: Seq[Seq[Any]], class_name: s
     for frame, tracks in zip(sequence.frames, reported, strict=True):
         ts = int(round(frame.timestamp * 1e6))
         gt[ts], pred[ts] = [], []
-        ego = _ego_xyz(frame)
+        ego = frame.T_ego_to_world[:3, 3]  # class range is measured from the ego, as the devkit does
 
         for a in frame.annotations:
             if a.label != class_name or a.num_pts == 0 or math.dist(a.box[:2], ego[:2]) > class_range:

@@ -12,16 +12,12 @@ from __future__ import annotations
 
 import numpy as np
 
-_SX = np.array([0.5, -0.5, -0.5, 0.5])
-_SY = np.array([0.5, 0.5, -0.5, -0.5])
+from blinr.frames import box7_corners
 
 
 def bev_corners(boxes: np.ndarray) -> np.ndarray:
-    """Bird's-eye corners (N, 4, 2), counter-clockwise."""
-    b = np.asarray(boxes, dtype=float).reshape(-1, 7)
-    c, s = np.cos(b[:, 6])[:, None], np.sin(b[:, 6])[:, None]
-    lx, ly = _SX[None] * b[:, 3:4], _SY[None] * b[:, 4:5]
-    return np.stack([c * lx - s * ly + b[:, 0:1], s * lx + c * ly + b[:, 1:2]], -1)
+    """Bird's-eye corners (N, 4, 2), counter-clockwise: the bottom face of :func:`blinr.frames.box7_corners`."""
+    return box7_corners(np.asarray(boxes, dtype=float).reshape(-1, 7))[:, :4, :2]
 
 
 def _inside(pts: np.ndarray, poly: np.ndarray) -> np.ndarray:
