@@ -218,3 +218,26 @@ def test_eval_kitti_cli(kitti_mini_dir, tmp_path, capsys):
     assert main(args) == 0
     m = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert {"mota", "idf1", "ids", "fp", "fn"} <= set(m) and m["recall"] > 0.5
+
+
+def test_a_detection_the_fitter_skips_is_still_observed_with_its_box():
+    from blinr.datasets.types import Detection, Frame
+    from blinr.track.pipeline import fit_frame_observations
+
+    dets = [Detection(box=np.array([10.0, 0, 0.8, 4.5, 1.8, 1.6, 0.0]), score=0.9, label="car") for _ in range(3)]
+    dets[2] = Detection(box=np.array([20.0, 5, 0.8, 4.5, 1.8, 1.6, 0.3]), score=0.7, label="car")
+
+    def fit(frame, sub, cameras):  # fits the first, skips the second (e.g. fully occluded); the third was not wanted
+        return [
+            {"detection_index": 0, "box": sub[0].box + [0.5, 0, 0, 0, 0, 0, 0], "w_shape": np.ones(4), "w_texture": np.ones(2)},
+            {"detection_index": 1, "fitted": False, "skip_reason": "occluded: 0 own pixels visible"},
+        ]
+
+    frame = Frame(index=0, timestamp=0.0, token="t", cameras=[])
+    fits, obs, skipped = fit_frame_observations(fit, frame, dets, [], wanted=[0, 2])
+    assert [f["detection_index"] for f in fits] == [0]
+    assert skipped == [{"detection_index": 2, "reason": "not fitted: occluded: 0 own pixels visible"}]
+    assert [o.detection_index for o in obs] == [0, 2]
+    assert obs[0].box[0] == 10.5 and obs[0].embedding is not None  # the fit's box and latents
+    np.testing.assert_array_equal(obs[1].box, dets[2].box)  # the skipped one: its detection box, no latents
+    assert obs[1].embedding is None and obs[1].score == 0.7

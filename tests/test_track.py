@@ -136,6 +136,33 @@ def test_crossing_keeps_identity_with_latent_and_swaps_without(name):
 
 
 @pytest.mark.parametrize("name", PRESETS)
+def test_latents_with_a_shared_offset_are_centred_before_the_cosine(name):
+    """Fitted W-space latents share a large common component (raw cosine ~0.93 between any two
+    cars): centred on their running mean the colour difference decides; raw, it does not."""
+    common = np.full(16, 3.0)
+    frames = [[(b, n, None if e is None else e + common) for b, n, e in fr] for fr in _crossing()]
+    ids, _ = run(InrTracker(name), frames)
+    assert len(set(ids["A"])) == 1 and len(set(ids["B"])) == 1 and ids["A"][0] != ids["B"][0]
+    ids, _ = run(InrTracker(preset(name).with_(latent_norm="none")), frames)
+    assert len(set(ids["A"])) == 2 and ids["A"][-1] == ids["B"][0]  # swapped: the raw cosine is ~1 for every pair
+
+
+def test_running_mean_centres_after_two_embeddings():
+    from blinr.track.affinity import RunningMean
+
+    m = RunningMean()
+    e = np.array([1.0, 3.0])
+    m.add([e, None])
+    assert m.centre([e])[0] is e  # one embedding: nothing to centre on yet
+    m.add([np.array([3.0, 1.0])])
+    out = m.centre([e, None, np.zeros(3)])
+    np.testing.assert_allclose(out[0], [-1.0, 1.0])
+    assert out[1] is None and out[2] is None  # missing or foreign-sized embeddings have no latent term
+    with pytest.raises(ValueError, match="latent_norm"):
+        InrTracker(preset("reference").with_(latent_norm="whiten"))
+
+
+@pytest.mark.parametrize("name", PRESETS)
 def test_lost_tracks_die_after_n_life(name):
     cfg = preset(name).with_(n_life=3)
     tr = InrTracker(cfg)

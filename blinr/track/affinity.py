@@ -3,6 +3,13 @@
 A = w_iou * IoU_3D + w_latent * max(cos(z_track, z_obs), 0) + w_centroid * max(1 - d / d0, 0),
 with d the bird's-eye centre distance; pairs with d >= gate are implausible (no affinity, never
 matched). The latent term is 0 where either side has no embedding.
+
+Latents are compared after centring (:class:`RunningMean`): the raw W-space ``[w_S, w_T]`` of any
+two fitted cars have a cosine of ~0.93 (scene-0916, 1097 fits: 5-95 % 0.83-0.98), so the raw term
+adds ~0.4 to every pair and lets distant pairs pass ``accept``. Subtracting the mean of the
+embeddings observed so far gives same-car pairs in consecutive frames a median cosine of 0.57 and
+different cars 0.07 (raw: 0.97 and 0.94; docs/tracking.md). The prior's ``w_avg`` does not do
+this: fits share a common drift away from it (centred on it: 0.96 and 0.91).
 """
 
 from __future__ import annotations
@@ -48,6 +55,32 @@ def _stack(emb: Sequence[np.ndarray | None]) -> tuple[np.ndarray, np.ndarray]:
             n = np.linalg.norm(e)
             out[i] = e / n if n > 0 else 0.0
     return out, have
+
+
+class RunningMean:
+    """Running mean of the embeddings a tracker has observed (causal: frames up to the current one);
+    latents are compared after subtracting it."""
+
+    def __init__(self) -> None:
+        self.n = 0
+        self.total: np.ndarray | None = None
+
+    def add(self, embeddings: Sequence[np.ndarray | None]) -> None:
+        for e in embeddings:
+            if e is None:
+                continue
+            e = np.asarray(e, dtype=float)
+            if self.total is None or self.total.shape != e.shape:
+                self.n, self.total = 0, np.zeros_like(e)
+            self.n += 1
+            self.total += e
+
+    def centre(self, embeddings: Sequence[np.ndarray | None]) -> list[np.ndarray | None]:
+        """``e - mean``; unchanged before two embeddings have been seen."""
+        if self.n < 2 or self.total is None:
+            return list(embeddings)
+        mean = self.total / self.n
+        return [None if e is None or e.shape != mean.shape else e - mean for e in embeddings]
 
 
 def cosine_matrix(a: Sequence[np.ndarray | None], b: Sequence[np.ndarray | None]) -> np.ndarray:

@@ -157,7 +157,13 @@ def fit_records_from_results(
     return fits, skipped
 
 
-def observations_from_fits(fits: Sequence[dict[str, Any]], dets: Sequence[Detection]) -> list[Observation]:
+def observations_from_fits(
+    fits: Sequence[dict[str, Any]], dets: Sequence[Detection], unfitted: Sequence[int] = ()
+) -> list[Observation]:
+    """Tracker observations of one frame: each fit's refined box and ``[w_S, w_T]`` embedding, plus
+    the detections in ``unfitted`` (frame indices the fitter skipped, e.g. fully occluded in every
+    image) with their detection box and no embedding: a detection is evidence even when the image
+    cannot refine it (dropping them cost 0.09 AMOTA on scene-0916, docs/tracking.md)."""
     obs = []
     for f in fits:
         d = dets[f["detection_index"]]
@@ -171,6 +177,10 @@ def observations_from_fits(fits: Sequence[dict[str, Any]], dets: Sequence[Detect
                 box=box, score=d.score, label=d.label, embedding=emb, camera=f.get("camera"), detection_index=f["detection_index"]
             )
         )
+    fitted = {f["detection_index"] for f in fits}
+    for i in sorted(set(unfitted) - fitted):
+        d = dets[i]
+        obs.append(Observation(box=d.box, score=d.score, label=d.label, camera=d.camera, detection_index=i))
     return obs
 
 
@@ -237,7 +247,11 @@ def fit_frame_observations(
     fits, skipped = fit_records_from_results(results, list(wanted), dets, run_root)
     if run_root is not None:
         _rename_patches(fits, frame.index, Path(run_root))
-    return fits, observations_from_fits(fits, dets), skipped
+    return fits, observations_from_fits(fits, dets, _unfitted(skipped)), skipped
+
+
+def _unfitted(skipped: Sequence[dict[str, Any]]) -> list[int]:
+    return [int(s["detection_index"]) for s in skipped if str(s.get("reason", "")).startswith("not fitted")]
 
 
 def _rename_patches(fits: list[dict[str, Any]], frame_index: int, root: Path) -> None:
@@ -323,7 +337,7 @@ def run_tracking(
         if method == "inr":
             if rec is not None:
                 fits = rec["fits"]
-                obs = observations_from_fits(fits, dets)
+                obs = observations_from_fits(fits, dets, _unfitted(rec.get("skipped", [])))
             else:
                 fits, obs, fit_skipped = fit_frame_observations(
                     fit_fn, frame, dets, cams, _wanted(tracker, dets, cams), None if run is None else run.path

@@ -5,7 +5,8 @@ Per frame (:meth:`InrTracker.step`):
 
 1. observations below ``min_score`` or of another class are skipped (recorded);
 2. every live track is predicted one frame ahead (constant velocity);
-3. affinity (Eq. 10) between predicted tracks and observations; Hungarian assignment (scipy) on
+3. affinity (Eq. 10) between predicted tracks and observations (latents minus the running mean of
+   the observed embeddings, ``latent_norm="running"``; see blinr.track.affinity); Hungarian assignment (scipy) on
    it; a pair is kept if it is not gated and its affinity >= ``accept``;
 4. matched: Kalman update (with orientation correction), state ``tracked``, lost counter 0,
    embedding EMA, score = the observation's; unmatched track: ``lost``, counter + 1, removed when
@@ -32,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from blinr.scene import Camera
-from blinr.track.affinity import Affinity, AffinityWeights, affinity, best_camera
+from blinr.track.affinity import Affinity, AffinityWeights, RunningMean, affinity, best_camera
 from blinr.track.kalman import BoxKalman
 from blinr.track.types import Observation
 
@@ -52,6 +53,7 @@ class TrackerConfig:
     fov_tolerance_deg: float = 15.0
     output_box: str = "state"  # state | observation (box reported for a matched track)
     labels: tuple[str, ...] | None = ("car",)
+    latent_norm: str = "running"  # running: cosine of latents minus their running mean | none: raw cosine
 
     def with_(self, **kw: Any) -> TrackerConfig:
         if "weights" in kw and isinstance(kw["weights"], dict):
@@ -179,6 +181,9 @@ class InrTracker:
             raise ValueError(f"tracker config: ema must be 'fixed' or 'running', got {self.config.ema!r}")
         if self.config.output_box not in ("state", "observation"):
             raise ValueError(f"tracker config: output_box must be 'state' or 'observation', got {self.config.output_box!r}")
+        if self.config.latent_norm not in ("running", "none"):
+            raise ValueError(f"tracker config: latent_norm must be 'running' or 'none', got {self.config.latent_norm!r}")
+        self.latent_mean = RunningMean()
         self.tracks: list[Track] = []
         self.next_id = 1
         self.frame_count = 0
@@ -213,7 +218,12 @@ class InrTracker:
             t.age += 1
         pred = np.array([t.kf.box for t in self.tracks]).reshape(-1, 7)
         ob = np.array([o.box for o in obs]).reshape(-1, 7)
-        aff: Affinity = affinity(pred, [t.embedding for t in self.tracks], ob, [o.embedding for o in obs], cfg.weights)
+        track_emb = [t.embedding for t in self.tracks]
+        obs_emb = [o.embedding for o in obs]
+        if cfg.latent_norm == "running":
+            self.latent_mean.add(obs_emb)
+            track_emb, obs_emb = self.latent_mean.centre(track_emb), self.latent_mean.centre(obs_emb)
+        aff: Affinity = affinity(pred, track_emb, ob, obs_emb, cfg.weights)
         matches = _match(aff.total, aff.valid, cfg.accept)
         matched_t = {r for r, _ in matches}
         matched_o = {c for _, c in matches}
