@@ -118,6 +118,10 @@ def evaluate(seq, dets, matches, frame_ids, cfg: FitConfig, prior, max_range: fl
                     ctr_after=float(np.linalg.norm(r.box[:2] - gt.box[:2])),
                     yaw_before=math.degrees(abs(wrap_angle(r.box_init[6] - gt.box[6]))),
                     yaw_after=math.degrees(abs(wrap_angle(r.box[6] - gt.box[6]))),
+                    range_err_before=float(np.linalg.norm(r.box_init[:2] - ego)) - rng,  # signed: + too far
+                    range_err_after=float(np.linalg.norm(r.box[:2] - ego)) - rng,
+                    size_ratio_before=float(r.box_init[3] / gt.box[3]),
+                    size_ratio_after=float(r.box[3] / gt.box[3]),
                 )
             )
     return rows, frame_times
