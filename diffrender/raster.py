@@ -41,13 +41,14 @@ class Raster:
     near: float
     facing: torch.Tensor | None = None  # (F,) sign of n . v0 per face (-1 towards the camera for CCW-outward meshes)
     pix_depth: torch.Tensor | None = None  # (M,) camera z of the covered pixels (differentiable)
+    Kinv: torch.Tensor | None = None  # (B, 3, 3) inverse of K (reused by antialias)
     _dense: dict = field(default_factory=dict, repr=False, compare=False)
 
     def _scatter(self, name: str, packed: torch.Tensor) -> torch.Tensor:
         # the dense (B, H, W, ...) views are built on first use only (a fit's pipeline reads the packed fields)
         if name not in self._dense:
             nb, (h, w) = self.face.shape[0], self.size
-            out = packed.new_zeros((nb * h * w, *packed.shape[1:])).index_put((self.pix,), packed)
+            out = packed.new_zeros((nb * h * w, *packed.shape[1:])).index_put_((self.pix,), packed)
             self._dense[name] = out.view(nb, h, w, *packed.shape[1:])
         return self._dense[name]
 
@@ -104,19 +105,38 @@ def _validate(verts: torch.Tensor, faces: torch.Tensor, face_image: torch.Tensor
         raise ValueError(f"rasterize: size must be positive (H, W), got {size}")
     if not near > 0:
         raise ValueError(f"rasterize: near must be > 0, got {near}")
-    if not bool(torch.isfinite(K).all()) or bool((K[:, 0, 0] == 0).any()) or bool((K[:, 1, 1] == 0).any()):
+    # all value checks in one host sync: K ok, verts finite, faces / face_image ranges
+    stats = [torch.isfinite(K).all() & (K.diagonal(dim1=1, dim2=2)[:, :2] != 0).all(), torch.isfinite(verts).all()]
+    if nf:
+        stats += [*torch.aminmax(faces), *torch.aminmax(face_image)]
+    stats = torch.stack(stats).tolist()
+    if not stats[0]:
         raise ValueError("rasterize: K must be finite with non-zero focal lengths")
     if nf:
-        lo, hi = int(faces.min()), int(faces.max())
+        lo, hi = stats[2], stats[3]
         if lo < 0 or hi >= verts.shape[0]:
             raise ValueError(f"rasterize: faces index out of range [0, {verts.shape[0]}): min {lo}, max {hi}")
-        lo, hi = int(face_image.min()), int(face_image.max())
+        lo, hi = stats[4], stats[5]
         if lo < 0 or hi >= K.shape[0]:
             raise ValueError(f"rasterize: face_image out of range [0, {K.shape[0]}) (one K per image): min {lo}, max {hi}")
-    bad = ~torch.isfinite(verts).all(-1)
-    if bool(bad.any()):
+    if not stats[1]:
+        bad = ~torch.isfinite(verts).all(-1)
         idx = torch.nonzero(bad).flatten()[:5].tolist()
         raise ValueError(f"rasterize: verts_cam has non-finite values ({int(bad.sum())} vertices, e.g. {idx})")
+
+
+def apply_matrix(x: torch.Tensor, M: torch.Tensor, idx: torch.Tensor, batched: bool = False) -> torch.Tensor:
+    """Rows ``x`` (N, 3) or (N, k, 3) times ``M[idx]^T`` (M (B, 3, 3), idx (N,)).
+
+    One plain matmul when B == 1, unless ``batched``: then always a bmm, whose rounding does not depend on B
+    (differentiable values must not change when an image is rendered alone or in a batch).
+    """
+    if M.shape[0] == 1 and not batched:
+        return x @ M[0].transpose(0, 1)
+    Mi = M.expand(x.shape[0], 3, 3) if M.shape[0] == 1 else gather(M, idx)
+    if x.dim() == 2:
+        return torch.bmm(Mi, x[:, :, None])[:, :, 0]
+    return torch.bmm(x, Mi.transpose(-1, -2))
 
 
 def _clipped_bbox_slow(tri: torch.Tensor, K: torch.Tensor, near: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -138,46 +158,54 @@ def _clipped_bbox_slow(tri: torch.Tensor, K: torch.Tensor, near: float) -> tuple
     return torch.where(ok[..., None], uv, big).amin(1), torch.where(ok[..., None], uv, -big).amax(1)
 
 
-def clipped_bbox(tri: torch.Tensor, K: torch.Tensor, near: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def clipped_bbox(tri: torch.Tensor, K: torch.Tensor, near: float,
+                 idx: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Screen bbox (lo (N, 2), hi (N, 2)) of the part of each triangle/segment (N, k, 3) with z >= near.
 
-    K (N, 3, 3). Also returns ``any_front`` (N,) bool. Points behind are replaced by the near-plane
-    intersections of the edges that cross it (only computed for the primitives that cross it).
+    K (N, 3, 3), or (B, 3, 3) with ``idx`` (N,) the image of each primitive. Also returns ``any_front``
+    (N,) bool. Points behind are replaced by the near-plane intersections of the edges that cross it
+    (only computed for the primitives that cross it).
     """
     z = tri[..., 2]
     front = z >= near
-    uvw = tri @ K.transpose(-1, -2)
+    uvw = tri @ K.transpose(-1, -2) if idx is None else apply_matrix(tri, K, idx)
     uv = uvw[..., :2] / uvw[..., 2:3].clamp_min(near * 0.5)
     lo, hi = uv.amin(1), uv.amax(1)
-    crossing = torch.nonzero(front.any(1) & ~front.all(1)).flatten()
+    any_front = front.any(1)
+    crossing = torch.nonzero(any_front & ~front.all(1)).flatten()
     if crossing.numel():
-        clo, chi = _clipped_bbox_slow(tri[crossing], K[crossing], near)
+        Kc = K[crossing] if idx is None else gather(K, idx[crossing])
+        clo, chi = _clipped_bbox_slow(tri[crossing], Kc, near)
         lo, hi = lo.index_put((crossing,), clo), hi.index_put((crossing,), chi)
-    return lo, hi, front.any(1)
+    return lo, hi, any_front
 
 
 def expand(counts: torch.Tensor, chunk: int):
-    """Yield (ids, local) enumerating ``local`` in [0, counts[id]) for every id, about ``chunk`` items at a time."""
-    nz = torch.nonzero(counts > 0).flatten()
-    if nz.numel() == 0:
+    """Yield (ids, local) enumerating ``local`` in [0, counts[id]) for every id, about ``chunk`` items at a time.
+
+    ``counts`` (N,) >= 0; ids with a zero count yield nothing (no compaction needed: repeat_interleave skips them).
+    """
+    if counts.numel() == 0:
         return
-    counts = counts[nz]
     csum = torch.cumsum(counts, 0)
     total = int(csum[-1])
+    if total == 0:
+        return
     if total <= chunk:
-        bounds = [(0, nz.numel(), total)]
-    else:
-        cuts = torch.searchsorted(csum, torch.arange(chunk, total, chunk, device=csum.device), right=True).tolist()
-        edges = sorted({0, nz.numel(), *[c for c in cuts if 0 < c < nz.numel()]})
-        bounds = [(a, b, None) for a, b in zip(edges[:-1], edges[1:], strict=False)]
-    for a, b, n in bounds:
+        ids = torch.repeat_interleave(counts, output_size=total)
+        yield ids, torch.arange(total, device=counts.device) - (csum - counts)[ids]
+        return
+    n = counts.numel()
+    cuts = torch.searchsorted(csum, torch.arange(chunk, total, chunk, device=csum.device), right=True).tolist()
+    edges = sorted({0, n, *[c for c in cuts if 0 < c < n]})
+    for a, b in zip(edges[:-1], edges[1:], strict=False):
         cnt = counts[a:b]
-        if n is None:
-            n = int(cnt.sum())
-        start = torch.cumsum(cnt, 0) - cnt
-        ids = torch.repeat_interleave(nz[a:b], cnt, output_size=n)
-        local = torch.arange(n, device=cnt.device) - torch.repeat_interleave(start, cnt, output_size=n)
-        yield ids, local
+        cs = torch.cumsum(cnt, 0)
+        m = int(cs[-1])
+        if m == 0:
+            continue
+        loc = torch.repeat_interleave(cnt, output_size=m)
+        yield loc + a, torch.arange(m, device=cnt.device) - (cs - cnt)[loc]
 
 
 def enumerate_boxes(x0: torch.Tensor, y0: torch.Tensor, x1: torch.Tensor, y1: torch.Tensor, chunk: int):
@@ -192,20 +220,25 @@ def enumerate_boxes(x0: torch.Tensor, y0: torch.Tensor, x1: torch.Tensor, y1: to
         yield ids, x0[ids] + local % w, y0[ids] + local // w
 
 
+def _plane_rows(tri: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per face (F, 3, 3) vertices: C (F, 3, 3) with rows (c1, c2, n) = (e2 x v0, v0 x e1, e1 x e2), and n . v0 (F,).
+
+    For a ray d (any scale): b1 = c1.d / n.d, b2 = c2.d / n.d, b0 = 1 - b1 - b2 (perspective-correct, exact 3D
+    barycentrics of the ray/plane hit) and the hit is (n.v0 / n.d) d. One cross product of (v0, e1, e2) rolled.
+    """
+    y = torch.cat([tri[:, :1], tri[:, 1:] - tri[:, :1]], 1)  # (v0, e1, e2)
+    C = torch.linalg.cross(torch.roll(y, 1, 1), y, dim=-1)  # (e2 x v0, v0 x e1, e1 x e2)
+    return C, (C[:, 2] * tri[:, 0]).sum(-1)
+
+
 def _face_planes(tri: torch.Tensor, Kinv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per face: G (F, 3, 3) with rows (t1, t2, tn) as linear functions of the pixel (u, v, 1), n.V0 (F,), n (F, 3).
 
     For the ray d = Kinv (u, v, 1): b1 = t1 / tn, b2 = t2 / tn, b0 = 1 - b1 - b2 (perspective-correct,
-    exact 3D barycentrics of the ray/plane hit) and depth = nV0 / tn.
+    exact 3D barycentrics of the ray/plane hit) and depth = nV0 / tn. Kinv (F, 3, 3).
     """
-    v0, v1, v2 = tri[:, 0], tri[:, 1], tri[:, 2]
-    e1, e2 = v1 - v0, v2 - v0
-    c1 = torch.linalg.cross(e2, v0)
-    c2 = torch.linalg.cross(v0, e1)
-    n = torch.linalg.cross(e1, e2)
-    C = torch.stack([c1, c2, n], 1)  # (F, 3, 3): rows are 3D vectors
-    G = C @ Kinv  # row r: (Kinv^T c_r)^T, i.e. t_r = c_r . (Kinv p) = (c_r^T Kinv) p
-    return G, (n * v0).sum(-1), n
+    C, nv0 = _plane_rows(tri)
+    return C @ Kinv, nv0, C[:, 2]  # row r: (Kinv^T c_r)^T, i.e. t_r = c_r . (Kinv p) = (c_r^T Kinv) p
 
 
 def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Tensor, face_object: torch.Tensor,
@@ -237,26 +270,25 @@ def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Te
 
     with torch.no_grad():
         buf = torch.full((npix,), _KEY_EMPTY, dtype=torch.long, device=device)
-        sgn = torch.zeros(faces.shape[0], dtype=dtype, device=device)
-        if faces.shape[0]:
+        nf = faces.shape[0]
+        sgn = torch.zeros(nf, dtype=dtype, device=device)
+        if nf:
             tri = gather(verts_cam.detach(), faces)
+            C, nv0 = _plane_rows(tri)  # the plane rows of every face (culling needs n . v0 of all of them)
+            sgn_s = torch.sign(nv0)
+            sgn = sgn_s
             fimg_s, gid = face_image, None  # the faces rasterized (all, or the front faces) and their global ids
             if cull_backfaces:
-                sgn = torch.sign((torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]) * tri[:, 0]).sum(-1))
                 gid = torch.nonzero(sgn < 0).flatten()
-                tri, fimg_s = tri[gid], face_image[gid]
-            G, nv0, n = _face_planes(tri, gather(Kinv, fimg_s))
-            lo, hi, any_front = clipped_bbox(tri, gather(K, fimg_s), near)
-            sgn_s = torch.sign(nv0)
-            if gid is None:
-                sgn = sgn_s
+                tri, C, nv0, sgn_s, fimg_s = tri[gid], C[gid], nv0[gid], sgn_s[gid], face_image[gid]
+            G = apply_matrix(C, Kinv.transpose(1, 2), fimg_s)  # C @ Kinv per face
+            lo, hi, any_front = clipped_bbox(tri, K, near, fimg_s)
+            n = C[:, 2]
             # skip zero-area faces (|n| = 2 area, relative to the squared edge length) and faces seen edge-on
-            size2 = (tri[:, 1] - tri[:, 0]).square().sum(-1) + (tri[:, 2] - tri[:, 0]).square().sum(-1)
+            size2 = (tri[:, 1:] - tri[:, :1]).square().sum((1, 2))
             ok = any_front & (n.square().sum(-1) > 1e-14 * size2.square()) & (sgn_s != 0)
-            y0 = torch.ceil(lo[:, 1]).clamp(0, h).long()
-            y1 = torch.floor(hi[:, 1]).clamp(-1, h - 1).long()
-            y1 = torch.where(ok, y1, y0 - 1)
-            xlo, xhi = lo[:, 0].clamp(-1, w), hi[:, 0].clamp(-1, w)
+            y0 = torch.ceil(lo[:, 1]).clamp(0, h)
+            rows = torch.where(ok, (torch.floor(hi[:, 1]).clamp(-1, h - 1) - y0 + 1).clamp_min(0), 0).long()
             # the part of a face with z > 0 is {p : E p >= 0} for its 3 sign-normalised homogeneous edge
             # functions of the pixel p = (u, v, 1); per row that is a span u in [lower, upper]:
             # E_k = a u + b v + c >= 0 gives u >= -(b v + c) / a if a > 0, u <= ... if a < 0
@@ -265,44 +297,47 @@ def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Te
             a_ = E[:, :, 0]
             flat_edge = a_.abs() <= 1e-7 * E[:, :, :2].abs().amax(-1)  # horizontal edges: a row is in or out
             a_safe = torch.where(flat_edge, torch.ones_like(a_), a_)
-            coef = torch.stack([-E[:, :, 1] / a_safe, -E[:, :, 2] / a_safe], 1)  # u_k(v) = coef0 v + coef1
+            slope, icpt = -E[:, :, 1] / a_safe, -E[:, :, 2] / a_safe  # u_k(v) = slope v + icpt
             is_lower = (a_ > 0) & ~flat_edge
             is_upper = (a_ < 0) & ~flat_edge
-            has_flat = torch.nonzero(flat_edge.any(1)).flatten()
-            inv_z = gn / torch.where(sgn_s != 0, nv0, torch.ones_like(nv0))[:, None]  # 1 / depth = inv_z . p
-            zinv_max = 1.0 / near
-            rows = (y1 - y0 + 1).clamp_min(0)
             inf = float("inf")
+            # one table of per-face row constants: 8 bounds (slope, icpt) as maxima: [lower edges, x >= xlo,
+            # -upper edges, -x >= -xhi] (unused edges: -inf), then y0 and 1/depth = iz . (u, v, 1)
+            zero3 = torch.zeros_like(slope)
+            xlo, xhi = lo[:, :1].clamp(-1, w), hi[:, :1].clamp(-1, w)
+            inv_z = gn / torch.where(sgn_s != 0, nv0, torch.ones_like(nv0))[:, None]
+            table = torch.cat([torch.where(is_lower, slope, zero3), torch.zeros_like(xlo),
+                               torch.where(is_upper, -slope, zero3), torch.zeros_like(xlo),
+                               torch.where(is_lower, icpt, -inf), xlo, torch.where(is_upper, -icpt, -inf), -xhi,
+                               y0[:, None], inv_z], 1)  # (F, 20)
+            has_flat = bool(flat_edge.any())
+            zinv_max = 1.0 / near
+            clamp_lo = torch.tensor([0.0, 1.0 - w], dtype=dtype, device=device)
+            clamp_hi = torch.tensor([float(w), 1.0], dtype=dtype, device=device)
+            rowbase = fimg_s * (h * w) + y0.long() * w  # flat index of (x = 0, y0) per face
             for fid, dy in expand(rows, chunk):
-                yy = (y0[fid] + dy).to(dtype)
-                c = gather(coef, fid)
-                q = c[:, 0] * yy[:, None] + c[:, 1]
-                lower = torch.where(gather(is_lower, fid), q, -inf).amax(1)
-                upper = torch.where(gather(is_upper, fid), q, inf).amin(1)
-                lower = torch.maximum(lower, gather(xlo, fid))
-                upper = torch.minimum(upper, gather(xhi, fid))
-                if has_flat.numel():  # rows outside a horizontal edge's half-plane are empty
+                tr = gather(table, fid)
+                yy = tr[:, 16] + dy
+                q = torch.addcmul(tr[:, 8:16], tr[:, :8], yy[:, None])
+                lu = q.view(-1, 2, 4).amax(2)  # (lower, -upper)
+                if has_flat:  # rows outside a horizontal edge's half-plane are empty
                     e_ = gather(E, fid)
                     bad = (flat_edge[fid] & (e_[:, :, 1] * yy[:, None] + e_[:, :, 2] < 0)).any(1)
-                    upper = torch.where(bad, -inf, upper)
+                    lu[:, 1] = torch.where(bad, inf, lu[:, 1])
                 # degenerate (sliver) faces can give inf - inf = NaN bounds: make those spans empty
-                bad_span = torch.isnan(lower) | torch.isnan(upper)
-                lower = torch.where(bad_span, inf, lower)
-                upper = torch.where(bad_span, -inf, upper)
-                xl = torch.ceil(lower - 1e-4).clamp(0, w).long()
-                xr = torch.floor(upper + 1e-4).clamp(-1, w - 1).long()
-                span = (xr - xl + 1).clamp_min(0)
-                iz = inv_z[fid]
-                z_row = iz[:, 0] * xl.to(dtype) + iz[:, 1] * yy + iz[:, 2]  # 1/depth at the span start, slope iz_x
-                base = fimg_s[fid] * (h * w) + yy.long() * w + xl
+                lu = torch.nan_to_num(lu, nan=inf, posinf=inf, neginf=-inf)
+                xs = torch.ceil(lu - 1e-4).clamp(clamp_lo, clamp_hi)  # (xl, -xr)
+                xl = xs[:, 0]
+                span = (1 - xs.sum(1)).clamp_min(0).long()
+                # per row: 1/depth at the span start and its x slope, flat index of the span start, face id
+                zr = torch.stack([torch.addcmul(tr[:, 19], tr[:, 17], xl).addcmul_(tr[:, 18], yy), tr[:, 17]], 1)
+                lr = torch.stack([gather(rowbase, fid) + dy * w + xl.long(), fid if gid is None else gather(gid, fid)], 1)
                 for pid, dx in expand(span, chunk):
-                    zinv = z_row[pid] + iz[pid, 0] * dx.to(dtype)
-                    f_, lin = fid[pid], base[pid] + dx
-                    good = (zinv > 0) & (zinv <= zinv_max)
-                    if not bool(good.all()):
-                        f_, lin, zinv = f_[good], lin[good], zinv[good]
-                    key = ((1.0 / zinv).float().view(torch.int32).long() << 32) | (f_ if gid is None else gid[f_])
-                    buf.scatter_reduce_(0, lin, key, reduce="amin", include_self=True)
+                    zp, lp = gather(zr, pid), gather(lr, pid)
+                    zinv = torch.addcmul(zp[:, 0], zp[:, 1], dx.to(dtype))
+                    key = ((1.0 / zinv).float().view(torch.int32).long() << 32) | lp[:, 1]
+                    key = torch.where((zinv > 0) & (zinv <= zinv_max), key, _KEY_EMPTY)
+                    buf.scatter_reduce_(0, lp[:, 0] + dx, key, reduce="amin", include_self=True)
         covered = buf != _KEY_EMPTY
         pix = torch.nonzero(covered).flatten()
         pix_face = buf[pix] & 0xFFFFFFFF
@@ -318,22 +353,23 @@ def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Te
         seen[pix_face] = True
         vis = torch.nonzero(seen).flatten()
         slot = (torch.cumsum(seen, 0) - 1)[pix_face]
-        tri = gather(verts_cam, gather(faces, vis))
-        G, nv0, _ = _face_planes(tri, gather(Kinv, gather(face_image, vis)))
-        rem = pix % (h * w)
-        p = torch.stack([(rem % w).to(dtype), (rem // w).to(dtype), torch.ones(pix.numel(), dtype=dtype, device=device)], -1)
-        t = (gather(G, slot) * p[:, None, :]).sum(-1)
-        tn = t[:, 2]
-        b1, b2 = t[:, 0] / tn, t[:, 1] / tn
-        pix_bary = torch.stack([1 - b1 - b2, b1, b2], -1)
-        pix_depth = gather(nv0, slot) / tn
+        C, nv0 = _plane_rows(gather(verts_cam, gather(faces, vis)))
+        # the ray of each pixel centre, d = Kinv (u, v, 1); t = C d = (b1, b2, 1) n.d
+        rem = pix % (h * w) if nb > 1 else pix
+        p = torch.stack([rem % w, rem // w, torch.ones_like(rem)], -1).to(dtype)
+        d = apply_matrix(p, Kinv, pix // (h * w) if nb > 1 else pix, batched=True)
+        t = torch.bmm(gather(C, slot), d[:, :, None])[:, :, 0]
+        tn = t[:, 2:]
+        b12 = t[:, :2] / tn
+        pix_bary = torch.cat([1 - b12.sum(1, keepdim=True), b12], 1)
+        pix_depth = gather(nv0, slot) / tn[:, 0]
     else:
         zero = verts_cam.sum() * 0  # keeps the graph connected (backward works on an empty render)
         pix_bary = verts_cam.new_zeros((0, 3)) + zero
         pix_depth = verts_cam.new_zeros((0,)) + zero
     return Raster(face=face.view(nb, h, w), object=obj.view(nb, h, w), mask=covered.view(nb, h, w), pix=pix,
                   pix_face=pix_face, pix_bary=pix_bary, K=K, face_image=face_image, face_object=face_object,
-                  size=(h, w), near=near, facing=sgn, pix_depth=pix_depth)
+                  size=(h, w), near=near, facing=sgn, pix_depth=pix_depth, Kinv=Kinv)
 
 
 def interpolate(attr: torch.Tensor, rast: Raster, faces: torch.Tensor) -> torch.Tensor:
@@ -346,6 +382,6 @@ def interpolate(attr: torch.Tensor, rast: Raster, faces: torch.Tensor) -> torch.
     nb, (h, w) = rast.num_images, rast.size
     faces = faces.to(device=attr.device, dtype=torch.long)
     a = gather(attr, gather(faces, rast.pix_face))  # (M, 3, C)
-    vals = (a * rast.pix_bary[:, :, None].to(attr.dtype)).sum(1)
-    out = vals.new_zeros((nb * h * w, attr.shape[-1])).index_put((rast.pix,), vals)
+    vals = torch.bmm(rast.pix_bary[:, None, :].to(attr.dtype), a)[:, 0]
+    out = vals.new_zeros((nb * h * w, attr.shape[-1])).index_put_((rast.pix,), vals)
     return out.view(nb, h, w, attr.shape[-1])

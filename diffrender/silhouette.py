@@ -15,11 +15,11 @@ terms of the gradient that a hard rasterizer misses.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
-from .raster import _KEY_EMPTY, Raster, enumerate_boxes, gather
+from .raster import _KEY_EMPTY, Raster, apply_matrix, expand, gather
 from .shading import composite
 
 __all__ = ["EdgeTopology", "edge_topology", "antialias"]
@@ -32,6 +32,7 @@ class EdgeTopology:
     verts: torch.Tensor
     face_a: torch.Tensor
     face_b: torch.Tensor
+    _tables: dict = field(default_factory=dict, repr=False, compare=False)  # per-faces lookup tables (antialias)
 
 
 @torch.no_grad()
@@ -60,29 +61,67 @@ def edge_topology(faces: torch.Tensor) -> EdgeTopology:
 _TOPOLOGY_CACHE: list = []  # [(faces copy, topology)] of the last call: fits often keep one topology
 
 
-def _cached_topology(faces: torch.Tensor) -> EdgeTopology:
-    """edge_topology(faces), reusing the previous call's result when ``faces`` is equal (an O(F) check)."""
+def _cached_topology(faces: torch.Tensor) -> tuple[EdgeTopology, torch.Tensor]:
+    """edge_topology(faces), reusing the previous call's result when ``faces`` is equal (an O(F) check).
+
+    Also returns the faces the topology was built from (a private copy: its lookup tables stay valid).
+    """
     if _TOPOLOGY_CACHE:
         f0, topo = _TOPOLOGY_CACHE[0]
         if f0.shape == faces.shape and f0.device == faces.device and torch.equal(f0, faces):
-            return topo
+            return topo, f0
     topo = edge_topology(faces)
     _TOPOLOGY_CACHE[:] = [(faces.clone(), topo)]
-    return topo
+    return topo, _TOPOLOGY_CACHE[0][0]
 
 
-def _clip_project(seg: torch.Tensor, K: torch.Tensor, near: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Clip segments (E, 2, 3) to z >= near (at least one endpoint in front) and project -> (E, 2, 2), depth (E, 2)."""
-    p0, p1 = seg[:, 0], seg[:, 1]
-    z0, z1 = p0[:, 2:3], p1[:, 2:3]
-    dz = z1 - z0
-    dz = torch.where(dz.abs() < 1e-12, torch.ones_like(dz), dz)
-    q0 = torch.where(z0 < near, p0 + ((near - z0) / dz).clamp(0, 1) * (p1 - p0), p0)
-    q1 = torch.where(z1 < near, p1 + ((near - z1) / -dz).clamp(0, 1) * (p0 - p1), p1)
-    q = torch.stack([q0, q1], 1)
-    uvw = q @ K.transpose(-1, -2)
-    z = uvw[..., 2].clamp_min(near * 0.5)
-    return uvw[..., :2] / z[..., None], q[..., 2].clamp_min(near * 0.5)
+@torch.no_grad()
+def _edge_tables(topo: EdgeTopology, faces: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per edge lookups that depend on the topology only (cached on ``topo`` for these ``faces``).
+
+    fab (E, 2): indices into cat([facing, -facing]) whose product is < 0 exactly at contour edges (a boundary
+    edge pairs its face with its negation). info (E, 7): the edge's two vertices, the third vertex of each
+    adjacent face (the edge's first vertex if none), whether that third vertex exists (0 / 1), face_a.
+    """
+    key = (faces.data_ptr(), faces._version, tuple(faces.shape), str(faces.device))
+    if topo._tables.get("key") == key:
+        return topo._tables["fab"], topo._tables["info"]
+    nf = faces.shape[0]
+    ev = topo.verts
+    fa, fb = topo.face_a, topo.face_b
+
+    def third(fc):  # the vertex of face fc that is not on the edge (a degenerate or missing face: none)
+        fv = faces[fc.clamp_min(0)]
+        om = (fv != ev[:, :1]) & (fv != ev[:, 1:])
+        ok = (om.sum(1) == 1) & (fc >= 0)
+        return torch.where(ok, (fv * om).sum(1), ev[:, 0]), ok.long()
+
+    ta, oka = third(fa)
+    tb, okb = third(fb)
+    fab = torch.stack([fa, torch.where(fb >= 0, fb, fa + nf)], 1)
+    info = torch.stack([ev[:, 0], ev[:, 1], ta, tb, oka, okb, fa], 1)
+    topo._tables.clear()
+    topo._tables.update(key=key, fab=fab, info=info)
+    return fab, info
+
+
+def _clip_project(seg: torch.Tensor, K: torch.Tensor, img: torch.Tensor, near: float, clip: bool = True,
+                  batched: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """Clip segments (E, 2, 3) to z >= near (at least one endpoint in front) and project -> (E, 2, 2), depth (E, 2).
+
+    K (B, 3, 3), img (E,) the image of each segment. ``clip=False``: the caller knows no endpoint is behind.
+    ``batched``: see :func:`apply_matrix`.
+    """
+    if clip:
+        other = seg.flip(1)
+        z = seg[..., 2]
+        dz = other[..., 2] - z
+        dz = torch.where(dz.abs() < 1e-12, torch.ones_like(dz), dz)
+        t = torch.where(z < near, ((near - z) / dz).clamp(0, 1), 0)
+        seg = seg + t[..., None] * (other - seg)
+    uvw = apply_matrix(seg, K, img, batched)
+    z = uvw[..., 2:].clamp_min(near * 0.5) if clip else uvw[..., 2:]
+    return uvw[..., :2] / z, (seg[..., 2].clamp_min(near * 0.5) if clip else seg[..., 2])
 
 
 def antialias(color: torch.Tensor, rast: Raster, verts_cam: torch.Tensor, faces: torch.Tensor,
@@ -97,15 +136,25 @@ def antialias(color: torch.Tensor, rast: Raster, verts_cam: torch.Tensor, faces:
     """
     nb, (h, w) = rast.num_images, rast.size
     c_dim = color.shape[-1]
-    base = composite(color, rast.mask, background) if background is not None else color
+    fresh = background is not None  # base is a new tensor: the blend may write into it
+    base = composite(color, rast.mask, background) if fresh else color
     flat = base.reshape(nb * h * w, c_dim)
     faces = faces.to(device=verts_cam.device, dtype=torch.long)
-    if faces.shape[0] == 0 or not bool(rast.mask.any()):
+    if faces.shape[0] == 0 or rast.pix.numel() == 0:
         return base
     Kb = rast.K if K is None else (K.expand(nb, 3, 3) if K.dim() == 2 else K).to(verts_cam)
+    if rast.Kinv is not None and (Kb is rast.K or (Kb.shape == rast.K.shape and torch.equal(Kb, rast.K))):
+        Kinv = rast.Kinv
+    else:
+        Kinv = torch.linalg.inv(Kb.double()).to(verts_cam.dtype)
     near = rast.near
-    topo = _cached_topology(faces) if topology is None else topology
+    if topology is None:
+        topo, faces_t = _cached_topology(faces)
+    else:
+        topo, faces_t = topology, faces
+    fab, info = _edge_tables(topo, faces_t)
     face_image, face_object = rast.face_image, rast.face_object
+    one_image = nb == 1
 
     with torch.no_grad():
         v = verts_cam.detach()
@@ -114,124 +163,133 @@ def antialias(color: torch.Tensor, rast: Raster, verts_cam: torch.Tensor, faces:
         else:
             tri = v[faces]
             facing = torch.sign((torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]) * tri[:, 0]).sum(-1))
-        fa, fb = topo.face_a, topo.face_b
-        sa = facing[fa]
-        sb = torch.where(fb >= 0, facing[fb.clamp_min(0)], torch.zeros_like(sa))
-        contour = ((fb < 0) & (sa != 0)) | (sa * sb < 0)
-        eid = torch.nonzero(contour).flatten()
-        ev = topo.verts[eid]
-        seg = v[ev]
-        eid, ev, seg = _filter(seg[..., 2].amax(1) >= near, eid, ev, seg)
-        fa_c = fa[eid]
-        img = face_image[fa_c]
+        # contour edges: a front- and a back-facing face, or a boundary edge of a face not seen edge-on
+        eid = torch.nonzero(torch.cat([facing, -facing])[fab].prod(1) < 0).flatten()
+        ci = info[eid]
+        pts = gather(v, ci[:, :4])  # (Ec, 4, 3): the edge's endpoints, the adjacent faces' third vertices
+        seg = pts[:, :2]
+        fa_c = ci[:, 6]
+        img = face_image[fa_c] if not one_image else fa_c  # (img is only read with nb > 1)
         m = torch.linalg.cross(seg[:, 0], seg[:, 1])  # normal of the plane through the camera and the edge
         m = m / m.norm(dim=-1, keepdim=True).clamp_min(1e-30)
-
-        def opposite_side(fc):  # signed distance of the face's third vertex to that plane (0 if degenerate)
-            fv = faces[fc.clamp_min(0)]
-            om = (fv != ev[:, :1]) & (fv != ev[:, 1:])
-            x = v[(fv * om).sum(1)]
-            sd = (m * x).sum(-1) / x.norm(dim=-1).clamp_min(1e-30)
-            return torch.where((om.sum(1) == 1) & (fc >= 0), sd, torch.zeros_like(sd))
-
-        # the object lies on the side of the adjacent faces' third vertices (the same side for both at a fold);
-        # take the face that is less edge-on, since a face seen edge-on has its third vertex on the plane
-        sd_a, sd_b = opposite_side(fa_c), opposite_side(fb[eid])
-        side = torch.sign(torch.where(sd_a.abs() >= sd_b.abs(), sd_a, sd_b))
-        agree = (sd_a * sd_b >= 0) | (fb[eid] < 0)
-        ab, _ = _clip_project(seg, Kb[img], near)
-        a, b = ab[:, 0], ab[:, 1]
-        dvec = b - a
+        # signed distance of each adjacent face's third vertex to that plane (0 if degenerate or missing):
+        # the object lies on the side of the third vertices (the same side for both at a fold); take the
+        # face that is less edge-on, since a face seen edge-on has its third vertex on the plane
+        x3 = pts[:, 2:]
+        sd = torch.where(ci[:, 4:6] != 0, (m[:, None] * x3).sum(-1) / x3.norm(dim=-1).clamp_min(1e-30), 0)
+        sda = sd.abs()
+        side = torch.sign(torch.where(sda[:, 0] >= sda[:, 1], sd[:, 0], sd[:, 1]))
+        zs = seg[..., 2]
+        clip = bool((zs < near).any())
+        ab, zab = _clip_project(seg, Kb, img, near, clip)
+        a = ab[:, 0]
+        dvec = ab[:, 1] - a
         length = dvec.norm(dim=-1)
         perp = torch.stack([-dvec[:, 1], dvec[:, 0]], -1)
-        q_test = torch.cat([a + perp, torch.ones_like(a[:, :1])], -1)
-        ray = (torch.linalg.inv(Kb[img].double()).to(v.dtype) @ q_test[:, :, None])[:, :, 0]
-        sgn = side * torch.sign((m * ray).sum(-1))
-        good = agree & (length > 1e-6) & (sgn != 0) & torch.isfinite(ab).all(-1).all(-1)
-        lo = torch.minimum(a, b) - 0.5
-        hi = torch.maximum(a, b) + 0.5
-        x0 = torch.ceil(lo[:, 0]).clamp(0, w).long()
-        y0 = torch.ceil(lo[:, 1]).clamp(0, h).long()
-        x1 = torch.where(good, torch.floor(hi[:, 0]).clamp(-1, w - 1).long(), x0 - 1)
-        y1 = torch.floor(hi[:, 1]).clamp(-1, h - 1).long()
+        # which side of the image line is the object's: the plane's image line l = m^T Kinv, tested at a + perp
+        lk = apply_matrix(m, Kinv.transpose(1, 2), img)
+        sgn = side * torch.sign((lk[:, :2] * (a + perp)).sum(-1) + lk[:, 2])
+        good = ((sd[:, 0] * sd[:, 1] >= 0) & (length > 1e-6) & (sgn != 0) & torch.isfinite(ab).flatten(1).all(1)
+                & (zs.amax(1) >= near))
+        # the boxes of pixels within half a pixel of the segments
+        wh = torch.tensor([w, h], dtype=ab.dtype, device=ab.device)
+        b0 = torch.ceil(ab.amin(1) - 0.5).clamp(min=torch.zeros_like(wh), max=wh)
+        b1 = torch.floor(ab.amax(1) + 0.5).clamp(min=-torch.ones_like(wh), max=wh - 1)
+        bwh = torch.where(good[:, None], (b1 - b0 + 1).clamp_min(0), 0).long()
+        # per edge: long (x0, y0, box width, image offset, step x, step y, object); float (a, dvec, 1/len^2, sgn,
+        # 1/za, 1/zb). The step is one pixel along the axis closest to the inward normal
+        n_in = perp * sgn[:, None]
+        horiz = n_in[:, 0].abs() >= n_in[:, 1].abs()
+        sxy = torch.where(torch.stack([horiz, ~horiz], -1), torch.sign(n_in), 0).long()
+        el = torch.cat([b0.long(), bwh[:, :1], (img * (h * w))[:, None] if not one_image else torch.zeros_like(bwh[:, :1]),
+                        sxy, face_object[fa_c][:, None]], 1)
+        ef = torch.cat([a, dvec, (1 / length.square())[:, None], sgn[:, None], 1 / zab], 1)
         cand = []
-        for e, px, py in enumerate_boxes(x0, y0, x1, y1, chunk):
-            q = torch.stack([px, py], -1).to(v.dtype) - a[e]
-            de = dvec[e]
-            t = (q * de).sum(-1) / length[e].square()
-            d = _segment_distance(q, de, length[e], t) * sgn[e]
-            keep = d.abs() < 0.5
-            cand.append((e[keep], px[keep], py[keep], d[keep], t[keep]))
+        for e, local in expand(bwh[:, 0] * bwh[:, 1], chunk):
+            le = gather(el, e)
+            bw = le[:, 2]
+            pxy = torch.stack([le[:, 0] + local % bw, le[:, 1] + local // bw], -1)
+            fe = gather(ef, e)
+            q = pxy.to(v.dtype) - fe[:, :2]
+            de = fe[:, 2:4]
+            t = (q * de).sum(-1) * fe[:, 4]
+            d = _segment_distance(q, de, length[e], t) * fe[:, 5]
+            keep = torch.nonzero(d.abs() < 0.5).flatten()
+            cand.append((e[keep], pxy[keep], d[keep], t[keep], le[keep], fe[keep]))
         if not cand:
             return base
-        e, px, py, d0, t = (torch.cat(c) for c in zip(*cand, strict=True))
-        pix = img[e] * (h * w) + py * w + px
+        e, pxy, d0, t, le, fe = cand[0] if len(cand) == 1 else (torch.cat(c) for c in zip(*cand, strict=True))
+        px, py = pxy[:, 0], pxy[:, 1]
+        pix = le[:, 3] + py * w + px
         # validity of every (pixel, edge) candidate: the pixel on the inside shows the edge's object, the one
         # on the outside (one step across the edge) shows the background or something behind the edge
-        _, zab = _clip_project(seg[e], Kb[img[e]], near)
-        z_edge = 1.0 / ((1 - t) / zab[:, 0] + t / zab[:, 1])
-        n_in = perp[e] * sgn[e][:, None]
-        horiz = n_in[:, 0].abs() >= n_in[:, 1].abs()
-        sx = torch.where(horiz, torch.sign(n_in[:, 0]), torch.zeros_like(t)).long()
-        sy = torch.where(horiz, torch.zeros_like(t), torch.sign(n_in[:, 1])).long()
+        z_edge = 1.0 / ((1 - t) * fe[:, 6] + t * fe[:, 7])
+        sxy = le[:, 4:6]
         inside = d0 >= 0
-
-        def neighbour(sign):
-            nx, ny = px + sign * sx, py + sign * sy
-            ok = (nx >= 0) & (nx < w) & (ny >= 0) & (ny < h)
-            return pix - py * w - px + ny.clamp(0, h - 1) * w + nx.clamp(0, w - 1), ok
-
-        p_fwd, fwd_in = neighbour(1)  # one step further into the object
-        p_bwd, bwd_in = neighbour(-1)  # one step out
+        npix = nb * h * w
+        step = sxy[:, 1] * w + sxy[:, 0]
+        wh_l = wh.long()
+        fwd_xy, bwd_xy = pxy + sxy, pxy - sxy
+        fwd_in = ((fwd_xy >= 0) & (fwd_xy < wh_l)).all(1)
+        bwd_in = ((bwd_xy >= 0) & (bwd_xy < wh_l)).all(1)
+        p_fwd = (pix + step).clamp(0, npix - 1)  # one step further into the object (read only where fwd_in)
+        p_bwd = (pix - step).clamp(0, npix - 1)  # one step out
         face_flat, obj_flat = rast.face.reshape(-1), rast.object.reshape(-1)
         depth_flat, mask_flat = rast.depth_detached().reshape(-1), rast.mask.reshape(-1)
-        e_v = ev[e]
-        e_obj = face_object[fa_c[e]]
-
-        def shows_object(p):  # the edge's object (an occluder in front of a hidden edge fails shows_behind)
-            return mask_flat[p] & (obj_flat[p] == e_obj)
-
-        def shows_behind(p):  # background, or something behind the edge that is not the surface continuing past it
-            fv = faces[face_flat[p].clamp_min(0)]
-            touch = ((fv == e_v[:, :1]) | (fv == e_v[:, 1:])).any(1)
-            return ~mask_flat[p] | ((depth_flat[p] > z_edge * (1 + 1e-4)) & ~touch)
-
-        fwd_ok = fwd_in & shows_object(p_fwd)
-        bwd_ok = bwd_in & shows_behind(p_bwd)
+        e_v = gather(ci[:, :2], e)
+        # inside: the edge's object (an occluder in front of a hidden edge fails the outside test)
+        fwd_ok = fwd_in & mask_flat[p_fwd] & (obj_flat[p_fwd] == le[:, 6])
+        # outside: background, or something behind the edge that is not the surface continuing past it
+        fv = gather(faces, face_flat[p_bwd].clamp_min(0))
+        touch = (fv[:, :, None] == e_v[:, None, :]).flatten(1).any(1)
+        bwd_ok = bwd_in & (~mask_flat[p_bwd] | ((depth_flat[p_bwd] > z_edge * (1 + 1e-4)) & ~touch))
         # both neighbours across the edge must agree with it (object one step in, something behind one step out);
         # the pixel's own content does not enter, so validity does not flip when the edge crosses its centre
-        valid = fwd_ok & bwd_ok
-        ok = torch.nonzero(valid).flatten()
+        ok = torch.nonzero(fwd_ok & bwd_ok).flatten()
         if ok.numel() == 0:
             return base
         # per pixel, the closest valid edge wins
-        key = (d0[ok].abs().float().view(torch.int32).long() << 32) | torch.arange(ok.numel(), device=ok.device)
-        buf = torch.full((nb * h * w,), _KEY_EMPTY, dtype=torch.long, device=v.device)
-        buf.scatter_reduce_(0, pix[ok], key, reduce="amin", include_self=True)
-        win = ok[buf[torch.unique(pix[ok])] & 0xFFFFFFFF]
-        pix, e, px, py, t_win = pix[win], e[win], px[win], py[win], t[win]
-        p_fwd, p_bwd, inside = p_fwd[win], p_bwd[win], inside[win]
-        sel_edges = eid[e]
+        pix_ok = pix[ok]
+        arange = torch.arange(ok.numel(), device=ok.device)
+        key = (d0[ok].abs().float().view(torch.int32).long() << 32) | arange
+        buf = torch.full((npix,), _KEY_EMPTY, dtype=torch.long, device=v.device)
+        buf.scatter_reduce_(0, pix_ok, key, reduce="amin", include_self=True)
+        win = ok[torch.nonzero((buf[pix_ok] & 0xFFFFFFFF) == arange).flatten()]
+        pix, e, t_win, inside = pix[win], e[win], t[win], inside[win]
+        pxy_f = pxy[win].to(verts_cam.dtype)
+        sgn_w = fe[win, 5]
+        end = torch.stack([t_win.clamp(0, 1), (t_win < 0) | (t_win > 1)], -1)  # the nearest segment point, beyond an end?
+        sign_end = torch.where(d0[win] * sgn_w >= 0, sgn_w, -sgn_w)  # the end distances' sign (perp's side) times sgn
+        idx3 = torch.stack([pix, p_fwd[win], p_bwd[win]], 1)
+        # blend weights w = P0 + d P1 + d^2 P2 of (col(q), col(q + step), col(q - step)) (see below)
+        poly = torch.tensor([[[-1.0, 1.0, 0.0], [2.0, 0.0, -2.0]], [[1.0, 0.0, -1.0], [2.0, -2.0, 0.0]]],
+                            dtype=flat.dtype, device=flat.device)[inside.long()]
+        ev_w = gather(ci[:, :2], e)
+        img_w = gather(img, e) if not one_image else e
 
     # differentiable signed distance d (pixels, > 0 inside) of the winners; coverage c = 0.5 + d.
     # Pixel = c * S + (1 - c) * B with the object colour S and the colour behind B estimated so that the result
     # is continuous when the edge crosses the pixel centre (where the hard raster flips):
     #   inside  (d >= 0): S = 2d col(q) + (1 - 2d) col(q + step),  B = col(q - step)
     #   outside (d <  0): S = col(q + step),  B = -2d col(q) + (1 + 2d) col(q - step)
-    # (at d = 0 both give (col(q + step) + col(q - step)) / 2; at |d| = 0.5 the hard colour col(q)).
-    seg_g = gather(verts_cam, gather(topo.verts, sel_edges))
-    ab_g, _ = _clip_project(seg_g, Kb[img[e]], near)
-    a_g, d_g = ab_g[:, 0], ab_g[:, 1] - ab_g[:, 0]
-    q_g = torch.stack([px, py], -1).to(verts_cam.dtype) - a_g
-    dist = (_segment_distance(q_g, d_g, d_g.norm(dim=-1), t_win) * sgn[e]).clamp(-0.5, 0.5)
+    # (at d = 0 both give (col(q + step) + col(q - step)) / 2; at |d| = 0.5 the hard colour col(q)). Expanded, the
+    # weights of (col(q), col(q + step), col(q - step)) are (0, 1/2, 1/2) + d P1 + d^2 P2 with
+    # inside P1 = (1, 0, -1), P2 = (2, -2, 0) and outside P1 = (-1, 1, 0), P2 = (2, 0, -2).
+    ab_g, _ = _clip_project(gather(verts_cam, ev_w), Kb, img_w, near, clip, batched=True)
+    a_g = ab_g[:, 0]
+    d_g = ab_g[:, 1] - a_g
+    q_g = pxy_f - a_g
+    cr = d_g[:, 0] * q_g[:, 1] - d_g[:, 1] * q_g[:, 0]  # |d_g| x the signed distance to the line
+    r = q_g - end[:, :1] * d_g  # to the nearest point of the segment (an endpoint beyond the ends)
+    d_end = (r.square().sum(-1) + 1e-12).sqrt() * sign_end
+    dist = torch.where(end[:, 1] != 0, d_end, cr * sgn_w / d_g.norm(dim=-1)).clamp(-0.5, 0.5)
     dist = dist.to(flat.dtype)[:, None]
-    a1 = torch.where(inside[:, None], 2 * dist, 0 * dist)
-    a2 = torch.where(inside[:, None], 0 * dist, -2 * dist)
-    col_q = gather(flat, pix)
-    S = a1 * col_q + (1 - a1) * gather(flat, p_fwd)
-    B = a2 * col_q + (1 - a2) * gather(flat, p_bwd)
-    cov = 0.5 + dist
-    return flat.index_put((pix,), cov * S + (1 - cov) * B).view(nb, h, w, c_dim)
+    wts = torch.addcmul(poly[:, 0], poly[:, 1], dist).mul_(dist) + torch.tensor([0.0, 0.5, 0.5], dtype=flat.dtype,
+                                                                                  device=flat.device)
+    out = torch.bmm(wts[:, None, :], gather(flat, idx3))[:, 0]
+    if fresh:
+        return flat.index_put_((pix,), out).view(nb, h, w, c_dim)
+    return flat.index_put((pix,), out).view(nb, h, w, c_dim)
 
 
 def _segment_distance(q: torch.Tensor, dvec: torch.Tensor, length: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
