@@ -241,3 +241,39 @@ def test_a_detection_the_fitter_skips_is_still_observed_with_its_box():
     assert obs[0].box[0] == 10.5 and obs[0].embedding is not None  # the fit's box and latents
     np.testing.assert_array_equal(obs[1].box, dets[2].box)  # the skipped one: its detection box, no latents
     assert obs[1].embedding is None and obs[1].score == 0.7
+
+
+def test_tracker_settings_override_the_preset():
+    from blinr.commands.track import parse_settings
+    from blinr.track.pipeline import make_tracker
+
+    over = parse_settings(["min_score=0", "accept=0.8", 'weights={"latent": 0}', "latent_norm=none"])
+    assert over == {"min_score": 0, "accept": 0.8, "weights": {"latent": 0}, "latent_norm": "none"}
+    cfg = make_tracker("inr", "paper", over).config
+    assert (cfg.name, cfg.min_score, cfg.accept, cfg.weights.latent, cfg.weights.iou, cfg.latent_norm) == (
+        "paper",
+        0,
+        0.8,
+        0,
+        1.4,
+        "none",
+    )
+    assert make_tracker("ab3dmot", None, {"max_age": 3}).config.max_age == 3
+    with pytest.raises(ValueError, match="no setting acept.*settings: accept"):
+        make_tracker("inr", None, {"acept": 0.8})
+    with pytest.raises(ValueError, match="weights has no field latnt"):
+        make_tracker("inr", None, {"weights": {"latnt": 0}})
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        parse_settings(["accept"])
+
+
+def test_bad_tracker_setting_fails_before_the_run_folder_exists(nuscenes_scene_dir, gt_file, tmp_path, capsys):
+    out = tmp_path / "bad"
+    assert _track(nuscenes_scene_dir, gt_file, out, "--method", "ab3dmot", "--tracker-set", "max_agee=3") == 2
+    assert "no setting max_agee" in capsys.readouterr().err and not out.exists()
+    assert _track(nuscenes_scene_dir, gt_file, out, "--method", "ab3dmot", "--tracker-set", "max_age=1") == 0
+    run = json.loads((out / "run.json").read_text())
+    assert run["config"]["tracker_set"] == {"max_age": 1}
+    recs = [json.loads(p.read_text()) for p in sorted((out / "frames").glob("*.json"))]
+    # max_age 1: an unmatched track is never reported (AB3DMOT's default 2 reports it once more)
+    assert all(t["detection_index"] is not None for r in recs for t in r["tracks"] if t["reported"])

@@ -43,6 +43,14 @@ def register(subparsers) -> None:
             default="shipped",
             help="inr: the generative prior (standin: a template car, no weights)",
         )
+        q.add_argument(
+            "--tracker-set",
+            nargs="+",
+            default=None,
+            metavar="KEY=VALUE",
+            help="override tracker settings of the preset, VALUE as JSON (e.g. min_score=0 accept=0.8 "
+            "'weights={\"latent\": 0}'); see docs/tracking.md",
+        )
         q.add_argument("--progress", action="store_true", help="show a progress bar")
 
     n = sub.add_parser("nuscenes", help="a nuScenes scene with detection-results JSON")
@@ -108,10 +116,32 @@ def _fit_fn(args, run=None):
     return load_fitter({"seed": args.seed}, patch_dir=None if run is None else run.patches_dir, prior=args.prior)
 
 
+def parse_settings(items: list[str] | None, option: str = "--tracker-set") -> dict:
+    """``KEY=VALUE`` items -> dict; VALUE parsed as JSON, else kept as a string."""
+    out: dict = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"{option}: expected KEY=VALUE, got {item!r}")
+        try:
+            out[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key.strip()] = value
+    return out
+
+
+def _check_tracker(args, preset: str) -> None:
+    """Fail on an unknown preset or setting before anything is read or written."""
+    from blinr.track.pipeline import make_tracker
+
+    make_tracker(args.method, preset, parse_settings(args.tracker_set))
+
+
 def _config(args, **extra) -> dict:
     cfg = {
         "method": args.method,
         "preset": args.preset,
+        "tracker_set": parse_settings(args.tracker_set) or None,
         "seed": args.seed,
         "fit": args.fit if args.method == "inr" else None,
         "prior": args.prior if args.method == "inr" and args.fit == "full" else None,
@@ -155,6 +185,7 @@ def _nuscenes_run(args) -> None:
 
     cams = parse_cameras(args.cameras)
     preset = args.preset or default_preset(args.method, "nuscenes")
+    _check_tracker(args, preset)
     seq = read_scene(args.dataroot, args.scene, args.version, cameras=cams)
     if args.frames:
         seq = _slice(seq, args.frames)
@@ -194,6 +225,7 @@ def _nuscenes_run(args) -> None:
         run=rf,
         fit_fn=fit_fn,
         progress=args.progress,
+        tracker_overrides=parse_settings(args.tracker_set),
     )
     det_meta = {k: bool(meta.get(k, False)) for k in ("use_camera", "use_lidar", "use_radar", "use_map", "use_external")}
     if args.method == "inr":
@@ -219,6 +251,7 @@ def _kitti_run(args) -> None:
     from blinr.track.pipeline import default_preset, run_tracking
 
     preset = args.preset or default_preset(args.method, "kitti")
+    _check_tracker(args, preset)
     seq = read_kitti_sequence(args.root, args.seq)
     det_path = args.detections or Path(args.root) / "detections" / "pointrcnn_Car_val" / f"{args.seq}.txt"
     dets = read_kitti_detections(det_path, seq)
@@ -235,7 +268,14 @@ def _kitti_run(args) -> None:
         cameras=["image_02"],
     )
     run = run_tracking(
-        seq, dets, method=args.method, preset=preset, run=rf, fit_fn=_fit_fn(args, rf), use_cameras_for_removal=False
+        seq,
+        dets,
+        method=args.method,
+        preset=preset,
+        run=rf,
+        fit_fn=_fit_fn(args, rf),
+        use_cameras_for_removal=False,
+        tracker_overrides=parse_settings(args.tracker_set),
     )
     path = write_kitti_tracking(rf.path / "tracking_results.txt", seq, run.reported)
     _done(seq, run, path)
@@ -252,6 +292,7 @@ def _sequence_run(args) -> None:
     from blinr.track.pipeline import default_preset, nuscenes_results, run_tracking
 
     preset = args.preset or default_preset(args.method, "blinr")
+    _check_tracker(args, preset)
     seq, own = read_sequence(args.path)
     if args.detections is not None:
         dets, _ = read_detection_results(args.detections, seq)
@@ -276,6 +317,15 @@ def _sequence_run(args) -> None:
         preset=preset,
         cameras=cams,
     )
-    run = run_tracking(seq, dets, method=args.method, preset=preset, cameras=cams, run=rf, fit_fn=_fit_fn(args, rf))
+    run = run_tracking(
+        seq,
+        dets,
+        method=args.method,
+        preset=preset,
+        cameras=cams,
+        run=rf,
+        fit_fn=_fit_fn(args, rf),
+        tracker_overrides=parse_settings(args.tracker_set),
+    )
     path = rf.write_json("tracking_results.json", nuscenes_results(seq, run.reported))
     _done(seq, run, path)

@@ -38,14 +38,37 @@ class FitterUnavailable(RuntimeError):
     """``--method inr`` without a usable fitter (``blinr.fit.fit_frame``)."""
 
 
-def make_tracker(method: str, preset: str | None):
+def make_tracker(method: str, preset: str | None, overrides: dict[str, Any] | None = None):
+    """The tracker of ``method`` with its ``preset`` and config ``overrides`` (field -> value of
+    :class:`~blinr.track.tracker.TrackerConfig` or :class:`~blinr.track.ab3dmot.Ab3dmotConfig`;
+    ``weights`` takes a dict of :class:`~blinr.track.affinity.AffinityWeights` fields)."""
+    import dataclasses
+
+    from blinr.track.tracker import preset as inr_preset
+
     if method == "inr":
-        return InrTracker(preset or "reference")
-    if method == "ab3dmot":
+        cfg = inr_preset(preset or "reference")
+    elif method == "ab3dmot":
         if preset is not None and preset not in AB3DMOT_PRESETS:
             raise ValueError(f"AB3DMOT preset {preset!r} unknown; choose from {', '.join(AB3DMOT_PRESETS)}")
-        return Ab3dmot(preset or "nuscenes")
-    raise ValueError(f"unknown tracking method {method!r}; choose from {', '.join(METHODS)}")
+        cfg = AB3DMOT_PRESETS[preset or "nuscenes"]
+    else:
+        raise ValueError(f"unknown tracking method {method!r}; choose from {', '.join(METHODS)}")
+    if overrides:
+        fields = {f.name for f in dataclasses.fields(cfg)} - {"name"}
+        bad = sorted(set(overrides) - fields)
+        if bad:
+            raise ValueError(f"{method} tracker has no setting {', '.join(bad)}; settings: {', '.join(sorted(fields))}")
+        if isinstance(overrides.get("weights"), dict):
+            from blinr.track.affinity import AffinityWeights
+
+            wbad = sorted(set(overrides["weights"]) - {f.name for f in dataclasses.fields(AffinityWeights)})
+            if wbad:
+                raise ValueError(f"tracker setting weights has no field {', '.join(wbad)}")
+        if isinstance(overrides.get("labels"), list):
+            overrides = {**overrides, "labels": tuple(overrides["labels"])}
+        cfg = cfg.with_(**overrides)
+    return InrTracker(cfg) if method == "inr" else Ab3dmot(cfg)
 
 
 def default_preset(method: str, dataset: str) -> str:
@@ -304,12 +327,14 @@ def run_tracking(
     run: RunFolder | None = None,
     fit_fn: FitFn | None = None,
     progress: bool = False,
+    tracker_overrides: dict[str, Any] | None = None,
 ) -> TrackingRun:
-    """Track ``sequence`` with per-frame ``detections``; writes one record per frame to ``run``."""
+    """Track ``sequence`` with per-frame ``detections``; writes one record per frame to ``run``.
+    ``tracker_overrides``: settings replacing the preset's (see :func:`make_tracker`)."""
     t0 = time.perf_counter()
     if len(detections) != len(sequence.frames):
         raise ValueError(f"{len(detections)} frames of detections for {len(sequence.frames)} frames")
-    tracker = make_tracker(method, preset)
+    tracker = make_tracker(method, preset, tracker_overrides)
     if method == "inr" and fit_fn is None:
         fit_fn = load_fitter(patch_dir=None if run is None else run.patches_dir)
     if use_cameras_for_removal is None:
