@@ -354,11 +354,11 @@ def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Te
         vis = torch.nonzero(seen).flatten()
         slot = (torch.cumsum(seen, 0) - 1)[pix_face]
         C, nv0 = _plane_rows(gather(verts_cam, gather(faces, vis)))
-        # the ray of each pixel centre, d = Kinv (u, v, 1); t = C d = (b1, b2, 1) n.d
+        G = apply_matrix(C, Kinv.transpose(1, 2), gather(face_image, vis), batched=True)  # C @ Kinv per face
+        # t = G (u, v, 1) = C d for the ray d = Kinv (u, v, 1) of each pixel centre: (b1, b2, 1) n.d
         rem = pix % (h * w) if nb > 1 else pix
         p = torch.stack([rem % w, rem // w, torch.ones_like(rem)], -1).to(dtype)
-        d = apply_matrix(p, Kinv, pix // (h * w) if nb > 1 else pix, batched=True)
-        t = torch.bmm(gather(C, slot), d[:, :, None])[:, :, 0]
+        t = torch.bmm(gather(G, slot), p[:, :, None])[:, :, 0]
         tn = t[:, 2:]
         b12 = t[:, :2] / tn
         pix_bary = torch.cat([1 - b12.sum(1, keepdim=True), b12], 1)

@@ -79,7 +79,7 @@ def _cached_topology(faces: torch.Tensor) -> tuple[EdgeTopology, torch.Tensor]:
 def _edge_tables(topo: EdgeTopology, faces: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Per edge lookups that depend on the topology only (cached on ``topo`` for these ``faces``).
 
-    fab (E, 2): indices into cat([facing, -facing]) whose product is < 0 exactly at contour edges (a boundary
+    fab (2, E): indices into cat([facing, -facing]) whose product is < 0 exactly at contour edges (a boundary
     edge pairs its face with its negation). info (E, 7): the edge's two vertices, the third vertex of each
     adjacent face (the edge's first vertex if none), whether that third vertex exists (0 / 1), face_a.
     """
@@ -98,7 +98,7 @@ def _edge_tables(topo: EdgeTopology, faces: torch.Tensor) -> tuple[torch.Tensor,
 
     ta, oka = third(fa)
     tb, okb = third(fb)
-    fab = torch.stack([fa, torch.where(fb >= 0, fb, fa + nf)], 1)
+    fab = torch.stack([fa, torch.where(fb >= 0, fb, fa + nf)])
     info = torch.stack([ev[:, 0], ev[:, 1], ta, tb, oka, okb, fa], 1)
     topo._tables.clear()
     topo._tables.update(key=key, fab=fab, info=info)
@@ -137,8 +137,17 @@ def antialias(color: torch.Tensor, rast: Raster, verts_cam: torch.Tensor, faces:
     nb, (h, w) = rast.num_images, rast.size
     c_dim = color.shape[-1]
     fresh = background is not None  # base is a new tensor: the blend may write into it
-    base = composite(color, rast.mask, background) if fresh else color
-    flat = base.reshape(nb * h * w, c_dim)
+    if fresh and rast.pix.numel():
+        # composite(color, rast.mask, background) as a fill and one scatter of the covered pixels (same values,
+        # cheaper than a broadcasting where and its backward)
+        bg = torch.as_tensor(background, dtype=color.dtype, device=color.device)
+        flat = torch.empty((nb * h * w, c_dim), dtype=color.dtype, device=color.device)
+        flat.view(color.shape).copy_(bg.expand_as(color))
+        flat.index_put_((rast.pix,), gather(color.reshape(nb * h * w, c_dim), rast.pix))
+        base = flat.view(color.shape)
+    else:
+        base = composite(color, rast.mask, background) if fresh else color
+        flat = base.reshape(nb * h * w, c_dim)
     faces = faces.to(device=verts_cam.device, dtype=torch.long)
     if faces.shape[0] == 0 or rast.pix.numel() == 0:
         return base
@@ -164,7 +173,8 @@ def antialias(color: torch.Tensor, rast: Raster, verts_cam: torch.Tensor, faces:
             tri = v[faces]
             facing = torch.sign((torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]) * tri[:, 0]).sum(-1))
         # contour edges: a front- and a back-facing face, or a boundary edge of a face not seen edge-on
-        eid = torch.nonzero(torch.cat([facing, -facing])[fab].prod(1) < 0).flatten()
+        sab = torch.cat([facing, -facing])[fab]
+        eid = torch.nonzero(sab[0] * sab[1] < 0).flatten()
         ci = info[eid]
         pts = gather(v, ci[:, :4])  # (Ec, 4, 3): the edge's endpoints, the adjacent faces' third vertices
         seg = pts[:, :2]
@@ -201,21 +211,26 @@ def antialias(color: torch.Tensor, rast: Raster, verts_cam: torch.Tensor, faces:
         n_in = perp * sgn[:, None]
         horiz = n_in[:, 0].abs() >= n_in[:, 1].abs()
         sxy = torch.where(torch.stack([horiz, ~horiz], -1), torch.sign(n_in), 0).long()
-        el = torch.cat([b0.long(), bwh[:, :1], (img * (h * w))[:, None] if not one_image else torch.zeros_like(bwh[:, :1]),
-                        sxy, face_object[fa_c][:, None]], 1)
-        ef = torch.cat([a, dvec, (1 / length.square())[:, None], sgn[:, None], 1 / zab], 1)
+        el = torch.stack([b0[:, 0].long(), b0[:, 1].long(), bwh[:, 0],
+                          img * (h * w) if not one_image else torch.zeros_like(bwh[:, 0]), sxy[:, 0], sxy[:, 1],
+                          face_object[fa_c]])  # (7, Ec)
+        ef = torch.stack([a[:, 0], a[:, 1], dvec[:, 0], dvec[:, 1], length, sgn, 1 / zab[:, 0], 1 / zab[:, 1]])  # (8, Ec)
         cand = []
         for e, local in expand(bwh[:, 0] * bwh[:, 1], chunk):
-            le = gather(el, e)
-            bw = le[:, 2]
-            pxy = torch.stack([le[:, 0] + local % bw, le[:, 1] + local // bw], -1)
-            fe = gather(ef, e)
-            q = pxy.to(v.dtype) - fe[:, :2]
-            de = fe[:, 2:4]
-            t = (q * de).sum(-1) * fe[:, 4]
-            d = _segment_distance(q, de, length[e], t) * fe[:, 5]
+            le = el.index_select(1, e)
+            fe = ef.index_select(1, e)
+            px = le[0] + local % le[2]
+            py = le[1] + local // le[2]
+            qx, qy = px.to(v.dtype) - fe[0], py.to(v.dtype) - fe[1]
+            len2 = fe[4].square()
+            t = (qx * fe[2] + qy * fe[3]) / len2
+            # signed distance to the segment (beyond an end: to that endpoint), times sgn (> 0 inside)
+            perp = (fe[2] * qy - fe[3] * qx) / fe[4]
+            rx, ry = qx - t.clamp(0, 1) * fe[2], qy - t.clamp(0, 1) * fe[3]
+            rn = (rx.square() + ry.square() + 1e-12).sqrt()
+            d = torch.where((t < 0) | (t > 1), torch.where(perp >= 0, rn, -rn), perp) * fe[5]
             keep = torch.nonzero(d.abs() < 0.5).flatten()
-            cand.append((e[keep], pxy[keep], d[keep], t[keep], le[keep], fe[keep]))
+            cand.append((e[keep], torch.stack([px[keep], py[keep]], -1), d[keep], t[keep], le[:, keep].T, fe[:, keep].T))
         if not cand:
             return base
         e, pxy, d0, t, le, fe = cand[0] if len(cand) == 1 else (torch.cat(c) for c in zip(*cand, strict=True))
