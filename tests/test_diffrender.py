@@ -393,3 +393,30 @@ def test_cull_backfaces_gives_the_same_render_for_closed_meshes():
     (r0, i0, g0), (r1, i1, g1) = out
     assert r0.mask.sum() > 1000 and torch.equal(r0.face, r1.face) and torch.equal(r0.facing, r1.facing)
     assert torch.allclose(i0, i1) and torch.allclose(g0, g1, atol=1e-5)
+
+
+def test_antialias_topology_argument_cache_and_background_none_agree():
+    """An explicit ``topology``, the cached one (same faces values, another tensor) and repeated calls give the same
+    image and gradients; ``background=None`` on a composited colour gives the same image as passing the background."""
+    v, f = car_like()
+    R = torch.tensor([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]) @ yaw_matrix(torch.tensor(-0.4))
+    verts = ((v * 4.5) @ R.T + torch.tensor([0.2, 0.3, 10.0])).requires_grad_(True)
+    fimg = torch.zeros(len(f), dtype=torch.long)
+    K = dr.intrinsics(120.0, 120.0, 47.5, 39.5)
+    bg = torch.tensor([0.2, 0.3, 0.4])
+    col_v = torch.rand(len(v), 3, generator=torch.Generator().manual_seed(1))
+    topo = dr.edge_topology(f)
+    out = []
+    for kind in ("explicit", "cached", "cached_copy", "explicit", "composited"):
+        faces = f.clone() if kind == "cached_copy" else f
+        rast = dr.rasterize(verts, faces, fimg, fimg, K, (80, 96), cull_backfaces=True)
+        col = dr.interpolate(col_v, rast, faces)
+        if kind == "composited":
+            img = dr.antialias(dr.composite(col, rast.mask, bg), rast, verts, faces, K, None)
+        else:
+            img = dr.antialias(col, rast, verts, faces, K, bg, topology=topo if kind == "explicit" else None)
+        (grad,) = torch.autograd.grad((img * torch.linspace(0, 1, 96)[:, None]).sum(), verts)
+        out.append((img.detach(), grad))
+    assert (out[0][0] != dr.composite(col, rast.mask, bg)).any(-1).sum() > 50  # the antialiasing did something
+    for img, grad in out[1:]:
+        assert torch.allclose(img, out[0][0], atol=1e-6) and torch.allclose(grad, out[0][1], atol=1e-5)
