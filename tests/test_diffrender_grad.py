@@ -123,8 +123,10 @@ def test_gradients_match_finite_differences_thorough(occluder_scene, monkeypatch
 SILHOUETTE_VERTICES = (266, 288, 104, 267, 129, 131, 142)
 
 
-def _flat_scene(params, occluder_scene: bool, cam, size, reference: bool):
-    """The car (constant colour: the coverage geometry alone, see below) over the background or in front of the box."""
+def _flat_scene(params, occluder_scene: bool, cam, size, reference: bool, shaded: bool = False):
+    """The car (constant colour: the coverage geometry alone, see below) over the background or in front of the box.
+
+    ``shaded``: Lambert-shaded with interpolated vertex normals instead (as :func:`_render_scene`)."""
     car = _car_verts(params, torch.tensor([0.0, 0.0, 3.0]), torch.tensor(0.6))
     verts, faces, fobj = car, CAR_F, torch.zeros(len(CAR_F), dtype=torch.long)
     colors = torch.tensor([0.9, 0.4, 0.2]).expand(len(car), 3)
@@ -136,12 +138,15 @@ def _flat_scene(params, occluder_scene: bool, cam, size, reference: bool):
         colors = torch.cat([colors, torch.tensor([0.2, 0.7, 0.3]).expand(len(bv), 3)])
     rast = dr.rasterize(verts, faces, torch.zeros(len(faces), dtype=torch.long), fobj, cam, size)
     col = dr.interpolate(colors, rast, faces)
+    if shaded:
+        col = dr.shade_lambert(col, dr.interpolate(dr.vertex_normals(verts, faces), rast, faces), LIGHT, 0.4)
     if reference:
         return dr.composite(col, rast.mask, BG)
     return dr.antialias(col, rast, verts, faces, cam, BG)
 
 
-def _single_vertex_errors(occluder_scene: bool, shifts: int = 12, ss: int = 16, step: float = 0.003, r: int = 10):
+def _single_vertex_errors(occluder_scene: bool, shifts: int = 12, ss: int = 16, step: float = 0.003, r: int = 10,
+                          vertices=SILHOUETTE_VERTICES, shaded: bool = False):
     """Gradient of a weighted image loss w.r.t. the camera-plane (x, y) offset of single silhouette vertices:
     analytic (antialiased render) vs central differences of the ideal image, both averaged over sub-pixel shifts
     of the car. The ideal image is a hard render at ss x ss supersampling of a (2r + 1)^2-pixel window around the
@@ -155,7 +160,7 @@ def _single_vertex_errors(occluder_scene: bool, shifts: int = 12, ss: int = 16, 
     px = 3.0 / 140.0
     ga, gf, per = [], [], {}
     try:
-        for vid in SILHOUETTE_VERTICES:
+        for vid in vertices:
             VTX = vid
             with torch.no_grad():
                 uvw = _car_verts(torch.zeros(7), torch.tensor([0.0, 0.0, 3.0]), torch.tensor(0.6))[vid] @ K.T
@@ -169,7 +174,7 @@ def _single_vertex_errors(occluder_scene: bool, shifts: int = 12, ss: int = 16, 
             cam_ss = dr.crop_intrinsics(K, box_, size)
 
             def ideal(p, cam_ss=cam_ss, size=size):
-                img = _flat_scene(p, occluder_scene, cam_ss, size, True)
+                img = _flat_scene(p, occluder_scene, cam_ss, size, True, shaded)
                 return torch.nn.functional.avg_pool2d(img.permute(0, 3, 1, 2), ss).permute(0, 2, 3, 1)
 
             a, fd = torch.zeros(2), torch.zeros(2)
@@ -177,7 +182,7 @@ def _single_vertex_errors(occluder_scene: bool, shifts: int = 12, ss: int = 16, 
                 p0 = torch.zeros(7)
                 p0[:2] = (torch.rand(2, generator=g) - 0.5) * px
                 p = p0.clone().requires_grad_(True)
-                (_flat_scene(p, occluder_scene, K, (H, W), False) * wmask).sum().backward()
+                (_flat_scene(p, occluder_scene, K, (H, W), False, shaded) * wmask).sum().backward()
                 a += p.grad[5:]
                 with torch.no_grad():
                     for k in range(2):
@@ -215,6 +220,26 @@ def test_single_vertex_gradients_match_finite_differences(occluder_scene):
     assert stacked <= 0.15, report
     cos = torch.nn.functional.cosine_similarity(ga.view(-1, 2), gf.view(-1, 2), dim=-1)
     assert bool((cos > 0.95).all()), (report, cos.tolist())
+
+
+@pytest.mark.parametrize("occluder_scene", [False, True], ids=["background_edges", "occlusion_edges"])
+def test_shaded_single_vertex_gradients_away_from_creases(occluder_scene):
+    """Lambert-shaded car, same protocol: silhouette vertices whose shading is smooth on the pixel scale (104, 129;
+    measured 2.9 % / 1.6 % background, 3.3 % / 1.6 % occlusion) are within 15 %.
+
+    Not covered (measured, see docs/benchmarks.md): at folds where the visible faces around the vertex are sub-pixel
+    grazing strips (0-3 pixel centres on all of the vertex's faces) the errors are 0.15-1.2 (131, 142, 266, 267, 288;
+    background) and up to 6.7 (266; occlusion, where the finite difference is small). The gradient there is the
+    coverage term with the colour one pixel inside plus the shading's interior derivative sampled at pixel centres;
+    both miss the strips' content (what moves and re-shades with the vertex), which a colour image cannot supply."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        per, stacked, ga, gf = _single_vertex_errors(occluder_scene, vertices=(104, 129), shaded=True)
+    finally:
+        torch.set_num_threads(threads)
+    report = {"per_vertex": {k: round(v, 3) for k, v in per.items()}, "stacked": round(stacked, 3)}
+    assert max(per.values()) <= 0.15, report
 
 
 def test_without_antialias_autograd_misses_the_silhouette_term():
