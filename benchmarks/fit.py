@@ -151,7 +151,26 @@ def summarise(rows):
             "yaw_before": _med([r["yaw_before"] for r in b]), "yaw_after": _med([r["yaw_after"] for r in b]),
         }
     out["bins"] = bins
+    out["scale_signal"] = scale_signal(vis)
     return out
+
+
+def scale_signal(rows, big: float = 0.05) -> dict:
+    """Does the image loss carry an apparent-size signal? a = log(size_ratio_after / size_ratio_before)
+    is the fitted change of the box size, a* = log((1 + range_err_before / range) / size_ratio_before)
+    the change that would make the apparent size exact with the detection's depth kept. Returns
+    corr(a, a*), the share of cars with |a*| > ``big`` whose a has a*'s sign, and the median |a|."""
+    a = np.array([math.log(r["size_ratio_after"] / r["size_ratio_before"]) for r in rows])
+    t = np.array([math.log((1.0 + r["range_err_before"] / r["range"]) / r["size_ratio_before"]) for r in rows])
+    if len(a) < 3:
+        return {"n": len(a)}
+    m = np.abs(t) > big
+    corr = float(np.corrcoef(a, t)[0, 1]) if a.std() > 0 and t.std() > 0 else None
+    return {
+        "corr": None if corr is None else round(corr, 3),
+        "sign_agree": round(float((np.sign(a[m]) == np.sign(t[m])).mean()), 3) if m.any() else None,
+        "n_big": int(m.sum()), "median_abs_change": round(float(np.median(np.abs(a))), 4),
+    }
 
 
 def step_time_8obj(seq, dets, cfg: FitConfig, prior, reps: int = 3) -> float | None:
@@ -227,6 +246,118 @@ def perceptual_study(metrics=("gradpyr", "ssim", "randconv", "l2", "random_vgg")
     return table
 
 
+def scale_scan(seq, dets, matches, frame_ids, cfg: FitConfig, prior, grid=None, max_range: float = 50.0) -> dict:
+    """The loss landscape in the scale alone: per frame, the preset's texture-only steps are run, then every
+    car's data loss (``cfg.perceptual`` over ``cfg.background``, the pose steps' levels) is evaluated with all
+    log-scales set to each value of ``grid`` (depth and pose at the detection). Reports the per-car argmin
+    (parabolic refinement) against the ideal change a* (as in :func:`scale_signal`), the share of cars whose
+    argmin is at a grid edge (a monotone bias), and the same after removing the best constant "balloon"
+    slope (loss / loss(0) - lam x log-scale, lam chosen so the median argmin equals the median a*)."""
+    import torch
+
+    from blinr.fit.fitter import _check_image, _losses, _Objects, initial_latents, load_image
+    from blinr.fit.perceptual import make_perceptual
+    from blinr.fit.render import build_views, render_views
+    from blinr.fit.schedule import make_schedule
+
+    grid = np.arange(-0.15, 0.1501, 0.025) if grid is None else np.asarray(grid)
+    sched = make_schedule(cfg.preset, repeat=cfg.repeat, steps=cfg.steps, lr=cfg.lr)
+    tex_steps = [st for st in sched.steps if st.groups == frozenset({"texture"})]
+    pose_step = next((st for st in sched.steps if "scale" in st.groups), sched.steps[-1])
+    metric = make_perceptual(cfg.perceptual, cfg.vgg_weights, seed=cfg.seed)
+    curves, target = [], []
+    for fi in frame_ids:
+        frame, fd = seq.frames[fi], dets[fi]
+        idx = [i for i, d in enumerate(fd) if d.label in cfg.labels]
+        if not idx:
+            continue
+        cams = list(frame.cameras)
+        boxes = [np.asarray(fd[i].box, float) for i in idx]
+        imgs = {c.name: _check_image(c.name, load_image(c.image_path), c) for c in cams}
+        vs, no_view = build_views(cams, boxes, imgs, cfg.patch_size, cfg.pad_frac, cfg.pad_image_frac, cfg.min_px)
+        keep = [k for k in range(len(idx)) if k not in no_view]
+        if not keep:
+            continue
+        remap = {k: j for j, k in enumerate(keep)}
+        for v in vs.views:
+            v.obj, v.draw = remap[v.obj], [remap[j] for j in v.draw]
+        vs.pairs = [(remap[o], c) for o, c in vs.pairs]
+        n = len(keep)
+        oov = torch.tensor([v.obj for v in vs.views], dtype=torch.long)
+        primary = {}
+        for vi, v in enumerate(vs.views):
+            if v.obj not in primary or v.visible_px > vs.views[primary[v.obj]].visible_px:
+                primary[v.obj] = vi
+        pT = np.stack([cams[vs.views[primary[j]].cam].T_world_to_cam for j in range(n)])
+        ws, wt = initial_latents(prior, n, cfg.latent_init)
+        objs = _Objects(np.stack([boxes[k] for k in keep]), pT, ws, wt, cfg)
+        cache: dict = {}
+        opt = torch.optim.Adam([objs.params["texture"]], lr=sched.lr["texture"])
+        for st in tex_steps:
+            objs.params["texture"].requires_grad_(True)
+            loss, _, _, _ = _losses(prior, objs, vs, metric, st, cfg, cache, oov, n)
+            opt.zero_grad()
+            loss.sum().backward()
+            opt.step()
+        objs.params["texture"].requires_grad_(False)
+        L = np.zeros((len(grid), n))
+        own = None
+        with torch.no_grad():
+            mesh = prior.generate(objs.params["shape"], objs.params["texture"])
+            bg = {"plate": vs.plate, "photo": vs.photo}.get(cfg.background)
+            nv = torch.bincount(oov, minlength=n).clamp_min(1).float()
+            for gi, c in enumerate(grid):
+                objs.params["scale"][:] = float(c)
+                R, t, s = objs.pose()
+                out = render_views(mesh, R, t, s, vs, background=bg, shading=cfg.shading, cull_backfaces=cfg.cull_backfaces)
+                if own is None or abs(c) < 1e-9:
+                    own = torch.zeros(n).index_add(0, oov, out.own.flatten(1).sum(1).float())
+                pv = metric(out.rgb, vs.photo, layers=pose_step.layers, valid=vs.valid)
+                L[gi] = (torch.zeros(n).index_add(0, oov, pv) / nv).numpy()
+        ego = frame.T_ego_to_world[:2, 3]
+        for j, k in enumerate(keep):
+            gt = matches[fi][idx[k]]
+            if gt is None or gt.num_pts == 0 or own[j] < cfg.min_visible_px:
+                continue
+            rng = float(np.linalg.norm(gt.box[:2] - ego))
+            if rng > max_range:
+                continue
+            det = boxes[k]
+            curves.append(L[:, j])
+            target.append(math.log(gt.box[3] / det[3] * float(np.linalg.norm(det[:2] - ego)) / rng))
+
+    def argmin(c):
+        i = min(max(int(np.argmin(c)), 1), len(grid) - 2)
+        den = c[i - 1] - 2 * c[i] + c[i + 1]
+        off = 0.5 * (c[i - 1] - c[i + 1]) / den if den > 0 else 0.0
+        return grid[i] + float(np.clip(off, -1, 1)) * (grid[1] - grid[0])
+
+    C, t = np.array(curves), np.array(target)
+    if len(t) < 3:
+        return {"n": len(t)}
+
+    def stats(curves):
+        am = np.array([argmin(c) for c in curves])
+        m = np.abs(t - np.median(t)) > 0.05
+        d = am - np.median(am)
+        return {
+            "corr": round(float(np.corrcoef(am, t)[0, 1]), 3) if am.std() > 0 else None,
+            "sign_agree_centred": round(float((np.sign(d[m]) == np.sign((t - np.median(t))[m])).mean()), 3),
+            "at_edge": round(float(np.isin(curves.argmin(1), (0, len(grid) - 1)).mean()), 3),
+            "median_argmin": round(float(np.median(am)), 3),
+        }
+
+    rel = C / C[:, [int(np.argmin(np.abs(grid)))]]
+    best = None
+    for lam in np.linspace(-2, 2, 401):
+        d = abs(float(np.median([argmin(c) for c in rel - lam * grid[None]]) - np.median(t)))
+        if best is None or d < best[0] - 1e-12:
+            best = (d, lam)
+    lam = best[1]
+    return {"n": len(t), "median_target": round(float(np.median(t)), 3), "raw": stats(C),
+            "balloon": {"lam": round(float(lam), 2), **stats(rel - lam * grid[None])}}
+
+
 def _parse_set(items):
     out = {}
     for it in items or []:
@@ -251,6 +382,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--rows", default=None, help="write per-detection rows as JSON here")
     ap.add_argument("--perceptual-study", action="store_true", help="only the synthetic pose-recovery comparison of the metrics")
+    ap.add_argument("--scale-scan", action="store_true", help="only the loss landscape in the scale (see scale_scan)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     if args.perceptual_study:
@@ -276,6 +408,9 @@ def main(argv=None) -> int:
         frame_ids = list(range(len(seq.frames)))[slice(a, b, c)]
     else:
         frame_ids = list(range(16, 33, 8)) if args.quick else list(range(len(seq.frames)))
+    if args.scale_scan:
+        print(json.dumps(scale_scan(seq, dets, matches, frame_ids, cfg, prior)))
+        return 0
     step_ms = step_time_8obj(seq, dets, cfg, prior, reps=2 if args.quick else 4)
     rows, frame_times = evaluate(seq, dets, matches, frame_ids, cfg, prior)
     s = summarise(rows)
@@ -304,7 +439,7 @@ def main(argv=None) -> int:
         "frame_s": frame_s,
         **{k: s[k] for k in ("centre_err_before_m", "centre_err_after_m", "yaw_err_before_deg", "yaw_err_after_deg")},
         **{k: s[k] for k in ("good_init_before_m", "good_init_after_m", "good_init_n")},
-        "n": s["n"], "n_unfitted": s["n_unfitted"], "bins": s["bins"],
+        "n": s["n"], "n_unfitted": s["n_unfitted"], "bins": s["bins"], "scale_signal": s["scale_signal"],
         "cameras": args.cameras, "frames": len(frame_ids), "prior": prior_kind,
         "config": {k: v for k, v in dataclasses.asdict(cfg).items() if k in CONFIG_KEYS},
     }
