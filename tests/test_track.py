@@ -147,6 +147,16 @@ def test_latents_with_a_shared_offset_are_centred_before_the_cosine(name):
     assert len(set(ids["A"])) == 2 and ids["A"][-1] == ids["B"][0]  # swapped: the raw cosine is ~1 for every pair
 
 
+def test_giou_gate_rejects_pairs_the_affinity_alone_would_accept():
+    frames = [[(car(0.0, 0.0), "A", None)], [(car(0.0, 5.0), "B", None)]]  # 5 m sideways: no overlap, GIoU -0.47
+    loose = preset("reference").with_(accept=0.3)  # centroid term alone: 1 - 5 / 8.5 = 0.41 >= 0.3
+    ids, _ = run(InrTracker(loose), frames)
+    assert ids["A"] == ids["B"]
+    ids, results = run(InrTracker(loose.with_(giou_gate=-0.4)), frames)
+    assert ids["A"] != ids["B"] and [t.state for t in results[1].tracks] == ["lost", "new"]
+    assert giou_3d(car(0.0, 0.0)[None], car(0.0, 5.0)[None])[0, 0] == pytest.approx(-0.47, abs=0.01)
+
+
 def test_running_mean_centres_after_two_embeddings():
     from blinr.track.affinity import RunningMean
 
