@@ -36,16 +36,20 @@ class EdgeTopology:
 
 
 @torch.no_grad()
-def edge_topology(faces: torch.Tensor) -> EdgeTopology:
+def edge_topology(faces: torch.Tensor, face_image: torch.Tensor | None = None) -> EdgeTopology:
     """Edges and face adjacency of ``faces`` (F, 3). Cache it when the topology is fixed over a fit.
 
-    Non-manifold edges (more than two faces) keep their first two faces.
+    ``face_image`` (F,): faces of different images are never adjacent, even where they share vertex
+    indices (one posed mesh drawn into several images, as the fitter's patches do). Non-manifold
+    edges (more than two faces) keep their first two faces.
     """
     faces = faces.long()
     nf = faces.shape[0]
     e = faces[:, [0, 1, 1, 2, 2, 0]].view(nf * 3, 2)
     nv = int(faces.max()) + 1 if nf else 1
     key = torch.minimum(e[:, 0], e[:, 1]) * nv + torch.maximum(e[:, 0], e[:, 1])
+    if face_image is not None and nf:
+        key = key + face_image.long().repeat_interleave(3) * (nv * nv)
     skey, order = torch.sort(key)
     first = torch.ones_like(skey, dtype=torch.bool)
     first[1:] = skey[1:] != skey[:-1]
@@ -55,23 +59,24 @@ def edge_topology(faces: torch.Tensor) -> EdgeTopology:
     two = (skey[nxt] == uniq) & (nxt > start)
     face_a = order[start] // 3
     face_b = torch.where(two, order[nxt] // 3, -1)
-    return EdgeTopology(torch.stack([uniq // nv, uniq % nv], -1), face_a, face_b)
+    return EdgeTopology(torch.stack([(uniq // nv) % nv, uniq % nv], -1), face_a, face_b)
 
 
 _TOPOLOGY_CACHE: list = []  # [(faces copy, topology)] of the last call: fits often keep one topology
 
 
-def _cached_topology(faces: torch.Tensor) -> tuple[EdgeTopology, torch.Tensor]:
-    """edge_topology(faces), reusing the previous call's result when ``faces`` is equal (an O(F) check).
+def _cached_topology(faces: torch.Tensor, face_image: torch.Tensor | None = None) -> tuple[EdgeTopology, torch.Tensor]:
+    """edge_topology(faces, face_image), reusing the previous call's result when both are equal (O(F) checks).
 
     Also returns the faces the topology was built from (a private copy: its lookup tables stay valid).
     """
     if _TOPOLOGY_CACHE:
-        f0, topo = _TOPOLOGY_CACHE[0]
+        f0, i0, topo = _TOPOLOGY_CACHE[0]
         if f0.shape == faces.shape and f0.device == faces.device and torch.equal(f0, faces):
-            return topo, f0
-    topo = edge_topology(faces)
-    _TOPOLOGY_CACHE[:] = [(faces.clone(), topo)]
+            if (i0 is None and face_image is None) or (i0 is not None and face_image is not None and torch.equal(i0, face_image)):
+                return topo, f0
+    topo = edge_topology(faces, face_image)
+    _TOPOLOGY_CACHE[:] = [(faces.clone(), None if face_image is None else face_image.clone(), topo)]
     return topo, _TOPOLOGY_CACHE[0][0]
 
 
@@ -131,7 +136,8 @@ def antialias(color: torch.Tensor, rast: Raster, verts_cam: torch.Tensor, faces:
 
     ``rast`` from :func:`rasterize` with the same ``verts_cam``/``faces``; ``K`` defaults to ``rast.K``.
     ``background`` (broadcastable to color) replaces ``color`` where ``rast.mask`` is False (None: keep
-    ``color`` there, e.g. when it is already composited). ``topology``: a cached :func:`edge_topology`.
+    ``color`` there, e.g. when it is already composited). ``topology``: a cached :func:`edge_topology` (built
+    with ``face_image`` when meshes share vertex indices across images; by default it is, for B > 1).
     Differentiable w.r.t. ``color`` and ``verts_cam`` (the edge positions).
     """
     nb, (h, w) = rast.num_images, rast.size
@@ -158,7 +164,8 @@ def antialias(color: torch.Tensor, rast: Raster, verts_cam: torch.Tensor, faces:
         Kinv = torch.linalg.inv(Kb.double()).to(verts_cam.dtype)
     near = rast.near
     if topology is None:
-        topo, faces_t = _cached_topology(faces)
+        per_image = rast.face_image if nb > 1 and rast.face_image.shape[0] == faces.shape[0] else None
+        topo, faces_t = _cached_topology(faces, per_image)
     else:
         topo, faces_t = topology, faces
     fab, info = _edge_tables(topo, faces_t)

@@ -238,6 +238,33 @@ def test_batch_equals_separate_renders():
         assert torch.allclose(g_all[i * len(v):(i + 1) * len(v)], g1, atol=1e-5, rtol=1e-4)
 
 
+def test_one_mesh_drawn_into_several_images_shares_its_vertices():
+    """Faces of different images that share vertex indices (one posed mesh seen through several crop
+    windows, as the fitter's patches are) are not adjacent: the same image and gradients as copies."""
+    v, f = car_like(9, 16)
+    V0 = _place(v, 0.7, (0.0, 0.0, 2.2), 1.0)
+    K = torch.stack([dr.intrinsics(40.0, 40.0, 23.5, 15.5), dr.intrinsics(70.0, 70.0, 10.0, 20.0)])
+    col_v = torch.rand(len(v), 3)
+    bg = torch.tensor([0.2, 0.3, 0.4])
+    FI = torch.arange(2).repeat_interleave(len(f))
+
+    def run(shared):
+        V = V0.clone().requires_grad_(True)
+        Vp = V if shared else torch.cat([V, V])
+        Fc = torch.cat([f, f]) if shared else torch.cat([f, f + len(v)])
+        rast = dr.rasterize(Vp, Fc, FI, FI, K, (32, 48))
+        col = dr.interpolate(col_v if shared else torch.cat([col_v, col_v]), rast, Fc)
+        img = dr.antialias(col, rast, Vp, Fc, None, bg)
+        (img * torch.linspace(0, 1, 48)[:, None]).sum().backward()
+        return img.detach(), V.grad
+
+    img_s, g_s = run(True)
+    img_c, g_c = run(False)
+    assert torch.allclose(img_s, img_c, atol=1e-6)
+    assert torch.allclose(g_s, g_c, atol=1e-5, rtol=1e-4)
+    assert (img_s[1] != bg).any(-1).float().mean() > 0.1  # the second image does see the car
+
+
 def test_one_depth_test_per_image_gives_instance_masks():
     bv, bf = box((1.0, 1.0, 0.2))
     near_box = _place(bv, 0, (0.3, 0.0, 2.0), 0.5)

@@ -194,6 +194,43 @@ def test_lpips_vgg_path_with_random_backbone_and_weight_loading(tmp_path, monkey
         LPIPSVGG(weights=tmp_path / "missing.pth")
 
 
+@pytest.mark.parametrize("cull_backfaces", [False, True])
+def test_faces_outside_a_window_are_culled_without_changing_the_render(prior, cull_backfaces):
+    import diffrender as dr
+    from blinr.fit.render import View, ViewSet, render_views
+
+    cam = _camera()
+    ws, wt = _latents(prior, 2)
+    mesh = prior.generate(ws, wt)
+    boxes = GT[:2]
+    R = yaw_matrix(torch.tensor(boxes[:, 6], dtype=torch.float32))
+    t = torch.tensor(boxes[:, :3], dtype=torch.float32, requires_grad=True)
+    s = torch.tensor(boxes[:, 3:6].max(1) / 0.9, dtype=torch.float32)
+    windows = np.array([[60.0, 100.0, 140.0, 180.0], [300.0, 90.0, 420.0, 170.0]])  # each cuts through its car
+    K0 = torch.tensor(cam.K, dtype=torch.float32)[None].expand(2, 3, 3)
+    K = dr.crop_intrinsics(K0, torch.tensor(windows, dtype=torch.float32), (40, 40))
+    vs = ViewSet(
+        views=[View(obj=0, cam=0, box=windows[0], draw=[0, 1]), View(obj=1, cam=0, box=windows[1], draw=[1, 0])],
+        size=(40, 40), K=K, T_wc=torch.tensor(cam.T_world_to_cam, dtype=torch.float32)[None],
+        photo=torch.zeros(2, 3, 40, 40), valid=torch.ones(2, 1, 40, 40), cam_of_view=torch.zeros(2, dtype=torch.long),
+        pairs=[(0, 0), (1, 0)], view_pairs=[[0, 1], [1, 0]],
+    )
+    out, grads, faces = [], [], []
+    for cull in (False, True):
+        bg = torch.full((2, 3, 40, 40), 0.5)
+        r = render_views(mesh, R, t, s, vs, background=bg, cull_backfaces=cull_backfaces, cull_outside=cull)
+        faces.append(render_views.last_faces)
+        (g,) = torch.autograd.grad((r.rgb * torch.linspace(0, 1, 40)).sum() + r.alpha.sum(), t)
+        out.append(r)
+        grads.append(g)
+    assert faces[1] < 0.8 * faces[0]  # the windows hold well under 80 % of the drawn faces
+    assert 0.05 < out[0].alpha.mean() < 0.95  # the windows really cut through the cars
+    torch.testing.assert_close(out[1].rgb, out[0].rgb, atol=1e-5, rtol=0)
+    torch.testing.assert_close(out[1].alpha, out[0].alpha, atol=1e-5, rtol=0)
+    assert torch.equal(out[1].instance, out[0].instance)
+    torch.testing.assert_close(grads[1], grads[0], atol=1e-4, rtol=1e-4)
+
+
 def test_rotations_and_plate():
     yaw = torch.tensor([0.3, -2.0])
     torch.testing.assert_close(so3_exp(torch.stack([torch.zeros(2), torch.zeros(2), yaw], 1)), yaw_matrix(yaw))

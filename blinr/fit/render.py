@@ -282,6 +282,7 @@ def render_views(
     shading: float = 0.0,
     light_dir=(0.3, -1.0, -0.4),
     cull_backfaces: bool = False,
+    cull_outside: bool = True,
 ) -> Rendered:
     """Render every view in one rasterize call.
 
@@ -290,7 +291,10 @@ def render_views(
     world, ``s`` (N,) per object; ``background`` (B, 3, S, S) drawn where no object is (default
     black). ``shading`` in [0, 1] blends Lambertian shading (camera-space light ``light_dir``)
     into the albedo. ``cull_backfaces`` drops faces turned away from the camera before rasterizing
-    (for closed meshes with outward normals, as the prior's DMTet and procedural meshes are)."""
+    (for closed meshes with outward normals, as the prior's DMTet and procedural meshes are).
+    ``cull_outside`` drops faces lying wholly beyond one side of their view's window by more than
+    1.5 px (in front of the camera): they cover no pixel and their edges' antialiasing band reaches
+    none, so the image and gradients are unchanged (~1/3 of the faces of a crowded frame's patches)."""
     Hs, Ws = vs.size
     B = len(vs.views)
     dev, dtype = R.device, R.dtype
@@ -340,6 +344,9 @@ def render_views(
             tri = verts_cam.detach()[faces]
             front = (torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]) * tri[:, 0]).sum(-1) < 0
         faces, face_image, face_object = faces[front], face_image[front], face_object[front]
+    if cull_outside:
+        keep = ~_outside_window(verts_cam.detach(), faces, face_image, vs.K.to(dev, dtype), Hs, Ws)
+        faces, face_image, face_object = faces[keep], face_image[keep], face_object[keep]
 
     render_views.last_faces = int(faces.shape[0])
     rast = dr.rasterize(verts_cam, faces, face_image, face_object, vs.K.to(dev, dtype), size=(Hs, Ws), num_images=B)
@@ -362,6 +369,20 @@ def render_views(
     img = img.permute(0, 3, 1, 2)
     own = rast.object == torch.tensor([v.obj for v in vs.views], device=dev)[:, None, None]
     return Rendered(rgb=img[:, :3], alpha=img[:, 3:4], instance=rast.object, own=own & rast.mask, depth=rast.depth)
+
+
+@torch.no_grad()
+def _outside_window(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Tensor, K: torch.Tensor, H: int, W: int,
+                    margin: float = 1.5) -> torch.Tensor:
+    """(F,) True for faces whose three vertices are in front of the camera and beyond the same side of
+    their image's pixel-centre window [0, W-1] x [0, H-1] by more than ``margin`` pixels."""
+    tri = verts_cam[faces]  # (F, 3, 3) camera frame
+    z = tri[..., 2]
+    ahead = (z > 1e-3).all(1)
+    p = torch.einsum("fij,fvj->fvi", K[face_image], tri)  # (F, 3, 3) homogeneous pixels
+    u, v = p[..., 0] / z.clamp_min(1e-3), p[..., 1] / z.clamp_min(1e-3)
+    out = (u < -margin).all(1) | (u > W - 1 + margin).all(1) | (v < -margin).all(1) | (v > H - 1 + margin).all(1)
+    return ahead & out
 
 
 def _vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
