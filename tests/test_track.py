@@ -152,7 +152,7 @@ def test_giou_gate_rejects_pairs_the_affinity_alone_would_accept():
     loose = preset("reference").with_(accept=0.3)  # centroid term alone: 1 - 5 / 8.5 = 0.41 >= 0.3
     ids, _ = run(InrTracker(loose), frames)
     assert ids["A"] == ids["B"]
-    ids, results = run(InrTracker(loose.with_(giou_gate=-0.4)), frames)
+    ids, results = run(InrTracker(loose.with_(weights={"giou_gate": -0.4})), frames)
     assert ids["A"] != ids["B"] and [t.state for t in results[1].tracks] == ["lost", "new"]
     assert giou_3d(car(0.0, 0.0)[None], car(0.0, 5.0)[None])[0, 0] == pytest.approx(-0.47, abs=0.01)
 

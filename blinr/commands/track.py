@@ -130,11 +130,13 @@ def parse_settings(items: list[str] | None, option: str = "--tracker-set") -> di
     return out
 
 
-def _check_tracker(args, preset: str) -> None:
-    """Fail on an unknown preset or setting before anything is read or written."""
+def _check_tracker(args, preset: str) -> dict:
+    """The ``--tracker-set`` overrides; fails on an unknown preset or setting before anything is read or written."""
     from blinr.track.pipeline import make_tracker
 
-    make_tracker(args.method, preset, parse_settings(args.tracker_set))
+    overrides = parse_settings(args.tracker_set)
+    make_tracker(args.method, preset, overrides)
+    return overrides
 
 
 def _config(args, **extra) -> dict:
@@ -185,7 +187,7 @@ def _nuscenes_run(args) -> None:
 
     cams = parse_cameras(args.cameras)
     preset = args.preset or default_preset(args.method, "nuscenes")
-    _check_tracker(args, preset)
+    overrides = _check_tracker(args, preset)
     seq = read_scene(args.dataroot, args.scene, args.version, cameras=cams)
     if args.frames:
         seq = _slice(seq, args.frames)
@@ -225,7 +227,7 @@ def _nuscenes_run(args) -> None:
         run=rf,
         fit_fn=fit_fn,
         progress=args.progress,
-        tracker_overrides=parse_settings(args.tracker_set),
+        tracker_overrides=overrides,
     )
     det_meta = {k: bool(meta.get(k, False)) for k in ("use_camera", "use_lidar", "use_radar", "use_map", "use_external")}
     if args.method == "inr":
@@ -251,7 +253,7 @@ def _kitti_run(args) -> None:
     from blinr.track.pipeline import default_preset, run_tracking
 
     preset = args.preset or default_preset(args.method, "kitti")
-    _check_tracker(args, preset)
+    overrides = _check_tracker(args, preset)
     seq = read_kitti_sequence(args.root, args.seq)
     det_path = args.detections or Path(args.root) / "detections" / "pointrcnn_Car_val" / f"{args.seq}.txt"
     dets = read_kitti_detections(det_path, seq)
@@ -275,7 +277,7 @@ def _kitti_run(args) -> None:
         run=rf,
         fit_fn=_fit_fn(args, rf),
         use_cameras_for_removal=False,
-        tracker_overrides=parse_settings(args.tracker_set),
+        tracker_overrides=overrides,
     )
     path = write_kitti_tracking(rf.path / "tracking_results.txt", seq, run.reported)
     _done(seq, run, path)
@@ -292,7 +294,7 @@ def _sequence_run(args) -> None:
     from blinr.track.pipeline import default_preset, nuscenes_results, run_tracking
 
     preset = args.preset or default_preset(args.method, "blinr")
-    _check_tracker(args, preset)
+    overrides = _check_tracker(args, preset)
     seq, own = read_sequence(args.path)
     if args.detections is not None:
         dets, _ = read_detection_results(args.detections, seq)
@@ -325,7 +327,7 @@ def _sequence_run(args) -> None:
         cameras=cams,
         run=rf,
         fit_fn=_fit_fn(args, rf),
-        tracker_overrides=parse_settings(args.tracker_set),
+        tracker_overrides=overrides,
     )
     path = rf.write_json("tracking_results.json", nuscenes_results(seq, run.reported))
     _done(seq, run, path)

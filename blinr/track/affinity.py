@@ -1,8 +1,8 @@
 """Affinity of Eq. 10 between tracks and observations, and camera field-of-view checks.
 
 A = w_iou * IoU_3D + w_latent * max(cos(z_track, z_obs), 0) + w_centroid * max(1 - d / d0, 0),
-with d the bird's-eye centre distance; pairs with d >= gate are implausible (no affinity, never
-matched). The latent term is 0 where either side has no embedding.
+with d the bird's-eye centre distance; pairs with d >= gate (or, with ``giou_gate`` set, a 3D GIoU
+below it) are implausible (no affinity, never matched). The latent term is 0 where either side has no embedding.
 
 Latents are compared after centring (:class:`RunningMean`): the raw W-space ``[w_S, w_T]`` of any
 two fitted cars have a cosine of ~0.93 (scene-0916, 1097 fits: 5-95 % 0.83-0.98), so the raw term
@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from blinr.scene import Camera
-from blinr.track.iou import iou_3d
+from blinr.track.iou import giou_3d, iou_3d
 
 
 @dataclass(frozen=True)
@@ -31,6 +31,7 @@ class AffinityWeights:
     centroid: float = 1.0
     centroid_scale: float = 8.5  # d0, metres
     gate: float = 15.0  # metres
+    giou_gate: float | None = None  # also gate pairs whose 3D GIoU is below this (AB3DMOT's rule); None: off
 
 
 @dataclass
@@ -108,6 +109,8 @@ def affinity(
     iou = iou_3d(tb, ob)
     d = np.hypot(tb[:, None, 0] - ob[None, :, 0], tb[:, None, 1] - ob[None, :, 1])
     valid = d < weights.gate
+    if weights.giou_gate is not None and valid.size:
+        valid &= giou_3d(tb, ob) >= weights.giou_gate
     lat = np.maximum(cosine_matrix(track_emb, obs_emb), 0.0) if weights.latent else np.zeros_like(iou)
     cen = np.maximum(1.0 - d / weights.centroid_scale, 0.0)
     total = weights.iou * iou + weights.latent * lat + weights.centroid * cen

@@ -11,6 +11,7 @@ replayed over the observations stored in their records (deterministic) before co
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Callable, Sequence
@@ -25,8 +26,9 @@ from blinr.datasets.types import Sequence as Seq
 from blinr.run import RunFolder
 from blinr.scene import Camera
 from blinr.track.ab3dmot import AB3DMOT_PRESETS, Ab3dmot
-from blinr.track.affinity import best_camera
+from blinr.track.affinity import AffinityWeights, best_camera
 from blinr.track.tracker import PRESETS, InrTracker, TrackOutput
+from blinr.track.tracker import preset as inr_preset
 from blinr.track.types import Observation
 
 log = logging.getLogger(__name__)
@@ -42,10 +44,6 @@ def make_tracker(method: str, preset: str | None, overrides: dict[str, Any] | No
     """The tracker of ``method`` with its ``preset`` and config ``overrides`` (field -> value of
     :class:`~blinr.track.tracker.TrackerConfig` or :class:`~blinr.track.ab3dmot.Ab3dmotConfig`;
     ``weights`` takes a dict of :class:`~blinr.track.affinity.AffinityWeights` fields)."""
-    import dataclasses
-
-    from blinr.track.tracker import preset as inr_preset
-
     if method == "inr":
         cfg = inr_preset(preset or "reference")
     elif method == "ab3dmot":
@@ -60,8 +58,6 @@ def make_tracker(method: str, preset: str | None, overrides: dict[str, Any] | No
         if bad:
             raise ValueError(f"{method} tracker has no setting {', '.join(bad)}; settings: {', '.join(sorted(fields))}")
         if isinstance(overrides.get("weights"), dict):
-            from blinr.track.affinity import AffinityWeights
-
             wbad = sorted(set(overrides["weights"]) - {f.name for f in dataclasses.fields(AffinityWeights)})
             if wbad:
                 raise ValueError(f"tracker setting weights has no field {', '.join(wbad)}")
@@ -224,7 +220,6 @@ def load_fitter(options: dict[str, Any] | None = None, patch_dir: str | Path | N
         raise FitterUnavailable(
             f"fitter not available: --method inr needs blinr.fit.fit_frame ({exc}); use --method ab3dmot meanwhile"
         ) from exc
-    import dataclasses
 
     known = {f.name for f in dataclasses.fields(FitConfig)}
     opts = {k: v for k, v in dict(options or {}).items() if k in known}

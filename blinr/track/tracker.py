@@ -34,7 +34,6 @@ import numpy as np
 
 from blinr.scene import Camera
 from blinr.track.affinity import Affinity, AffinityWeights, RunningMean, affinity, best_camera
-from blinr.track.iou import giou_3d
 from blinr.track.kalman import BoxKalman
 from blinr.track.types import Observation
 
@@ -55,7 +54,6 @@ class TrackerConfig:
     output_box: str = "state"  # state | observation (box reported for a matched track)
     labels: tuple[str, ...] | None = ("car",)
     latent_norm: str = "running"  # running: cosine of latents minus their running mean | none: raw cosine
-    giou_gate: float | None = None  # also gate pairs whose 3D GIoU is below this (AB3DMOT's rule), None: off
 
     def with_(self, **kw: Any) -> TrackerConfig:
         if "weights" in kw and isinstance(kw["weights"], dict):
@@ -226,9 +224,6 @@ class InrTracker:
             self.latent_mean.add(obs_emb)
             track_emb, obs_emb = self.latent_mean.centre(track_emb), self.latent_mean.centre(obs_emb)
         aff: Affinity = affinity(pred, track_emb, ob, obs_emb, cfg.weights)
-        if cfg.giou_gate is not None and aff.total.size:
-            aff.valid &= giou_3d(pred, ob) >= cfg.giou_gate
-            aff.total = np.where(aff.valid, aff.total, 0.0)
         matches = _match(aff.total, aff.valid, cfg.accept)
         matched_t = {r for r, _ in matches}
         matched_o = {c for _, c in matches}
