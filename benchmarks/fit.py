@@ -12,7 +12,9 @@ Prints a table and, as its last stdout line, a JSON object: ``step_ms_8obj`` (on
 step, 8 cars, one camera, default working resolution), ``frame_s`` (whole default schedule for
 one CAM_FRONT frame), ``centre_err_before_m`` / ``centre_err_after_m`` / ``yaw_err_before_deg`` /
 ``yaw_err_after_deg`` (medians), ``good_init_before_m`` / ``good_init_after_m`` (median centre error
-of the detections that started under 0.3 m), per-bin medians, and the settings used.
+of the detections that started under 0.3 m), per-bin medians, ``scale_signal`` (does the fitted size
+change follow the needed one), ``apparent_size_ceiling_m`` (the median centre error of a perfect
+single-scale fit, see :func:`apparent_size_ceiling`) and the settings used.
 
     python benchmarks/fit.py [--quick] [--cameras CAM_FRONT|all] [--frames 0:41:2] [--prior shipped|standin]
         [--preset blinr] [--repeat 1] [--perceptual gradpyr] [--set key=value ...]
@@ -35,6 +37,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from blinr.detections.simulate import SimulatorConfig  # noqa: E402
 from blinr.fit import FitConfig, fit_frame  # noqa: E402
 from blinr.fit import fitter as fitter_mod  # noqa: E402
 from blinr.frames import transform_points, wrap_angle  # noqa: E402
@@ -42,7 +45,7 @@ from blinr.frames import transform_points, wrap_angle  # noqa: E402
 SHARED = Path(os.environ.get("BLINR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 DATA = SHARED / "nuscenes" / "scene-0916"
 BINS = ((0.0, 15.0), (15.0, 30.0), (30.0, 50.0))
-CONFIG_KEYS = ("preset", "repeat", "perceptual", "patch_size", "background", "min_rotation_px")
+CONFIG_KEYS = ("preset", "repeat", "perceptual", "patch_size", "background", "min_rotation_px", "mesh_cells")
 
 
 def load_prior(kind: str):
@@ -66,7 +69,7 @@ def load_prior(kind: str):
 def prepare(cameras: str, seed: int = 0):
     """Sequence, simulated detections per frame, and the ground-truth annotation of each."""
     from blinr.datasets.nuscenes import read_scene
-    from blinr.detections.simulate import SimulatorConfig, simulate_detections
+    from blinr.detections.simulate import simulate_detections
 
     seq = read_scene(DATA, "scene-0916", cameras=cameras)
     sim = SimulatorConfig(p_max=1.0, r_half=1e4, vis={1: 1.0, 2: 1.0, 3: 1.0, 4: 1.0, -1: 1.0}, p_no_points=1.0, fp_rate=0.0)
@@ -152,7 +155,28 @@ def summarise(rows):
         }
     out["bins"] = bins
     out["scale_signal"] = scale_signal(vis)
+    out["apparent_size_ceiling_m"] = apparent_size_ceiling(vis)
     return out
+
+
+def apparent_size_ceiling(rows, sim: SimulatorConfig | None = None) -> float | None:
+    """Median centre error a perfect single-scale fit would reach: one whose render matched each
+    car's apparent size exactly (size / depth = the true ratio) and shared the change between depth
+    and scale by the simulator's uncertainties (the MAP of w_anchor with the true sigmas: depth
+    ``hypot(sigma_depth_rel, sigma_depth_bias) + sigma_depth_0 / range``, scale ``sigma_size``); the
+    error across the ray is kept. Monocular fitting cannot tell a larger, farther car from a smaller,
+    nearer one, so this bounds what the image can give on these detections."""
+    sim = sim or SimulatorConfig()
+    out = []
+    for r in rows:
+        rng = r["range"]
+        u_d, u_s = math.log1p(r["range_err_before"] / rng), math.log(r["size_ratio_before"])
+        var_d = (math.hypot(sim.sigma_depth_rel, sim.sigma_depth_bias) + sim.sigma_depth_0 / rng) ** 2
+        var_s = sim.sigma_size**2
+        u = (u_d / var_d + u_s / var_s) / (1.0 / var_d + 1.0 / var_s)
+        across2 = max(r["ctr_before"] ** 2 - r["range_err_before"] ** 2, 0.0)
+        out.append(math.sqrt(across2 + (math.expm1(u) * rng) ** 2))
+    return _med(out)
 
 
 def scale_signal(rows, big: float = 0.05) -> dict:
@@ -440,6 +464,7 @@ def main(argv=None) -> int:
         **{k: s[k] for k in ("centre_err_before_m", "centre_err_after_m", "yaw_err_before_deg", "yaw_err_after_deg")},
         **{k: s[k] for k in ("good_init_before_m", "good_init_after_m", "good_init_n")},
         "n": s["n"], "n_unfitted": s["n_unfitted"], "bins": s["bins"], "scale_signal": s["scale_signal"],
+        "apparent_size_ceiling_m": s["apparent_size_ceiling_m"],
         "cameras": args.cameras, "frames": len(frame_ids), "prior": prior_kind,
         "config": {k: v for k, v in dataclasses.asdict(cfg).items() if k in CONFIG_KEYS},
     }

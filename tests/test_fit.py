@@ -371,6 +371,9 @@ def test_malformed_intrinsics_and_config():
         FitConfig(rotation="quaternion")
     with pytest.raises(ValueError, match="lr"):
         FitConfig(lr={"colour": 1.0})
+    with pytest.raises(ValueError, match="mesh_cells"):
+        FitConfig(mesh_cells=(24, 12))
+    assert FitConfig(mesh_cells=[20, 10, 10]).mesh_cells == (20, 10, 10)
 
 
 def test_so3_rotation_mode(synthetic, prior):

@@ -249,3 +249,20 @@ def test_latent_sampler_matches_seeded_sampler():
     z = np.zeros(32)
     c1, c2 = car_from_latent(z, z, resolution=0.08), car_from_latent(z, z, resolution=0.08)
     assert np.array_equal(c1.mesh.vertices, c2.mesh.vertices)
+
+
+def test_coarser_grid_keeps_the_surface_with_half_the_faces(G):
+    from blinr.prior.evaluate import fit_latents, heldout_cars, mesh_metrics
+
+    assert G.at_resolution(G.config["cells"]) is G
+    H = G.at_resolution((24, 12, 12))
+    assert H is G.at_resolution([24, 12, 12]) and H.config["cells"] == (24, 12, 12)
+    cars = heldout_cars(3, resolution=0.05)
+    w_s, w_t = fit_latents(G, cars, steps=80, chamfer_steps=10)
+    fine, coarse = mesh_metrics(G, w_s, w_t, cars, n_samples=4000), mesh_metrics(H, w_s, w_t, cars, n_samples=4000)
+    assert coarse["closed"].all()
+    assert (coarse["faces"] < 0.6 * fine["faces"]).all(), (coarse["faces"], fine["faces"])
+    assert np.median(coarse["chamfer_pct"]) <= np.median(fine["chamfer_pct"]) + 0.5, (coarse["chamfer_pct"], fine["chamfer_pct"])
+    assert np.abs(coarse["colour_err"] - fine["colour_err"]).max() <= 0.02
+    with pytest.raises(ValueError, match="cells"):
+        G.at_resolution((24, 12))

@@ -70,7 +70,11 @@ class FitConfig:
     photo patch, ``black``), ``shading`` (Lambert blend). ``labels``: detection classes fitted
     (others are returned unfitted). ``size_from``: ``detection`` (refined size = detection size x
     s / s0) or ``mesh`` (generated mesh's extent x s). ``flip_test``: also try yaw + pi at the start
-    and keep the better of the two per object. ``patch_dir``: write the rendered/photo/mask patches
+    and keep the better of the two per object. ``mesh_cells``: tet grid the prior's surface is
+    extracted on while fitting (None: the prior's own, (32, 16, 16) shipped). The default (24, 12, 12)
+    has ~5.4 k faces per car instead of ~10.2 k (held-out Chamfer 0.99 % vs 0.88 % of the length) and
+    halves the step time (docs/benchmarks.md; :meth:`blinr.prior.generator.Generator.at_resolution`).
+    ``patch_dir``: write the rendered/photo/mask patches
     as PNG there.
     """
 
@@ -103,6 +107,7 @@ class FitConfig:
     latent_init: str = "reference"
     labels: tuple[str, ...] = ("car",)
     size_from: str = "detection"
+    mesh_cells: tuple[int, int, int] | None = (24, 12, 12)
     flip_test: bool = False
     patch_dir: str | None = None
     seed: int = 0
@@ -120,6 +125,11 @@ class FitConfig:
         bad = set(self.lr) - set(GROUPS)
         if bad:
             raise ValueError(f"FitConfig.lr: unknown groups {sorted(bad)} (have {GROUPS})")
+        if self.mesh_cells is not None:
+            cells = tuple(self.mesh_cells)
+            if len(cells) != 3 or not all(isinstance(c, int) and c >= 2 for c in cells):
+                raise ValueError(f"FitConfig.mesh_cells must be 3 integers >= 2 or None, got {self.mesh_cells!r}")
+            self.mesh_cells = cells
 
 
 @dataclass
@@ -448,6 +458,8 @@ def fit_frame(
         from blinr.prior import load_prior
 
         G = load_prior(device=cfg.device)
+    if cfg.mesh_cells is not None and hasattr(G, "at_resolution"):
+        G = G.at_resolution(cfg.mesh_cells)
     ws, wt = initial_latents(G, n, cfg.latent_init)
     kept_boxes = np.stack([boxes[k] for k in keep])
     objs = _Objects(kept_boxes, primary_T, ws, wt, cfg)

@@ -137,6 +137,40 @@ class Generator(nn.Module):
         self.w_avg_shape.copy_(self.map_shape(torch.randn(n, zd, generator=g).to(self.device)).mean(0))
         self.w_avg_texture.copy_(self.map_texture(torch.randn(n, zd, generator=g).to(self.device)).mean(0))
 
+    def at_resolution(self, cells: tuple[int, int, int]) -> Generator:
+        """This generator on another tet grid (``cells`` cubes per axis over the same box), sharing
+        every network: the per-vertex SDF and deformation bases are resampled trilinearly; the
+        deformation keeps its absolute bound. A coarser grid gives fewer faces (trained grid
+        (32, 16, 16): ~10.4 k faces per car; (24, 12, 12): ~5.5 k, surfaces within ~1 % of the car's
+        length, docs/benchmarks.md). Cached per ``cells`` and device; returns ``self`` for its own grid."""
+        cells = tuple(int(c) for c in cells)
+        if cells == tuple(self.config["cells"]):
+            return self
+        if len(cells) != 3 or min(cells) < 2:
+            raise ValueError(f"cells must be 3 integers >= 2, got {cells}")
+        cache = self.__dict__.setdefault("_resolutions", {})
+        key = (cells, str(self.device))
+        if key not in cache:
+            n0 = tuple(c + 1 for c in self.config["cells"])
+            n1 = tuple(c + 1 for c in cells)
+
+            def resample(t: torch.Tensor, channels: int = 1) -> torch.Tensor:  # (K, V * channels)
+                x = t.reshape(len(t), *n0, channels).permute(0, 4, 1, 2, 3)
+                y = nn.functional.interpolate(x, size=n1, mode="trilinear", align_corners=True)
+                return y.permute(0, 2, 3, 4, 1).reshape(len(t), -1)
+
+            H = Generator({**self.config, "cells": cells}).to(self.device)
+            state = {k: v for k, v in self.state_dict().items() if k not in ("grid_verts", "boundary")}
+            with torch.no_grad():
+                state["sdf_mean"] = resample(self.sdf_mean[None])[0]
+                state["sdf_basis"] = resample(self.sdf_basis)
+                state["deform_basis"] = resample(self.deform_basis, 3)
+            H.load_state_dict(state, strict=False)
+            H.deform_scale = self.deform_scale
+            H.meta = {**getattr(self, "meta", {}), "resampled_from": list(self.config["cells"])}
+            cache[key] = H.eval().requires_grad_(False)
+        return cache[key]
+
     # ------------------------------------------------------------------ geometry (w_S only)
     def shape_coeffs(self, w_s: torch.Tensor):
         c = self.shape_head(w_s)
