@@ -277,3 +277,23 @@ def test_bad_tracker_setting_fails_before_the_run_folder_exists(nuscenes_scene_d
     recs = [json.loads(p.read_text()) for p in sorted((out / "frames").glob("*.json"))]
     # max_age 1: an unmatched track is never reported (AB3DMOT's default 2 reports it once more)
     assert all(t["detection_index"] is not None for r in recs for t in r["tracks"] if t["reported"])
+
+
+def test_fit_settings_reach_the_fitter_and_bad_ones_fail_early(nuscenes_scene_dir, gt_file, tmp_path, capsys):
+    pytest.importorskip("blinr.fit")
+    out = tmp_path / "inr"
+    base = ["--method", "inr", "--prior", "standin", "--cameras", "CAM_FRONT", "--frames", "10:11"]
+    assert _track(nuscenes_scene_dir, gt_file, out, *base, "--fit-set", "stepz=2") == 2
+    assert "unknown fitter setting(s) stepz" in capsys.readouterr().err and not out.exists()
+    assert _track(nuscenes_scene_dir, gt_file, out, *base, "--fit-set", "rotation=quaternion") == 2
+    assert "FitConfig.rotation" in capsys.readouterr().err and not out.exists()
+    assert _track(nuscenes_scene_dir, gt_file, out, "--method", "ab3dmot", "--fit-set", "steps=2") == 2
+    assert "only with --method inr" in capsys.readouterr().err and not out.exists()
+    assert _track(nuscenes_scene_dir, gt_file, out, *base, "--fit-set", "preset=none", "steps=2") == 0
+    rec = json.loads((out / "frames" / "000010.json").read_text())
+    # the losses of 2 steps and of the final state (the default schedule would give 9)
+    assert rec["fits"] and all(len(f["losses"]) == 3 for f in rec["fits"])
+    assert json.loads((out / "run.json").read_text())["config"]["fit_set"] == {"preset": "none", "steps": 2}
+    # a resume with other fitter settings is refused
+    assert _track(nuscenes_scene_dir, gt_file, out, *base, "--fit-set", "preset=none", "steps=3") == 2
+    assert "fit_set" in capsys.readouterr().err

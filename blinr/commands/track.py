@@ -51,6 +51,14 @@ def register(subparsers) -> None:
             help="override tracker settings of the preset, VALUE as JSON (e.g. min_score=0 accept=0.8 "
             "'weights={\"latent\": 0}'); see docs/tracking.md",
         )
+        q.add_argument(
+            "--fit-set",
+            nargs="+",
+            default=None,
+            metavar="KEY=VALUE",
+            help="inr: override fitter settings (fields of blinr.fit.FitConfig), VALUE as JSON (e.g. "
+            "perceptual=lpips vgg_weights=vgg16.pth, preset=paper, mesh_cells=[32,16,16]); see docs/tracking.md",
+        )
         q.add_argument("--progress", action="store_true", help="show a progress bar")
 
     n = sub.add_parser("nuscenes", help="a nuScenes scene with detection-results JSON")
@@ -113,7 +121,32 @@ def _fit_fn(args, run=None):
             return [{"detection_index": i, "box": d.box, "camera": d.camera} for i, d in enumerate(dets)]
 
         return identity
-    return load_fitter({"seed": args.seed}, patch_dir=None if run is None else run.patches_dir, prior=args.prior)
+    options = {"seed": args.seed, **_fit_settings(args)}
+    return load_fitter(options, patch_dir=None if run is None else run.patches_dir, prior=args.prior)
+
+
+def _fit_settings(args) -> dict:
+    """The ``--fit-set`` overrides, checked against :class:`blinr.fit.FitConfig` (unknown keys and bad
+    values fail here, before anything is written)."""
+    settings = parse_settings(getattr(args, "fit_set", None), "--fit-set")
+    if not settings:
+        return {}
+    if args.method != "inr" or args.fit != "full":
+        raise ValueError("--fit-set: only with --method inr and --fit full (nothing is fitted otherwise)")
+    import dataclasses
+
+    from blinr.fit import FitConfig
+
+    fields = {f.name for f in dataclasses.fields(FitConfig)} - {"seed", "patch_dir"}
+    unknown = sorted(set(settings) - fields)
+    if unknown:
+        have = ", ".join(sorted(fields))
+        raise ValueError(f"--fit-set: unknown fitter setting(s) {', '.join(unknown)}; have {have} (--seed sets the seed)")
+    try:
+        FitConfig(**settings)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"--fit-set: {exc}") from exc
+    return settings
 
 
 def parse_settings(items: list[str] | None, option: str = "--tracker-set") -> dict:
@@ -130,12 +163,14 @@ def parse_settings(items: list[str] | None, option: str = "--tracker-set") -> di
     return out
 
 
-def _check_tracker(args, preset: str) -> dict:
-    """The ``--tracker-set`` overrides; fails on an unknown preset or setting before anything is read or written."""
+def _check_settings(args, preset: str) -> dict:
+    """The ``--tracker-set`` overrides; fails on an unknown preset or setting (tracker or ``--fit-set``)
+    before anything is read or written."""
     from blinr.track.pipeline import make_tracker
 
     overrides = parse_settings(args.tracker_set)
     make_tracker(args.method, preset, overrides)
+    _fit_settings(args)
     return overrides
 
 
@@ -144,6 +179,7 @@ def _config(args, **extra) -> dict:
         "method": args.method,
         "preset": args.preset,
         "tracker_set": parse_settings(args.tracker_set) or None,
+        "fit_set": parse_settings(args.fit_set, "--fit-set") or None,
         "seed": args.seed,
         "fit": args.fit if args.method == "inr" else None,
         "prior": args.prior if args.method == "inr" and args.fit == "full" else None,
@@ -187,7 +223,7 @@ def _nuscenes_run(args) -> None:
 
     cams = parse_cameras(args.cameras)
     preset = args.preset or default_preset(args.method, "nuscenes")
-    overrides = _check_tracker(args, preset)
+    overrides = _check_settings(args, preset)
     seq = read_scene(args.dataroot, args.scene, args.version, cameras=cams)
     if args.frames:
         seq = _slice(seq, args.frames)
@@ -253,7 +289,7 @@ def _kitti_run(args) -> None:
     from blinr.track.pipeline import default_preset, run_tracking
 
     preset = args.preset or default_preset(args.method, "kitti")
-    overrides = _check_tracker(args, preset)
+    overrides = _check_settings(args, preset)
     seq = read_kitti_sequence(args.root, args.seq)
     det_path = args.detections or Path(args.root) / "detections" / "pointrcnn_Car_val" / f"{args.seq}.txt"
     dets = read_kitti_detections(det_path, seq)
@@ -294,7 +330,7 @@ def _sequence_run(args) -> None:
     from blinr.track.pipeline import default_preset, nuscenes_results, run_tracking
 
     preset = args.preset or default_preset(args.method, "blinr")
-    overrides = _check_tracker(args, preset)
+    overrides = _check_settings(args, preset)
     seq, own = read_sequence(args.path)
     if args.detections is not None:
         dets, _ = read_detection_results(args.detections, seq)
