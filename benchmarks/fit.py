@@ -209,11 +209,16 @@ def step_time_8obj(seq, dets, cfg: FitConfig, prior, reps: int = 3) -> float | N
     return None
 
 
+def every_heading(perceptual: str) -> FitConfig:
+    """Default settings with the heading refined for every size and view (the synthetic study)."""
+    return FitConfig(perceptual=perceptual, min_rotation_px=0.0, rotation_max_view_deg=None, rotation_untruncated=False)
+
+
 def perceptual_study(metrics=("gradpyr", "ssim", "randconv", "l2", "random_vgg"), seeds=(0, 1, 2, 3), cars: int = 5) -> dict:
     """Pose recovery on synthetic frames (stand-in prior, procedural background texture): cars at
     9-30 m, init perturbed like the simulator (depth 0.2 m + 5 %, 0.1 m across, heading 6 deg), the
     target paint differs from the init paint. Median centre / heading error after the default fit
-    (heading refined for every size here, min_rotation_px=0),
+    (heading refined for every size and view here),
     per perceptual metric."""
     import torch
 
@@ -260,7 +265,7 @@ def perceptual_study(metrics=("gradpyr", "ssim", "randconv", "l2", "random_vgg")
         before["yaw"] += [math.degrees(abs(wrap_angle(init[k, 6] - gt[k, 6]))) for k in seen]
         for name in metrics:
             t0 = time.perf_counter()
-            out = fit_frame(frame, dets, {"SYN": photo}, FitConfig(perceptual=name, min_rotation_px=0.0), prior=G)
+            out = fit_frame(frame, dets, {"SYN": photo}, every_heading(name), prior=G)
             res[name]["s"] += time.perf_counter() - t0
             res[name]["ctr"] += [float(np.linalg.norm(out[k].box[:2] - gt[k, :2])) for k in seen]
             res[name]["yaw"] += [math.degrees(abs(wrap_angle(out[k].box[6] - gt[k, 6]))) for k in seen]

@@ -376,6 +376,26 @@ def test_malformed_intrinsics_and_config():
     assert FitConfig(mesh_cells=[20, 10, 10]).mesh_cells == (20, 10, 10)
 
 
+def test_heading_is_refined_only_where_the_outline_depends_on_it():
+    from blinr.fit.fitter import heading_observable
+    from blinr.fit.render import View, end_on_angle
+
+    cam = _camera()  # at the origin, looking along +x
+    box = np.array([12.0, 0.0, 0.75, 4.5, 1.9, 1.5, 0.0])
+    cases = ((0.0, 0.0), (np.pi, 0.0), (np.pi / 2, np.pi / 2), (-np.pi / 2, np.pi / 2), (np.radians(150), np.radians(30)))
+    for yaw, want in cases:
+        assert end_on_angle(cam, np.r_[box[:6], yaw]) == pytest.approx(want, abs=1e-9)
+    off = np.array([12.0, 12.0, 0.75, 4.5, 1.9, 1.5, np.pi / 4])  # on the 45 deg ray, heading along it
+    assert end_on_angle(cam, off) == pytest.approx(0.0, abs=1e-9)
+    boxes = np.stack([box, np.r_[box[:6], np.radians(20)], np.r_[box[:6], np.radians(60)], box, box])
+    views = [View(obj=j, cam=0, box=np.zeros(4), draw=[j], inside_frac=f) for j, f in enumerate((1.0, 1.0, 1.0, 0.8, 1.0))]
+    extent = torch.tensor([500.0, 500.0, 500.0, 500.0, 300.0])
+    ok = heading_observable(extent, views, [cam], boxes, FitConfig())
+    assert ok.tolist() == [True, True, False, False, False]  # end-on, 20 deg, 60 deg, truncated, too small
+    relaxed = FitConfig(rotation_max_view_deg=None, rotation_untruncated=False, min_rotation_px=0.0)
+    assert heading_observable(extent, views, [cam], boxes, relaxed).all()
+
+
 def test_so3_rotation_mode(synthetic, prior):
     frame, photo, _ = synthetic
     dets = [Detection(box=_perturbed()[0], score=0.9, label="car")]

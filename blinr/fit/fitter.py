@@ -32,9 +32,10 @@ import torch
 from blinr.datasets.types import Detection, Frame
 from blinr.fit.losses import embedding_regulariser, masked_rgb_l2
 from blinr.fit.perceptual import make_perceptual
-from blinr.fit.render import ViewSet, build_views, render_views, so3_exp, yaw_matrix
+from blinr.fit.render import ViewSet, build_views, end_on_angle, render_views, so3_exp, yaw_matrix
 from blinr.fit.schedule import GROUPS, make_schedule
 from blinr.frames import wrap_angle
+from blinr.scene import Camera
 
 log = logging.getLogger(__name__)
 
@@ -61,8 +62,10 @@ class FitConfig:
     ``min_visible_px``: objects with fewer own pixels (working resolution) in all views at the first
     step are not refined (reported unfitted, "occluded"). ``min_rotation_px``: the heading of objects
     whose projected box is smaller than this (larger side, source pixels) is kept from the detection
-    (measured on nuScenes: refining it from fewer pixels makes it worse). ``w_anchor`` > 0 adds a
-    Gaussian prior of the detector's errors, 0.5 w ((log d/d0 / sigma_d)^2 + (log s/s0 / scale_sigma)^2),
+    (measured on nuScenes: refining it from fewer pixels makes it worse); nor of objects truncated by the
+    image border (``rotation_untruncated``) or seen more than ``rotation_max_view_deg`` from end-on (None:
+    any angle), where the outline hardly depends on the heading (:func:`heading_observable`).
+    ``w_anchor`` > 0 adds a Gaussian prior of the detector's errors, 0.5 w ((log d/d0 / sigma_d)^2 + (log s/s0 / scale_sigma)^2),
     sigma_d = depth_sigma_abs / range + depth_sigma_rel (relative), so that a change of apparent size is
     shared between depth and scale by their uncertainties (the image alone cannot tell them apart).
     Rendering: ``patch_size`` (working resolution of each object-centred patch), ``pad_frac`` /
@@ -97,6 +100,8 @@ class FitConfig:
     min_px: float = 6.0
     min_visible_px: float = 24.0
     min_rotation_px: float = 400.0
+    rotation_max_view_deg: float | None = 30.0
+    rotation_untruncated: bool = True
     w_anchor: float = 0.0
     depth_sigma_abs: float = 0.2
     depth_sigma_rel: float = 0.05
@@ -312,6 +317,19 @@ def _metric_target(metric, photo: torch.Tensor, layers, cache: dict):
     return cache[key]
 
 
+def heading_observable(extent: torch.Tensor, views: list, cams: list[Camera], boxes: np.ndarray, cfg: FitConfig) -> torch.Tensor:
+    """(n,) bool: objects whose heading is refined. Kept from the detection: projected boxes smaller than
+    ``min_rotation_px`` (larger side, pixels, over all views); and, in the object's primary ``views``,
+    truncated by the image border (``rotation_untruncated``) or seen more than ``rotation_max_view_deg``
+    from end-on (:func:`blinr.fit.render.end_on_angle`: broadside, a turn barely changes the outline)."""
+    ok = extent >= cfg.min_rotation_px
+    max_angle = math.inf if cfg.rotation_max_view_deg is None else math.radians(cfg.rotation_max_view_deg)
+    for j, v in enumerate(views):
+        if (cfg.rotation_untruncated and v.inside_frac < 0.999) or end_on_angle(cams[v.cam], boxes[j]) > max_angle:
+            ok[j] = False
+    return ok
+
+
 def _generate(G, objs: _Objects, step, cache: dict):
     """G.generate, reusing the extracted geometry while w_S is frozen (texture-only and pose-only
     steps) and the colours too while w_T is frozen as well."""
@@ -479,7 +497,7 @@ def fit_frame(
     extent = torch.zeros(n)
     for v in vs.views:
         extent[v.obj] = max(float(extent[v.obj]), v.extent_px)
-    small_rot = extent < cfg.min_rotation_px  # heading is not refined from too few pixels
+    small_rot = ~heading_observable(extent, [vs.views[primary[j]] for j in range(n)], cams, kept_boxes, cfg)
     LAST_TIMINGS.update(setup=time.perf_counter() - t_start, views=len(vs.views), objects=n)
     for k_step, step in enumerate(sched.steps):
         t_step = time.perf_counter()

@@ -45,6 +45,7 @@ class View:
     draw: list[int]
     visible_px: float = 0.0
     extent_px: float = 0.0  # larger side of the projected box inside the image (source pixels)
+    inside_frac: float = 1.0  # share of the projected box's area inside the image (< 1: truncated)
 
 
 @dataclass
@@ -84,6 +85,18 @@ def visibility(camera: Camera, box7: np.ndarray, min_px: float = 6.0) -> tuple[n
     if x1 - x0 < min_px or y1 - y0 < min_px:
         return None, 0.0, "outside the image" if (x1 <= x0 or y1 <= y0) else "too small in the image"
     return bb, float((x1 - x0) * (y1 - y0)), ""
+
+
+def end_on_angle(camera: Camera, box7: np.ndarray) -> float:
+    """Angle (radians, in [0, pi/2]) between a BOX7's length axis and the camera's viewing ray to its
+    centre, in the world's ground plane (x, y): 0 = seen from the front or back, pi/2 = broadside.
+    Seen end-on, a turn of the car changes its outline by about its length per radian; broadside,
+    by about its width."""
+    b = np.asarray(box7, float)
+    eye = camera.T_cam_to_world[:3, 3]
+    ray = math.atan2(b[1] - eye[1], b[0] - eye[0])
+    a = abs(math.remainder(b[6] - ray, math.pi))
+    return float(a)
 
 
 def clipped_extent(camera: Camera, bb: np.ndarray) -> float:
@@ -184,7 +197,13 @@ def build_views(
         for (j, c2), (bb2, _) in sorted(vis.items()):
             if c2 == c and j != i and bb2[0] < win[2] and bb2[2] > win[0] and bb2[1] < win[3] and bb2[3] > win[1]:
                 draw.append(j)
-        views.append(View(obj=i, cam=c, box=win, draw=draw, visible_px=area, extent_px=clipped_extent(cameras[c], bb)))
+        full = max((bb[2] - bb[0]) * (bb[3] - bb[1]), 1e-9)
+        views.append(
+            View(
+                obj=i, cam=c, box=win, draw=draw, visible_px=area, extent_px=clipped_extent(cameras[c], bb),
+                inside_frac=min(area / full, 1.0),
+            )
+        )
     no_view = {i: ("; ".join(r) if r else "no camera image") for i, r in reasons.items() if not any(v.obj == i for v in views)}
     pyramids = {name: image_pyramid(img, 6) for name, img in images.items()}
     dtype = torch.float32
