@@ -45,7 +45,10 @@ from blinr.frames import transform_points, wrap_angle  # noqa: E402
 SHARED = Path(os.environ.get("BLINR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 DATA = SHARED / "nuscenes" / "scene-0916"
 BINS = ((0.0, 15.0), (15.0, 30.0), (30.0, 50.0))
-CONFIG_KEYS = ("preset", "repeat", "perceptual", "patch_size", "background", "min_rotation_px", "mesh_cells")
+CONFIG_KEYS = (
+    "preset", "repeat", "perceptual", "patch_size", "background", "min_rotation_px", "mesh_cells", "rotation_max_view_deg",
+    "rotation_untruncated",
+)
 
 
 def load_prior(kind: str):
@@ -162,16 +165,17 @@ def summarise(rows):
 def apparent_size_ceiling(rows, sim: SimulatorConfig | None = None) -> float | None:
     """Median centre error a perfect single-scale fit would reach: one whose render matched each
     car's apparent size exactly (size / depth = the true ratio) and shared the change between depth
-    and scale by the simulator's uncertainties (the MAP of w_anchor with the true sigmas: depth
-    ``hypot(sigma_depth_rel, sigma_depth_bias) + sigma_depth_0 / range``, scale ``sigma_size``); the
-    error across the ray is kept. Monocular fitting cannot tell a larger, farther car from a smaller,
+    and scale by the simulator's uncertainties (the MAP of w_anchor with the simulator's sigmas: relative
+    depth ``sqrt(sigma_depth_bias^2 + (sigma_depth_0 / range + sigma_depth_rel)^2)``, scale ``sigma_size``;
+    range here is the bird's-eye distance to the ego, the simulator's the camera depth); the error
+    across the ray is kept. Monocular fitting cannot tell a larger, farther car from a smaller,
     nearer one, so this bounds what the image can give on these detections."""
     sim = sim or SimulatorConfig()
     out = []
     for r in rows:
         rng = r["range"]
         u_d, u_s = math.log1p(r["range_err_before"] / rng), math.log(r["size_ratio_before"])
-        var_d = (math.hypot(sim.sigma_depth_rel, sim.sigma_depth_bias) + sim.sigma_depth_0 / rng) ** 2
+        var_d = sim.sigma_depth_bias**2 + (sim.sigma_depth_0 / rng + sim.sigma_depth_rel) ** 2
         var_s = sim.sigma_size**2
         u = (u_d / var_d + u_s / var_s) / (1.0 / var_d + 1.0 / var_s)
         across2 = max(r["ctr_before"] ** 2 - r["range_err_before"] ** 2, 0.0)

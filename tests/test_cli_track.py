@@ -287,13 +287,19 @@ def test_fit_settings_reach_the_fitter_and_bad_ones_fail_early(nuscenes_scene_di
     assert "unknown fitter setting(s) stepz" in capsys.readouterr().err and not out.exists()
     assert _track(nuscenes_scene_dir, gt_file, out, *base, "--fit-set", "rotation=quaternion") == 2
     assert "FitConfig.rotation" in capsys.readouterr().err and not out.exists()
+    for bad, says in (("perceptual=lpipz", "FitConfig.perceptual"), ("min_rotation_px=big", "FitConfig.min_rotation_px"),
+                      ("device=cuda", "unknown fitter setting(s) device")):
+        assert _track(nuscenes_scene_dir, gt_file, out, *base, "--fit-set", bad) == 2
+        assert says in capsys.readouterr().err and not out.exists()
     assert _track(nuscenes_scene_dir, gt_file, out, "--method", "ab3dmot", "--fit-set", "steps=2") == 2
     assert "only with --method inr" in capsys.readouterr().err and not out.exists()
     assert _track(nuscenes_scene_dir, gt_file, out, *base, "--fit-set", "preset=none", "steps=2") == 0
     rec = json.loads((out / "frames" / "000010.json").read_text())
     # the losses of 2 steps and of the final state (the default schedule would give 9)
     assert rec["fits"] and all(len(f["losses"]) == 3 for f in rec["fits"])
-    assert json.loads((out / "run.json").read_text())["config"]["fit_set"] == {"preset": "none", "steps": 2}
+    config = json.loads((out / "run.json").read_text())["config"]
+    assert config["fit_set"] == {"preset": "none", "steps": 2}
+    assert config["fit_config"]["steps"] == 2 and config["fit_config"]["mesh_cells"] == [24, 12, 12]  # defaults recorded too
     # a resume with other fitter settings is refused
     assert _track(nuscenes_scene_dir, gt_file, out, *base, "--fit-set", "preset=none", "steps=3") == 2
     assert "fit_set" in capsys.readouterr().err

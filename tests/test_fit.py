@@ -374,6 +374,14 @@ def test_malformed_intrinsics_and_config():
     with pytest.raises(ValueError, match="mesh_cells"):
         FitConfig(mesh_cells=(24, 12))
     assert FitConfig(mesh_cells=[20, 10, 10]).mesh_cells == (20, 10, 10)
+    for bad, field in (
+        (dict(preset="fast"), "preset"), (dict(perceptual="lpipz"), "perceptual"),
+        (dict(min_rotation_px="big"), "min_rotation_px"), (dict(rotation_max_view_deg=-1.0), "rotation_max_view_deg"),
+        (dict(flip_test=1), "flip_test"),
+    ):
+        with pytest.raises(ValueError, match=f"FitConfig.{field}"):
+            FitConfig(**bad)
+    assert FitConfig(labels="car").labels == ("car",) and FitConfig(min_rotation_px=300).min_rotation_px == 300
 
 
 def test_heading_is_refined_only_where_the_outline_depends_on_it():

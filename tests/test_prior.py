@@ -266,3 +266,19 @@ def test_coarser_grid_keeps_the_surface_with_half_the_faces(G):
     assert np.abs(coarse["colour_err"] - fine["colour_err"]).max() <= 0.02
     with pytest.raises(ValueError, match="cells"):
         G.at_resolution((24, 12))
+
+
+def test_resampling_is_exact_on_shared_lattice_points_and_follows_the_weights():
+    from blinr.prior import load_prior
+
+    G = load_prior()  # own copy: its weights are changed below
+    H = G.at_resolution((16, 8, 8))  # every point of the (16, 8, 8) lattice is a (32, 16, 16) lattice point
+    sub = G.sdf_basis.view(-1, 33, 17, 17)[:, ::2, ::2, ::2].reshape(len(G.sdf_basis), -1)
+    torch.testing.assert_close(H.sdf_basis, sub, rtol=0, atol=1e-6)
+    torch.testing.assert_close(H.grid_verts, G.grid_verts.view(33, 17, 17, 3)[::2, ::2, ::2].reshape(-1, 3))
+    assert H.deform_scale == G.deform_scale == 1 / 32 and H.config["deform_scale"] == 1 / 32
+    with torch.no_grad():
+        G.sdf_mean += 0.5
+    H2 = G.at_resolution((16, 8, 8))
+    assert H2 is not H and torch.allclose(H2.sdf_mean, H.sdf_mean + 0.5)
+    assert G.at_resolution((16, 8, 8)) is H2

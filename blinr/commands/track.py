@@ -137,11 +137,14 @@ def _fit_settings(args) -> dict:
 
     from blinr.fit import FitConfig
 
-    fields = {f.name for f in dataclasses.fields(FitConfig)} - {"seed", "patch_dir"}
+    fields = {f.name for f in dataclasses.fields(FitConfig)} - {"seed", "patch_dir", "device"}
     unknown = sorted(set(settings) - fields)
     if unknown:
         have = ", ".join(sorted(fields))
-        raise ValueError(f"--fit-set: unknown fitter setting(s) {', '.join(unknown)}; have {have} (--seed sets the seed)")
+        raise ValueError(
+            f"--fit-set: unknown fitter setting(s) {', '.join(unknown)}; have {have} (--seed sets the seed; "
+            "the command line fits on the CPU)"
+        )
     try:
         FitConfig(**settings)
     except (TypeError, ValueError) as exc:
@@ -163,6 +166,20 @@ def parse_settings(items: list[str] | None, option: str = "--tracker-set") -> di
     return out
 
 
+def _fit_config_record(args) -> dict | None:
+    """Every fitter setting of an ``--method inr --fit full`` run (defaults included), so
+    that a resume by a blinr whose fitter defaults differ is refused instead of mixing two fitters."""
+    if args.method != "inr" or args.fit != "full":
+        return None
+    import dataclasses
+
+    from blinr.fit import FitConfig
+
+    cfg = dataclasses.asdict(FitConfig(seed=args.seed, **_fit_settings(args)))
+    cfg.pop("patch_dir")
+    return cfg
+
+
 def _check_settings(args, preset: str) -> dict:
     """The ``--tracker-set`` overrides; fails on an unknown preset or setting (tracker or ``--fit-set``)
     before anything is read or written."""
@@ -180,6 +197,7 @@ def _config(args, **extra) -> dict:
         "preset": args.preset,
         "tracker_set": parse_settings(args.tracker_set) or None,
         "fit_set": parse_settings(args.fit_set, "--fit-set") or None,
+        "fit_config": _fit_config_record(args),
         "seed": args.seed,
         "fit": args.fit if args.method == "inr" else None,
         "prior": args.prior if args.method == "inr" and args.fit == "full" else None,

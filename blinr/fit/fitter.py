@@ -31,9 +31,10 @@ import torch
 
 from blinr.datasets.types import Detection, Frame
 from blinr.fit.losses import embedding_regulariser, masked_rgb_l2
-from blinr.fit.perceptual import make_perceptual
+from blinr.fit.perceptual import PERCEPTUAL, find_vgg16_weights, make_perceptual
 from blinr.fit.render import ViewSet, build_views, end_on_angle, render_views, so3_exp, yaw_matrix
 from blinr.fit.schedule import GROUPS, make_schedule
+from blinr.fit.schedule import PRESETS as SCHEDULES
 from blinr.frames import wrap_angle
 from blinr.scene import Camera
 
@@ -119,9 +120,14 @@ class FitConfig:
     device: str = "cpu"
 
     def __post_init__(self) -> None:
+        _check_scalar_types(self)
+        if isinstance(self.labels, str):
+            self.labels = (self.labels,)
+        self.labels = tuple(self.labels)
         for name, allowed in (
             ("rotation", ("yaw", "so3")), ("translation", ("ray", "world")), ("background", ("plate", "photo", "black")),
-            ("latent_init", ("reference", "avg")), ("size_from", ("detection", "mesh")),
+            ("latent_init", ("reference", "avg")), ("size_from", ("detection", "mesh")), ("preset", SCHEDULES),
+            ("perceptual", (*PERCEPTUAL, "auto")),
         ):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"FitConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
@@ -130,6 +136,13 @@ class FitConfig:
         bad = set(self.lr) - set(GROUPS)
         if bad:
             raise ValueError(f"FitConfig.lr: unknown groups {sorted(bad)} (have {GROUPS})")
+        if self.perceptual == "lpips" and find_vgg16_weights(self.vgg_weights) is None:
+            raise FileNotFoundError(
+                f"FitConfig.perceptual 'lpips' needs ImageNet VGG16 weights: none at vgg_weights={self.vgg_weights!r}, "
+                "$BLINR_VGG16_WEIGHTS or torchvision's cache (use perceptual='auto' to fall back to 'gradpyr')"
+            )
+        if self.rotation_max_view_deg is not None and not 0.0 <= self.rotation_max_view_deg <= 90.0:
+            raise ValueError(f"FitConfig.rotation_max_view_deg must be None or in [0, 90], got {self.rotation_max_view_deg!r}")
         if self.mesh_cells is not None:
             cells = tuple(self.mesh_cells)
             if len(cells) != 3 or not all(isinstance(c, int) and c >= 2 for c in cells):
@@ -315,6 +328,25 @@ def _metric_target(metric, photo: torch.Tensor, layers, cache: dict):
         with torch.no_grad():
             cache[key] = metric.target(photo, layers)
     return cache[key]
+
+
+def _check_scalar_types(cfg: FitConfig) -> None:
+    """Numbers and flags of a FitConfig have their declared type (an int passes for a float)."""
+    import dataclasses
+
+    for f in dataclasses.fields(cfg):
+        kind = f.type.split(" | ")[0]
+        value = getattr(cfg, f.name)
+        if value is None and "None" in f.type:
+            continue
+        ok = {
+            "float": isinstance(value, (int, float)) and not isinstance(value, bool),
+            "int": isinstance(value, int) and not isinstance(value, bool),
+            "bool": isinstance(value, bool),
+            "str": isinstance(value, str),
+        }.get(kind, True)
+        if not ok:
+            raise ValueError(f"FitConfig.{f.name} must be {f.type}, got {value!r}")
 
 
 def heading_observable(extent: torch.Tensor, views: list, cams: list[Camera], boxes: np.ndarray, cfg: FitConfig) -> torch.Tensor:

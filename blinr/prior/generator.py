@@ -85,7 +85,7 @@ class Generator(nn.Module):
         self.sdf_mean = nn.Parameter(torch.full((V,), cfg["trunc"]))
         self.sdf_basis = nn.Parameter(torch.randn(K, V) * 1e-3)
         self.deform_basis = nn.Parameter(torch.zeros(Kd, V * 3))
-        self.deform_scale = 1.0 / cfg["cells"][0]  # tanh(d) / grid_res
+        self.deform_scale = float(cfg.get("deform_scale") or 1.0 / cfg["cells"][0])  # tanh(d) / grid_res
         sh, P = cfg["seg_hidden"], cfg["n_parts"]
         pe_dim = 3 + 6 * cfg["pe_freqs"]
         self.seg_in = nn.Linear(pe_dim, sh)
@@ -138,18 +138,23 @@ class Generator(nn.Module):
         self.w_avg_texture.copy_(self.map_texture(torch.randn(n, zd, generator=g).to(self.device)).mean(0))
 
     def at_resolution(self, cells: tuple[int, int, int]) -> Generator:
-        """This generator on another tet grid (``cells`` cubes per axis over the same box), sharing
-        every network: the per-vertex SDF and deformation bases are resampled trilinearly; the
-        deformation keeps its absolute bound. A coarser grid gives fewer faces (trained grid
-        (32, 16, 16): ~10.4 k faces per car; (24, 12, 12): ~5.5 k, surfaces within ~1 % of the car's
-        length, docs/benchmarks.md). Cached per ``cells`` and device; returns ``self`` for its own grid."""
+        """A copy of this generator on another tet grid (``cells`` cubes per axis over the same box): the
+        same networks, the per-vertex SDF and deformation bases resampled trilinearly, the deformation
+        keeping its absolute bound (``config["deform_scale"]``). A coarser grid gives fewer faces (trained
+        grid (32, 16, 16): ~10.4 k faces per car; (24, 12, 12): ~5.5 k, surfaces within ~1 % of the car's
+        length, docs/benchmarks.md). Cached per ``cells``, device, dtype and weights version (a change of
+        this generator's weights makes a new copy); returns ``self`` for its own grid."""
         cells = tuple(int(c) for c in cells)
         if cells == tuple(self.config["cells"]):
             return self
         if len(cells) != 3 or min(cells) < 2:
             raise ValueError(f"cells must be 3 integers >= 2, got {cells}")
         cache = self.__dict__.setdefault("_resolutions", {})
-        key = (cells, str(self.device))
+        dtype = self.sdf_basis.dtype
+        version = tuple(t._version for t in (*self.parameters(), *self.buffers()))
+        key = (cells, str(self.device), dtype, version)
+        cache = {k: v for k, v in cache.items() if k[3] == version}  # older weights: stale copies
+        self.__dict__["_resolutions"] = cache
         if key not in cache:
             n0 = tuple(c + 1 for c in self.config["cells"])
             n1 = tuple(c + 1 for c in cells)
@@ -159,14 +164,13 @@ class Generator(nn.Module):
                 y = nn.functional.interpolate(x, size=n1, mode="trilinear", align_corners=True)
                 return y.permute(0, 2, 3, 4, 1).reshape(len(t), -1)
 
-            H = Generator({**self.config, "cells": cells}).to(self.device)
+            H = Generator({**self.config, "cells": cells, "deform_scale": self.deform_scale}).to(self.device, dtype)
             state = {k: v for k, v in self.state_dict().items() if k not in ("grid_verts", "boundary")}
             with torch.no_grad():
                 state["sdf_mean"] = resample(self.sdf_mean[None])[0]
                 state["sdf_basis"] = resample(self.sdf_basis)
                 state["deform_basis"] = resample(self.deform_basis, 3)
             H.load_state_dict(state, strict=False)
-            H.deform_scale = self.deform_scale
             H.meta = {**getattr(self, "meta", {}), "resampled_from": list(self.config["cells"])}
             cache[key] = H.eval().requires_grad_(False)
         return cache[key]
