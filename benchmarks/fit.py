@@ -288,7 +288,7 @@ def scale_scan(seq, dets, matches, frame_ids, cfg: FitConfig, prior, grid=None, 
     slope (loss / loss(0) - lam x log-scale, lam chosen so the median argmin equals the median a*)."""
     import torch
 
-    from blinr.fit.fitter import _check_image, _losses, _Objects, initial_latents, load_image
+    from blinr.fit.fitter import _check_image, _losses, _Objects, initial_latents, load_image, reindex_views
     from blinr.fit.perceptual import make_perceptual
     from blinr.fit.render import build_views, render_views
     from blinr.fit.schedule import make_schedule
@@ -311,17 +311,8 @@ def scale_scan(seq, dets, matches, frame_ids, cfg: FitConfig, prior, grid=None, 
         keep = [k for k in range(len(idx)) if k not in no_view]
         if not keep:
             continue
-        remap = {k: j for j, k in enumerate(keep)}
-        for v in vs.views:
-            v.obj, v.draw = remap[v.obj], [remap[j] for j in v.draw]
-        vs.pairs = [(remap[o], c) for o, c in vs.pairs]
         n = len(keep)
-        oov = torch.tensor([v.obj for v in vs.views], dtype=torch.long)
-        primary = {}
-        for vi, v in enumerate(vs.views):
-            if v.obj not in primary or v.visible_px > vs.views[primary[v.obj]].visible_px:
-                primary[v.obj] = vi
-        pT = np.stack([cams[vs.views[primary[j]].cam].T_world_to_cam for j in range(n)])
+        oov, _, pT = reindex_views(vs, keep, cams)
         ws, wt = initial_latents(prior, n, cfg.latent_init)
         objs = _Objects(np.stack([boxes[k] for k in keep]), pT, ws, wt, cfg)
         cache: dict = {}

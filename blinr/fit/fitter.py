@@ -330,6 +330,23 @@ def _metric_target(metric, photo: torch.Tensor, layers, cache: dict):
     return cache[key]
 
 
+def reindex_views(vs: ViewSet, keep: list[int], cams: list[Camera]) -> tuple[torch.Tensor, dict[int, int], np.ndarray]:
+    """Renumber the views' objects to the ``keep`` list (in place) and return the object of each view
+    (V,), each object's primary view (the one with the largest visible area) and its world -> primary
+    camera transform (n, 4, 4)."""
+    remap = {k: j for j, k in enumerate(keep)}
+    for v in vs.views:
+        v.obj, v.draw = remap[v.obj], [remap[j] for j in v.draw]
+    vs.pairs = [(remap[o], c) for o, c in vs.pairs]
+    obj_of_view = torch.tensor([v.obj for v in vs.views], dtype=torch.long)
+    primary: dict[int, int] = {}
+    for vi, v in enumerate(vs.views):
+        if v.obj not in primary or v.visible_px > vs.views[primary[v.obj]].visible_px:
+            primary[v.obj] = vi
+    primary_T = np.stack([cams[vs.views[primary[j]].cam].T_world_to_cam for j in range(len(keep))])
+    return obj_of_view, primary, primary_T
+
+
 def _check_scalar_types(cfg: FitConfig) -> None:
     """Numbers and flags of a FitConfig have their declared type (an int passes for a float)."""
     import dataclasses
@@ -489,19 +506,8 @@ def fit_frame(
         log.info("frame %d: skip detection %d: %s", frame.index, todo[k], r.skip_reason)
     if not keep:
         return results
-    # re-index views to the kept objects
-    remap = {k: j for j, k in enumerate(keep)}
-    for v in vs.views:
-        v.obj = remap[v.obj]
-        v.draw = [remap[j] for j in v.draw]
-    vs.pairs = [(remap[o], c) for o, c in vs.pairs]
     n = len(keep)
-    obj_of_view = torch.tensor([v.obj for v in vs.views], dtype=torch.long)
-    primary = {}
-    for vi, v in enumerate(vs.views):
-        if v.obj not in primary or v.visible_px > vs.views[primary[v.obj]].visible_px:
-            primary[v.obj] = vi
-    primary_T = np.stack([cams[vs.views[primary[j]].cam].T_world_to_cam for j in range(n)])
+    obj_of_view, primary, primary_T = reindex_views(vs, keep, cams)
 
     G = prior
     if G is None:
