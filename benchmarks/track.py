@@ -4,10 +4,10 @@ Runs, on the same inputs:
 
 - ``ab3dmot``: the AB3DMOT baseline, nuScenes CenterPoint car settings (greedy, giou_3d, -0.4,
   min_hits 1, max_age 2);
-- ``inr_nofit_reference`` / ``inr_nofit_paper``: the INR tracker (presets ``reference`` / ``paper``)
-  on the raw detection boxes, without fitting (no latents): the tracker alone;
-- ``inr_fit`` (only with ``--fit``): the full INR pipeline (``blinr.fit.fit_frame`` on
-  ``--fit-cameras``; slow on a CPU);
+- ``inr_nofit_<preset>``: the INR tracker with each of its presets (``paper``, the default;
+  ``reference``; ``lidar``) on the raw detection boxes, without fitting (no latents): the tracker alone;
+- ``inr_fit`` (only with ``--fit``): the full INR pipeline with the default tracker preset
+  (``blinr.fit.fit_frame`` on ``--fit-cameras``; slow on a CPU);
 
 for each detection source: CenterPoint (the scene's ``detections/centerpoint_val.json``),
 simulated monocular detections (``blinr.detections.simulate``, seeds 0, 1, 2) and ground truth
@@ -53,6 +53,7 @@ def main() -> int:
     from blinr.detections.simulate import simulate_detections
     from blinr.metrics.nuscenes import evaluate_tracking
     from blinr.track.pipeline import load_fitter, nuscenes_results, run_tracking
+    from blinr.track.tracker import PRESETS
 
     root = args.dataroot
     seq = read_scene(root, "scene-0916")
@@ -68,8 +69,7 @@ def main() -> int:
 
     methods = {
         "ab3dmot": dict(method="ab3dmot", preset="nuscenes"),
-        "inr_nofit_reference": dict(method="inr", preset="reference", fit_fn=identity),
-        "inr_nofit_paper": dict(method="inr", preset="paper", fit_fn=identity),
+        **{f"inr_nofit_{p}": dict(method="inr", preset=p, fit_fn=identity) for p in PRESETS},
     }
     rows: dict[str, dict[str, dict]] = {}
     for src, dets in sources.items():
@@ -82,7 +82,7 @@ def main() -> int:
         cams = parse_cameras(args.fit_cameras)
         seq_c = read_scene(root, "scene-0916", cameras=cams)
         for src in args.fit_sources.split(","):
-            run = run_tracking(seq_c, sources[src], method="inr", preset="reference", cameras=cams, fit_fn=fit_fn, progress=True)
+            run = run_tracking(seq_c, sources[src], method="inr", preset=None, cameras=cams, fit_fn=fit_fn, progress=True)
             m = evaluate_tracking(nusc, nuscenes_results(seq_c, run.reported))
             rows[src]["inr_fit"] = {**{k: m[k] for k in KEYS}, "track_s": round(run.seconds, 1), "cameras": cams}
             # the baseline on the same camera subset, for a like-for-like comparison

@@ -27,6 +27,8 @@ def run(tracker, frames, cameras=None):
         res = tracker.step(obs, cameras)
         results.append(res)
         for t in res.reported:
+            if t.detection_index is None:
+                continue  # a lost track reported as its prediction
             ids.setdefault(fr[t.detection_index][1], []).append(t.track_id)
     return ids, results
 
@@ -183,6 +185,29 @@ def test_lost_tracks_die_after_n_life(name):
     assert states[1:4] == [["lost"]] * 3  # counter 1..3 <= n_life
     assert states[4] == ["removed"] and results[4].tracks[0].removed_reason == "lost_too_long"
     assert states[5] == [] and tr.tracks == []
+
+
+def test_lidar_preset_follows_ab3dmot_output_rules():
+    """``lidar``: every detection is tracked, a lost track is reported once as its constant-velocity
+    prediction and removed at its second miss (AB3DMOT's max_age 2); pairs below GIoU -0.4 never match."""
+    from blinr.track.pipeline import default_preset, make_tracker
+
+    assert InrTracker().config.name == default_preset("inr", "nuscenes") == make_tracker("inr", None).config.name == "paper"
+    def steps(tracker):
+        seen = [[Observation(car(2.0 * t, 0.0), 0.9, "car", detection_index=0)] for t in range(3)] + [[], []]
+        return [tracker.step(obs) for obs in seen]
+
+    results = steps(InrTracker("lidar"))
+    lost = results[3].reported
+    assert [t.state for t in lost] == ["lost"] and lost[0].box[0] == pytest.approx(6.0, abs=0.3)  # predicted, not the last box
+    assert [t.state for t in results[4].tracks] == ["removed"] and results[4].reported == []
+    assert steps(InrTracker("paper"))[3].reported == []  # the paper reports matched and new tracks only
+    low = InrTracker("lidar").step([Observation(car(0, 0), 0.05, "car", detection_index=0)])
+    assert [t.detection_index for t in low.reported] == [0]
+    ids, _ = run(InrTracker("lidar"), [[(car(0.0, 0.0), "A", None)], [(car(0.0, 5.0), "B", None)]])  # GIoU -0.47
+    assert ids["A"] != ids["B"]
+    with pytest.raises(ValueError, match="report_lost"):
+        InrTracker(preset("lidar").with_(report_lost=-1))
 
 
 def test_score_threshold_and_labels_skip():

@@ -27,7 +27,9 @@ def register(subparsers) -> None:
     def common(q, methods=("inr", "ab3dmot")):
         q.add_argument("--method", choices=methods, required=True)
         q.add_argument(
-            "--preset", default=None, help="inr: paper | reference (default); ab3dmot: nuscenes | kitti (default per dataset)"
+            "--preset",
+            default=None,
+            help="inr: paper (default) | reference | lidar (LiDAR boxes); ab3dmot: nuscenes | kitti (default per dataset)",
         )
         q.add_argument("--out", type=Path, required=True, help="run folder (created; resumed if it holds the same run)")
         q.add_argument("--seed", type=int, default=0, help="seed passed to the fitter (the trackers are deterministic)")

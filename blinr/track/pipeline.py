@@ -27,7 +27,7 @@ from blinr.run import RunFolder
 from blinr.scene import Camera
 from blinr.track.ab3dmot import AB3DMOT_PRESETS, Ab3dmot
 from blinr.track.affinity import AffinityWeights, best_camera
-from blinr.track.tracker import PRESETS, InrTracker, TrackOutput
+from blinr.track.tracker import DEFAULT_PRESET, PRESETS, InrTracker, TrackOutput
 from blinr.track.tracker import preset as inr_preset
 from blinr.track.types import Observation
 
@@ -45,7 +45,7 @@ def make_tracker(method: str, preset: str | None, overrides: dict[str, Any] | No
     :class:`~blinr.track.tracker.TrackerConfig` or :class:`~blinr.track.ab3dmot.Ab3dmotConfig`;
     ``weights`` takes a dict of :class:`~blinr.track.affinity.AffinityWeights` fields)."""
     if method == "inr":
-        cfg = inr_preset(preset or "reference")
+        cfg = inr_preset(preset or DEFAULT_PRESET)
     elif method == "ab3dmot":
         if preset is not None and preset not in AB3DMOT_PRESETS:
             raise ValueError(f"AB3DMOT preset {preset!r} unknown; choose from {', '.join(AB3DMOT_PRESETS)}")
@@ -69,7 +69,7 @@ def make_tracker(method: str, preset: str | None, overrides: dict[str, Any] | No
 
 def default_preset(method: str, dataset: str) -> str:
     if method == "inr":
-        return "reference"
+        return DEFAULT_PRESET
     return "kitti" if dataset == "kitti" else "nuscenes"
 
 

@@ -14,6 +14,9 @@ Per frame (:meth:`InrTracker.step`):
 5. if cameras are given, a track whose centre is outside every camera's horizontal field of view
    (widened by ``fov_tolerance_deg``) is removed.
 
+Reported per frame: matched and new tracks, and (``report_lost`` > 0, AB3DMOT's output rule) a lost
+track's Kalman prediction for its first ``report_lost`` lost frames.
+
 Embedding EMA: the paper prints beta = 2/(T-1) (T = observations so far), undefined at T = 1 and
 above 1 at T = 2. ``ema="running"`` (preset ``paper``) uses the usual EMA weight 2/(T+1), i.e.
 z <- (1 - beta) z + beta z_obs with beta = 2/(T+1): 1 at the first observation, 2/3 at the
@@ -42,18 +45,21 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class TrackerConfig:
-    name: str = "reference"
-    kalman: str = "reference"  # reference | paper | ab3dmot (see blinr.track.kalman)
+    """Tracker settings; the field defaults are the ``paper`` preset (the default)."""
+
+    name: str = "paper"
+    kalman: str = "paper"  # paper | reference | ab3dmot (see blinr.track.kalman)
     weights: AffinityWeights = field(default_factory=AffinityWeights)
     accept: float = 0.48  # minimum affinity of a match
     min_score: float = 0.4  # observations below are not tracked
     n_life: int = 7  # a lost track is removed when its lost counter exceeds this
-    ema: str = "fixed"  # fixed | running
+    ema: str = "running"  # running (2 / (T + 1)) | fixed (ema_alpha)
     ema_alpha: float = 0.2  # weight of the new embedding (fixed EMA)
     fov_tolerance_deg: float = 15.0
     output_box: str = "state"  # state | observation (box reported for a matched track)
     labels: tuple[str, ...] | None = ("car",)
     latent_norm: str = "running"  # running: cosine of latents minus their running mean | none: raw cosine
+    report_lost: int = 0  # a lost track's prediction is reported for its first report_lost lost frames
 
     def with_(self, **kw: Any) -> TrackerConfig:
         if "weights" in kw and isinstance(kw["weights"], dict):
@@ -61,15 +67,24 @@ class TrackerConfig:
         return replace(self, **kw)
 
 
+_PAPER = TrackerConfig()
 PRESETS: dict[str, TrackerConfig] = {
+    # REFERENCE 1: the paper as printed (its state/observation; EMA weight 2/(T+1), see module doc)
+    "paper": _PAPER,
     # REFERENCE 2: the public code's tracker
     "reference": TrackerConfig(name="reference", kalman="reference", ema="fixed", output_box="observation"),
-    # REFERENCE 1: the paper as printed (its state/observation; EMA weight 2/(T+1), see module doc)
-    "paper": TrackerConfig(name="paper", kalman="paper", ema="running", output_box="state"),
+    # the paper's tracker for LiDAR boxes: AB3DMOT's published nuScenes CenterPoint car rules (REFERENCE 4)
+    # for what they specify: every detection (min_score 0), pairs gated at 3D GIoU -0.4 and otherwise
+    # acceptable, max_age 2 (lost once: still reported as its prediction; lost twice: removed)
+    "lidar": replace(
+        _PAPER, name="lidar", min_score=0.0, accept=0.0, n_life=1, report_lost=1, weights=AffinityWeights(giou_gate=-0.4)
+    ),
 }
+# the preset a user gets: measured against ``reference`` on scene-0916 (docs/benchmarks.md, session 4)
+DEFAULT_PRESET = "paper"
 
 
-def preset(name: str, **overrides: Any) -> TrackerConfig:
+def preset(name: str = DEFAULT_PRESET, **overrides: Any) -> TrackerConfig:
     if name not in PRESETS:
         raise ValueError(f"unknown tracker preset {name!r}; choose from {', '.join(PRESETS)}")
     return PRESETS[name].with_(**overrides) if overrides else PRESETS[name]
@@ -175,12 +190,14 @@ def filter_observations(
 class InrTracker:
     """The paper's tracker. ``step`` once per frame, in time order."""
 
-    def __init__(self, config: TrackerConfig | str = "reference"):
+    def __init__(self, config: TrackerConfig | str = DEFAULT_PRESET):
         self.config = preset(config) if isinstance(config, str) else config
         if self.config.ema not in ("fixed", "running"):
             raise ValueError(f"tracker config: ema must be 'fixed' or 'running', got {self.config.ema!r}")
         if self.config.output_box not in ("state", "observation"):
             raise ValueError(f"tracker config: output_box must be 'state' or 'observation', got {self.config.output_box!r}")
+        if not isinstance(self.config.report_lost, int) or self.config.report_lost < 0:
+            raise ValueError(f"tracker config: report_lost must be an integer >= 0, got {self.config.report_lost!r}")
         if self.config.latent_norm not in ("running", "none"):
             raise ValueError(f"tracker config: latent_norm must be 'running' or 'none', got {self.config.latent_norm!r}")
         self.latent_mean = RunningMean()
@@ -294,7 +311,7 @@ class InrTracker:
                 age=t.age,
                 hits=t.hits,
                 lost_count=t.lost_count,
-                reported=t.state in ("tracked", "new"),
+                reported=t.state in ("tracked", "new") or (t.state == "lost" and t.lost_count <= cfg.report_lost),
                 detection_index=t.detection_index,
                 affinity=t.affinity,
                 velocity=t.kf.velocity,
