@@ -40,7 +40,7 @@ def run_demo(out: Path, seed: int = 0, frames: int = 8, width: int = 480, height
     from blinr.overlay import draw_tracks, write_mp4
     from blinr.run import RunFolder
     from blinr.synthetic import make_scenario, make_sequence
-    from blinr.track.pipeline import run_tracking
+    from blinr.track.pipeline import default_preset, run_tracking, tracker_config_record
 
     t0 = time.perf_counter()
     out = Path(out)
@@ -53,10 +53,12 @@ def run_demo(out: Path, seed: int = 0, frames: int = 8, width: int = 480, height
     seconds: dict[str, float] = {}
     reported_by_method = {}
     for method in methods:
-        run = RunFolder.create(out / method, command="demo", config={"seed": seed, "frames": frames, "width": width,
-                                                                      "height": height, "method": method},
-                               dataset="blinr", sequence=sequence.name, method=method, cameras=["CAM_FRONT"])
-        result = run_tracking(sequence, detections, method=method, run=run, progress=progress)
+        preset = default_preset(method, "blinr")
+        config = {"seed": seed, "frames": frames, "width": width, "height": height, "method": method, "preset": preset,
+                  "tracker_config": tracker_config_record(method, preset)}
+        run = RunFolder.create(out / method, command="demo", config=config, dataset="blinr", sequence=sequence.name,
+                               method=method, preset=preset, cameras=["CAM_FRONT"])
+        result = run_tracking(sequence, detections, method=method, preset=preset, run=run, progress=progress)
         reported_by_method[method] = result.reported
         seconds[method] = round(result.seconds, 2)
         metrics[method] = evaluate_sequence(sequence, result.reported)

@@ -111,7 +111,8 @@ class RunFolder:
                 if old_cfg.get(key) != config.get(key):
                     diffs.append(f"config.{key} {old_cfg.get(key)!r} != {config.get(key)!r}")
             if diffs:
-                raise RunFolderMismatch(f"{run_json}: made by a different run ({'; '.join(diffs)}); choose another --out folder")
+                raise RunFolderMismatch(f"{run_json}: made by a different run ({'; '.join(diffs)}); choose another --out folder, "
+                    "or rerun with the settings it was made with")
             if not resume:
                 raise OutputExistsError(f"{path} already holds this run; resume it or choose another folder")
             done = old.completed_frames()

@@ -74,6 +74,22 @@ def test_resume_and_refuse(nuscenes_scene_dir, tmp_path, capsys):
     assert "different run" in capsys.readouterr().err
 
 
+def test_lidar_detections_suggest_the_lidar_preset(nuscenes_scene_dir, tmp_path, caplog):
+    dets = nuscenes_scene_dir / "detections" / "centerpoint_val.json"  # meta.use_lidar: true
+    base = ("--method", "inr", "--fit", "none", "--frames", "0:3")
+    with caplog.at_level("WARNING"):
+        assert _track(nuscenes_scene_dir, dets, tmp_path / "default", *base) == 0
+    assert "--preset lidar" in caplog.text and "centerpoint_val.json" in caplog.text
+    run = json.loads((tmp_path / "default" / "run.json").read_text())
+    assert run["preset"] == "paper" and run["config"]["tracker_config"]["name"] == "paper"
+    assert run["config"]["tracker_config"]["weights"]["giou_gate"] is None  # every setting, defaults included
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        assert _track(nuscenes_scene_dir, dets, tmp_path / "lidar", *base, "--preset", "lidar") == 0
+    assert "--preset lidar" not in caplog.text
+    assert json.loads((tmp_path / "lidar" / "run.json").read_text())["preset"] == "lidar"
+
+
 def test_bad_detections_file(nuscenes_scene_dir, tmp_path, capsys):
     wrong = tmp_path / "other_scene.json"
     wrong.write_text(json.dumps({"results": {"a" * 32: [], "b" * 32: []}}))
@@ -187,6 +203,31 @@ def test_inr_pipeline_with_a_fake_fitter_resumes_without_refitting(nuscenes_scen
     assert _track(nuscenes_scene_dir, gt_file, out, *args) == 0
     assert calls == [5]  # only the missing frame is fitted again
     assert json.loads((out / "tracking_results.json").read_text()) == first
+
+
+def test_detections_under_fit_min_score_are_tracked_with_their_own_box(nuscenes_scene_dir, tmp_path, monkeypatch):
+    import blinr.track.pipeline as pipeline
+
+    scores = []
+
+    def fake_load_fitter(options=None, patch_dir=None, prior="shipped"):
+        def fit(frame, dets, cameras):
+            scores.extend(d.score for d in dets)
+            emb = {"w_shape": np.ones(2), "w_texture": np.ones(2)}
+            return [{"detection_index": i, "box": d.box, "camera": cameras[0].name, **emb} for i, d in enumerate(dets)]
+
+        return fit
+
+    monkeypatch.setattr(pipeline, "load_fitter", fake_load_fitter)
+    dets = nuscenes_scene_dir / "detections" / "centerpoint_val.json"
+    out = tmp_path / "lidar"
+    assert _track(nuscenes_scene_dir, dets, out, "--method", "inr", "--preset", "lidar", "--frames", "0:2") == 0
+    assert scores and min(scores) >= 0.4  # lidar: every detection is tracked, only those >= 0.4 are fitted
+    rec = json.loads((out / "frames" / "000001.json").read_text())
+    low = {s["detection_index"] for s in rec["skipped"] if "fit_min_score" in s["reason"]}
+    assert low and all(rec["detections"][i]["score"] < 0.4 for i in low)
+    matched = {t["detection_index"] for t in rec["tracks"] if t["state"] in ("tracked", "new")}
+    assert low <= matched  # observed with their own box, no latents
 
 
 @pytest.mark.slow

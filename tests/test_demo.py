@@ -51,6 +51,8 @@ def test_demo_writes_a_complete_run_folder(tmp_path):
     # rerunning resumes the same run folders and gives the same numbers
     again = run_demo(out, seed=0, frames=3, width=192, height=108, methods=("ab3dmot",), progress=False)
     assert again["ab3dmot_amota"] == summary["ab3dmot_amota"]
+    cfg = json.loads((out / "ab3dmot" / "run.json").read_text())["config"]
+    assert cfg["preset"] == "nuscenes" and cfg["tracker_config"]["max_age"] == 2  # a resume by other tracker settings is refused
 
 
 def test_explain_reads_affinity_terms_from_a_demo_run(tmp_path, capsys):

@@ -208,6 +208,20 @@ def test_lidar_preset_follows_ab3dmot_output_rules():
     assert ids["A"] != ids["B"]
     with pytest.raises(ValueError, match="report_lost"):
         InrTracker(preset("lidar").with_(report_lost=-1))
+    with pytest.raises(ValueError, match="fit_min_score"):
+        InrTracker(preset("lidar").with_(fit_min_score="0.4"))
+
+
+def test_a_gated_in_pair_of_zero_affinity_matches_whatever_the_order():
+    """lidar (accept 0): a pair 9.5 m apart along the car passes the GIoU gate (-0.36) with every
+    Eq. 10 term 0; it must still be matched, not depend on where the observation is in the list."""
+    far_side = [car(9.5, 0.0), car(0.0, 40.0)]
+    for order in (far_side, far_side[::-1]):
+        tr = InrTracker("lidar")
+        first = tr.step([Observation(car(0.0, 0.0), 0.9, "car", detection_index=0)]).tracks[0].track_id
+        res = tr.step([Observation(b, 0.9, "car", detection_index=i) for i, b in enumerate(order)])
+        mine = next(t for t in res.tracks if t.track_id == first)
+        assert mine.state == "tracked" and order[mine.detection_index][0] == 9.5
 
 
 def test_score_threshold_and_labels_skip():

@@ -205,6 +205,9 @@ def _config(args, **extra) -> dict:
         "prior": args.prior if args.method == "inr" and args.fit == "full" else None,
     }
     cfg.update(extra)
+    from blinr.track.pipeline import tracker_config_record
+
+    cfg["tracker_config"] = tracker_config_record(args.method, cfg["preset"], parse_settings(args.tracker_set))
     return cfg
 
 
@@ -250,6 +253,13 @@ def _nuscenes_run(args) -> None:
     nusc = load_nuscenes(args.dataroot, args.version)
     sample_index = nusc._token2ind["sample"]
     dets, meta = read_detection_results(args.detections, seq, known_token=lambda t: t in sample_index)
+    if args.method == "inr" and args.preset is None and meta.get("use_lidar") is True:
+        log.warning(
+            "%s: meta.use_lidar is true, but the default tracker preset %r is made for camera detections; "
+            "--preset lidar follows AB3DMOT's rules for LiDAR boxes (docs/tracking.md)",
+            args.detections,
+            preset,
+        )
     fit_fn = _fit_fn(args)  # fails early if the fitter is missing
     rf = RunFolder.create(
         args.out,

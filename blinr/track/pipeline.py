@@ -67,6 +67,12 @@ def make_tracker(method: str, preset: str | None, overrides: dict[str, Any] | No
     return InrTracker(cfg) if method == "inr" else Ab3dmot(cfg)
 
 
+def tracker_config_record(method: str, preset: str | None, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Every setting of the tracker ``make_tracker`` builds (defaults included), for a run folder's
+    config: a resume by a blinr whose presets differ is refused instead of mixing two trackers."""
+    return dataclasses.asdict(make_tracker(method, preset, overrides).config)
+
+
 def default_preset(method: str, dataset: str) -> str:
     if method == "inr":
         return DEFAULT_PRESET
@@ -257,12 +263,16 @@ def fit_frame_observations(
     cameras: list[Camera],
     wanted: Sequence[int],
     run_root: Path | None = None,
+    skipped: Sequence[dict[str, Any]] = (),
 ) -> tuple[list[dict[str, Any]], list[Observation], list[dict[str, Any]]]:
     """THE fitter boundary: fit the detections ``wanted`` (frame indices) of one frame; returns the
-    ``fits`` records, the tracker observations built from them and the skipped detections."""
+    ``fits`` records, the tracker observations built from them and the skipped detections
+    (``skipped`` given: detections not passed to the fitter, ``reason`` "not fitted: ...", which are
+    observed with their own box like those the fitter skips)."""
     sub = [dets[i] for i in wanted]
     results = fit_fn(frame, sub, cameras) if sub else []
-    fits, skipped = fit_records_from_results(results, list(wanted), dets, run_root)
+    fits, fit_skipped = fit_records_from_results(results, list(wanted), dets, run_root)
+    skipped = [*skipped, *fit_skipped]
     if run_root is not None:
         _rename_patches(fits, frame.index, Path(run_root))
     return fits, observations_from_fits(fits, dets, _unfitted(skipped)), skipped
@@ -297,18 +307,19 @@ class TrackingRun:
     frames_resumed: int
 
 
-def _wanted(tracker, dets: Sequence[Detection], cameras: Sequence[Camera] = ()) -> list[int]:
-    """Detections worth fitting: the tracker's class, score >= its threshold, inside some camera's
-    widened field of view (the tracker drops the others anyway)."""
+def _wanted(tracker, dets: Sequence[Detection], cameras: Sequence[Camera] = ()) -> tuple[list[int], list[int]]:
+    """Detections the tracker will observe: the tracker's class, score >= its threshold, inside some
+    camera's widened field of view (it drops the others anyway). Returns those worth fitting (score
+    >= ``fit_min_score``) and the rest (observed with their own box)."""
     cfg = tracker.config
-    out = []
+    fit, own = [], []
     for i, d in enumerate(dets):
         if (cfg.labels is not None and d.label not in cfg.labels) or d.score < cfg.min_score:
             continue
         if cameras and best_camera(d.box[:3], cameras, cfg.fov_tolerance_deg)[1] < 0:
             continue
-        out.append(i)
-    return out
+        (fit if d.score >= cfg.fit_min_score else own).append(i)
+    return fit, own
 
 
 def run_tracking(
@@ -359,8 +370,11 @@ def run_tracking(
                 fits = rec["fits"]
                 obs = observations_from_fits(fits, dets, _unfitted(rec.get("skipped", [])))
             else:
+                wanted, own_box = _wanted(tracker, dets, cams)
+                why = "not fitted: score {:.3f} < fit_min_score"
+                low = [{"detection_index": i, "reason": why.format(dets[i].score)} for i in own_box]
                 fits, obs, fit_skipped = fit_frame_observations(
-                    fit_fn, frame, dets, cams, _wanted(tracker, dets, cams), None if run is None else run.path
+                    fit_fn, frame, dets, cams, wanted, None if run is None else run.path, skipped=low
                 )
         else:
             fits, obs = [], observations_from_detections(dets)

@@ -52,6 +52,7 @@ class TrackerConfig:
     weights: AffinityWeights = field(default_factory=AffinityWeights)
     accept: float = 0.48  # minimum affinity of a match
     min_score: float = 0.4  # observations below are not tracked
+    fit_min_score: float = 0.4  # detections below are tracked with their own box, not fitted (--method inr)
     n_life: int = 7  # a lost track is removed when its lost counter exceeds this
     ema: str = "running"  # running (2 / (T + 1)) | fixed (ema_alpha)
     ema_alpha: float = 0.2  # weight of the new embedding (fixed EMA)
@@ -73,9 +74,11 @@ PRESETS: dict[str, TrackerConfig] = {
     "paper": _PAPER,
     # REFERENCE 2: the public code's tracker
     "reference": TrackerConfig(name="reference", kalman="reference", ema="fixed", output_box="observation"),
-    # the paper's tracker for LiDAR boxes: AB3DMOT's published nuScenes CenterPoint car rules (REFERENCE 4)
+    # the paper's tracker for LiDAR boxes: AB3DMOT's published nuScenes CenterPoint car rules (REFERENCE 4,
+    # the values of blinr.track.ab3dmot's "nuscenes" preset; that module imports this one)
     # for what they specify: every detection (min_score 0), pairs gated at 3D GIoU -0.4 and otherwise
-    # acceptable, max_age 2 (lost once: still reported as its prediction; lost twice: removed)
+    # acceptable, max_age 2 (lost once: still reported as its prediction; lost twice: removed); only
+    # detections >= 0.4 (the reference code's threshold) are fitted
     "lidar": replace(
         _PAPER, name="lidar", min_score=0.0, accept=0.0, n_life=1, report_lost=1, weights=AffinityWeights(giou_gate=-0.4)
     ),
@@ -168,7 +171,9 @@ def _match(total: np.ndarray, valid: np.ndarray, accept: float) -> list[tuple[in
     # maximise the summed affinity of acceptable pairs only: a pair below ``accept`` (or gated)
     # is worth nothing, exactly like leaving both sides unmatched
     ok = valid & (total >= accept)
-    gain = np.where(ok, total, 0.0)
+    # + a tiny constant: an acceptable pair of affinity 0 (accept 0, e.g. preset lidar) still beats
+    # leaving both unmatched, so the result does not depend on the order of the observations
+    gain = np.where(ok, total + 1e-6, 0.0)
     rows, cols = linear_sum_assignment(-gain)
     return [(int(r), int(c)) for r, c in zip(rows, cols, strict=True) if ok[r, c]]
 
@@ -196,8 +201,13 @@ class InrTracker:
             raise ValueError(f"tracker config: ema must be 'fixed' or 'running', got {self.config.ema!r}")
         if self.config.output_box not in ("state", "observation"):
             raise ValueError(f"tracker config: output_box must be 'state' or 'observation', got {self.config.output_box!r}")
-        if not isinstance(self.config.report_lost, int) or self.config.report_lost < 0:
-            raise ValueError(f"tracker config: report_lost must be an integer >= 0, got {self.config.report_lost!r}")
+        rl = self.config.report_lost
+        if not isinstance(rl, int) or isinstance(rl, bool) or rl < 0:
+            raise ValueError(f"tracker config: report_lost must be an integer >= 0, got {rl!r}")
+        for name in ("min_score", "fit_min_score", "accept"):
+            v = getattr(self.config, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v):
+                raise ValueError(f"tracker config: {name} must be a finite number, got {v!r}")
         if self.config.latent_norm not in ("running", "none"):
             raise ValueError(f"tracker config: latent_norm must be 'running' or 'none', got {self.config.latent_norm!r}")
         self.latent_mean = RunningMean()
