@@ -74,11 +74,11 @@ PRESETS: dict[str, TrackerConfig] = {
     "paper": _PAPER,
     # REFERENCE 2: the public code's tracker
     "reference": TrackerConfig(name="reference", kalman="reference", ema="fixed", output_box="observation"),
-    # the paper's tracker for LiDAR boxes: AB3DMOT's published nuScenes CenterPoint car rules (REFERENCE 4,
-    # the values of blinr.track.ab3dmot's "nuscenes" preset; that module imports this one)
-    # for what they specify: every detection (min_score 0), pairs gated at 3D GIoU -0.4 and otherwise
-    # acceptable, max_age 2 (lost once: still reported as its prediction; lost twice: removed); only
-    # detections >= 0.4 (the reference code's threshold) are fitted
+    # the paper's tracker for LiDAR boxes, with AB3DMOT's published nuScenes CenterPoint car rules where
+    # they apply (REFERENCE 4; the values of blinr.track.ab3dmot's "nuscenes" preset, which cannot be
+    # imported here: that module imports this one): every detection is tracked (min_score 0), pairs are
+    # gated at 3D GIoU -0.4 and otherwise acceptable, max_age 2 (lost once: reported as its prediction;
+    # twice: removed). Only detections >= 0.4 (fit_min_score, the reference code's threshold) are fitted.
     "lidar": replace(
         _PAPER, name="lidar", min_score=0.0, accept=0.0, n_life=1, report_lost=1, weights=AffinityWeights(giou_gate=-0.4)
     ),
