@@ -37,6 +37,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from blinr.commands.track import parse_settings  # noqa: E402
 from blinr.detections.simulate import SimulatorConfig  # noqa: E402
 from blinr.fit import FitConfig, fit_frame  # noqa: E402
 from blinr.fit import fitter as fitter_mod  # noqa: E402
@@ -382,17 +383,6 @@ def scale_scan(seq, dets, matches, frame_ids, cfg: FitConfig, prior, grid=None, 
             "balloon": {"lam": round(float(lam), 2), **stats(rel - lam * grid[None])}}
 
 
-def _parse_set(items):
-    out = {}
-    for it in items or []:
-        k, v = it.split("=", 1)
-        try:
-            out[k] = json.loads(v)
-        except json.JSONDecodeError:
-            out[k] = v
-    return out
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="3 CAM_FRONT frames (< 1 min)")
@@ -418,7 +408,7 @@ def main(argv=None) -> int:
     if not DATA.is_dir():
         print(json.dumps({"error": f"nuScenes scene-0916 not found at {DATA}"}))
         return 1
-    kw = _parse_set(args.set)
+    kw = parse_settings(args.set, "--set")
     for k in ("preset", "repeat", "perceptual"):
         if getattr(args, k) is not None:
             kw[k] = getattr(args, k)

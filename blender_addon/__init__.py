@@ -15,6 +15,7 @@ import bpy
 from bpy.props import BoolProperty, IntProperty, PointerProperty, StringProperty
 
 _RUNS: dict = {}  # run path -> blinr.blender.runs.LoadedRun (records only), for the panel
+_PREVIEWS: dict = {}  # "patches": a bpy.utils.previews collection of the explanation's patch images
 
 
 def _prefs(context):
@@ -322,10 +323,21 @@ class BLINR_PT_panel(bpy.types.Panel):
         row.operator("blinr.step_frame", text="", icon="TRIA_RIGHT").delta = 1
         box = layout.box()
         box.label(text="Explanation", icon="INFO")
-        for label, value in panel_explanation(context):
+        lines = panel_explanation(context)
+        for label, value in lines:
             r = box.row()
             r.label(text=label)
             r.label(text=value)
+        previews = [(label, _patch_preview(context, value)) for label, value in lines if label in PATCH_LINES]
+        icons = [(label, p.icon_id if p is not None else 0) for label, p in previews]
+        if any(icon for _, icon in icons):
+            # the track's rendered appearance next to the new detection's patch (and its fit)
+            row = box.row()
+            for label, icon in icons:
+                if icon:
+                    cell = row.column()
+                    cell.template_icon(icon_value=icon, scale=5.0)
+                    cell.label(text=PATCH_LINES[label])
         col = layout.column(align=True)
         col.operator("blinr.fit_frame", icon="MOD_PHYSICS")
         if s.fit_message:
@@ -338,6 +350,29 @@ class BLINR_PT_panel(bpy.types.Panel):
         row.prop(s, "replay_scale")
         col.operator("blinr.render_replay", icon="RENDER_ANIMATION")
         col.operator("blinr.render_reference", icon="RENDER_STILL")
+
+
+PATCH_LINES = {"track appearance (previous fit render)": "track", "detection patch (photo)": "photo",
+               "detection fit (render)": "fit"}
+
+
+def _patch_preview(context, rel_path: str):
+    """The preview (``bpy.types.ImagePreview``) of a patch image of the open run folder, or None when it
+    cannot be shown. Its ``icon_id`` is 0 in background mode (no UI draws icons there)."""
+    import os
+
+    try:
+        from bpy.utils import previews
+
+        if "patches" not in _PREVIEWS:
+            _PREVIEWS["patches"] = previews.new()
+        pcoll = _PREVIEWS["patches"]
+        path = os.path.join(bpy.path.abspath(context.scene.blinr.run_path), rel_path)
+        if not os.path.isfile(path):
+            return None
+        return pcoll[path] if path in pcoll else pcoll.load(path, path, "IMAGE")
+    except Exception:  # noqa: BLE001 - drawing must never raise
+        return None
 
 
 def panel_explanation(context) -> list[tuple[str, str]]:
@@ -368,6 +403,10 @@ def register():
 
 
 def unregister():
+    if "patches" in _PREVIEWS:
+        from bpy.utils import previews
+
+        previews.remove(_PREVIEWS.pop("patches"))
     del bpy.types.Scene.blinr
     for cls in reversed(CLASSES):
         bpy.utils.unregister_class(cls)

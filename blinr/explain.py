@@ -1,8 +1,10 @@
 """Explanations of tracking decisions, read from a run folder's frame records (``docs/run_format.md``).
 
 For a track at a frame: its state and score, the detection it was matched to, each affinity term of
-that match (3D IoU, latent cosine, centroid, total), the fit's final losses and the latent distance
-to the track's previous fit. The add-on panel shows these lines; ``blinr explain`` prints them.
+that match (3D IoU, latent term and the centred latent cosine it comes from, centroid, total), the fit's
+final losses, the latent distance to the track's previous fit, and the patch images the match compared
+(the track's previous fit render, the new detection's photo patch and its fit render; paths in the run
+folder). The add-on panel shows these lines; ``blinr explain`` prints them.
 """
 
 from __future__ import annotations
@@ -60,8 +62,9 @@ def explain_track(records: Mapping[int, dict], frame_index: int, track_id: int) 
         d = rec["detections"][int(det)]
         lines.append(("detection score", _fmt(d.get("score"))))
     aff = track.get("affinity") or {}
-    for term in ("iou", "latent", "centroid", "total"):
-        lines.append((f"affinity {term}", _fmt(aff.get(term))))
+    for term in ("iou", "latent", "latent_cosine", "centroid", "total"):
+        if term in aff or term != "latent_cosine":
+            lines.append((f"affinity {term}", _fmt(aff.get(term))))
     fit = next((f for f in rec.get("fits", []) if det is not None and f.get("detection_index") == det), None)
     if fit:
         losses = fit.get("losses") or []
@@ -78,6 +81,13 @@ def explain_track(records: Mapping[int, dict], frame_index: int, track_id: int) 
             if t and t.get("detection_index") is not None:
                 prev = next((f for f in r.get("fits", []) if f.get("detection_index") == t["detection_index"]), prev)
         lines.append(("latent distance to previous fit", _fmt(latent_distance(fit, prev))))
+        # what the match compared: the track's rendered appearance (its previous fit) beside the new patch
+        if prev and prev.get("patch_render"):
+            lines.append(("track appearance (previous fit render)", prev["patch_render"]))
+        if fit.get("patch_photo"):
+            lines.append(("detection patch (photo)", fit["patch_photo"]))
+        if fit.get("patch_render"):
+            lines.append(("detection fit (render)", fit["patch_render"]))
     if track.get("removed_reason"):
         lines.append(("removed because", track["removed_reason"]))
     return lines

@@ -201,6 +201,25 @@ def test_panel_draws_explanation(addon, demo_run):
     assert "affinity latent" in log and "tracked" in log and "Explanation" in log
 
 
+def test_panel_shows_the_tracks_appearance_next_to_the_new_patch(addon, tmp_path):
+    run = write_demo_run(tmp_path / "run", frames=3, width=48, height=32, patches=True)
+    sc = bpy.context.scene
+    sc.blinr.run_path = str(run)
+    bpy.ops.blinr.build_scene()
+    sc.frame_set(2)
+    bpy.context.view_layer.objects.active = bpy.data.objects["track_0001"]
+    lines = dict(addon.panel_explanation(bpy.context))
+    assert lines["track appearance (previous fit render)"] == "patches/000001_detection000_render.png"
+    assert lines["detection patch (photo)"] == "patches/000002_detection000_photo.png"
+    # the panel loads both images as previews (drawn as icons in the UI; background mode has no icons)
+    for key in ("track appearance (previous fit render)", "detection patch (photo)"):
+        assert tuple(addon._patch_preview(bpy.context, lines[key]).image_size) == (16, 16)
+    assert addon._patch_preview(bpy.context, "patches/missing.png") is None
+    log: list[str] = []
+    addon.BLINR_PT_panel.draw(type("P", (), {"layout": _Layout(log)})(), bpy.context)
+    assert "patches/000002_detection000_photo.png" in log
+
+
 def test_fit_job_drives_the_fitter(addon, demo_run, monkeypatch):
     """The real fitjob with the fitter and the prior stubbed: frames, detections and results flow."""
     pytest.importorskip("torch")

@@ -267,3 +267,47 @@ def test_bad_observation():
         Observation(np.array([0, 0, 0, 1, 1, 1, np.nan]), 0.5)
     with pytest.raises(ValueError, match="positive"):
         Observation(np.array([0, 0, 0, 1, 0, 1, 0]), 0.5)
+
+
+def test_calibrated_latent_term_is_the_logistic_of_the_cosine_and_zero_without_embeddings():
+    from blinr.track.affinity import AffinityWeights, affinity
+
+    boxes = np.stack([car(0.0, 0.0), car(6.0, 0.0)])
+    e = [np.array([1.0, 0.0, 0.0]), np.array([0.6, 0.8, 0.0])]
+    plain = affinity(boxes, e, boxes, [e[0], None], AffinityWeights())
+    calib = affinity(boxes, e, boxes, [e[0], None], AffinityWeights(latent_logistic=(-1.0, 4.0)))
+    np.testing.assert_allclose(plain.cosine[:, 0], [1.0, 0.6])
+    np.testing.assert_allclose(calib.latent[:, 0], 1.0 / (1.0 + np.exp(-(-1.0 + 4.0 * np.array([1.0, 0.6])))))
+    assert (calib.latent[:, 1] == 0).all() and (plain.latent[:, 1] == 0).all()  # no embedding: no latent evidence
+    assert calib.total[0, 0] - plain.total[0, 0] == pytest.approx(0.4 * (calib.latent[0, 0] - 1.0))
+    # the tracker records the cosine the term came from
+    tr = InrTracker(preset("paper").with_(weights={"latent_logistic": (-1.0, 4.0)}))
+    _, results = run(tr, [[(car(0, 0), "A", e[0]), (car(9, 0), "B", e[1])], [(car(0.5, 0), "A", e[0]), (car(9.5, 0), "B", e[1])]])
+    aff = {t.track_id: t.affinity for t in results[1].tracks}
+    assert all("latent_cosine" in a for a in aff.values())
+    assert all(a["latent"] == pytest.approx(1.0 / (1.0 + math.exp(1.0 - 4.0 * a["latent_cosine"]))) for a in aff.values())
+
+
+def test_explain_shows_the_tracks_appearance_next_to_the_new_patch():
+    from blinr.explain import explain_track
+
+    def fit(i):
+        stem = f"patches/{i:06d}_detection000"
+        return {"detection_index": 0, "w_shape": [0.1 * i, 1.0], "w_texture": [1.0, -0.2 * i],
+                "losses": [{"step": 0, "total": 1.0}], "patch_render": f"{stem}_render.png", "patch_photo": f"{stem}_photo.png"}
+
+    records = {
+        i: {"tracks": [{"track_id": 3, "state": "tracked", "detection_index": 0,
+                        "affinity": {"iou": 0.5, "latent": 0.7, "latent_cosine": 0.8, "centroid": 0.9, "total": 1.8}}],
+            "detections": [{"score": 0.9}], "fits": [fit(i)]}
+        for i in (4, 5)
+    }
+    lines = dict(explain_track(records, 5, 3))
+    assert lines["track appearance (previous fit render)"] == "patches/000004_detection000_render.png"
+    assert lines["detection patch (photo)"] == "patches/000005_detection000_photo.png"
+    assert lines["detection fit (render)"] == "patches/000005_detection000_render.png"
+    assert float(lines["affinity latent_cosine"]) == pytest.approx(0.8)
+    assert float(lines["latent distance to previous fit"]) == pytest.approx(math.hypot(0.1, 0.2), rel=1e-3)
+    # a record without the cosine (older runs, AB3DMOT) shows no such line
+    del records[5]["tracks"][0]["affinity"]["latent_cosine"]
+    assert "affinity latent_cosine" not in dict(explain_track(records, 5, 3))

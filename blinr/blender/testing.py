@@ -38,8 +38,9 @@ def _textured_box_glb(path: Path, size=(0.9, 0.4, 0.3), color=(200, 40, 40)) -> 
 
 
 def write_demo_run(path, *, frames: int = 3, width: int = 64, height: int = 48, meshes: bool = True,
-                   image_dir: Path | None = None) -> Path:
-    """Write a run folder at ``path`` (must not exist or be empty) and return it."""
+                   image_dir: Path | None = None, patches: bool = False) -> Path:
+    """Write a run folder at ``path`` (must not exist or be empty) and return it; ``patches``: with the
+    fits' patch images (render and photo PNGs, as ``blinr track`` writes them)."""
     from blinr.run import RunFolder
 
     path = Path(path)
@@ -74,6 +75,14 @@ def write_demo_run(path, *, frames: int = 3, width: int = 64, height: int = 48, 
                          "losses": [{"step": s, "total": 1.0 / (s + 1), "rgb": 0.5 / (s + 1), "perc": 0.4 / (s + 1)}
                                     for s in range(3)],
                          "patch_render": None, "patch_photo": None, "mask": None, "mesh": mesh_rel})
+            if patches:
+                import cv2
+
+                for key, colour in (("patch_render", (90, 90, 200)), ("patch_photo", (80, 100, 180))):
+                    rel = f"patches/{i:06d}_detection000_{key.split('_')[1]}.png"
+                    (path / rel).parent.mkdir(parents=True, exist_ok=True)
+                    cv2.imwrite(str(path / rel), np.full((16, 16, 3), colour, np.uint8))
+                    fits[-1][key] = rel
         state = "new" if i == 0 else "tracked"
         aff = None if i == 0 else {"iou": 0.6, "latent": 0.2, "centroid": 1.5, "total": 0.7}
         tracks = [

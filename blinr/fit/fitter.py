@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from blinr.datasets.types import Detection, Frame
+from blinr.fit.appearance import prefit_texture, robust_colour_loss
 from blinr.fit.losses import embedding_regulariser, masked_rgb_l2
 from blinr.fit.perceptual import PERCEPTUAL, find_vgg16_weights, make_perceptual
 from blinr.fit.render import ViewSet, build_views, end_on_angle, render_views, so3_exp, yaw_matrix
@@ -59,7 +60,15 @@ class FitConfig:
     Loss: ``w_rgb`` x masked RGB L2 (Eq. 3) + ``w_perc`` x perceptual (Eq. 4, metric ``perceptual``:
     ``gradpyr`` offline default, ``lpips`` with ImageNet VGG16 weights from ``vgg_weights`` /
     ``$BLINR_VGG16_WEIGHTS`` / torchvision's cache, ``auto`` = lpips when found, or ``random_vgg``,
-    ``randconv``, ``ssim``, ``l2``) + ``w_embed_shape`` / ``w_embed_texture`` x Eq. 9 with ``alpha``.
+    ``randconv``, ``ssim``, ``l2``) + ``w_embed_shape`` / ``w_embed_texture`` x Eq. 9 with ``alpha``
+    + ``w_colour`` x the robust colour loss (:func:`blinr.fit.appearance.robust_colour_loss`, in the
+    schedule's texture steps; the default schedule has none).
+    Appearance: before the schedule, the colour pre-fit (:func:`blinr.fit.appearance.prefit_texture`)
+    moves w_T for ``prefit_iters`` Adam iterations at ``prefit_lr`` to the photo's colours on the raster of
+    the initial pose: per pixel a Charbonnier penalty (``colour_eps``) on the distance in ``colour_space``
+    (``lab``: Delta E / 100) plus ``w_quantile`` x the distance between the sorted colours of render and
+    photo per view (their colour distributions), with Eq. 9 at ``w_embed_texture``. ``prefit_iters`` 0:
+    no pre-fit (sessions 1-4).
     ``min_visible_px``: objects with fewer own pixels (working resolution) in all views at the first
     step are not refined (reported unfitted, "occluded"). ``min_rotation_px``: the heading of objects
     whose projected box is smaller than this (larger side, source pixels) is kept from the detection
@@ -92,8 +101,14 @@ class FitConfig:
     vgg_weights: str | None = None
     w_rgb: float = 2.0
     w_perc: float = 10.0
+    w_colour: float = 4.0
     w_embed_shape: float = 3.0
-    w_embed_texture: float = 10.0
+    w_embed_texture: float = 0.1
+    prefit_iters: int = 80
+    prefit_lr: float = 0.3
+    colour_eps: float = 0.1
+    colour_space: str = "lab"
+    w_quantile: float = 1.0
     alpha: float = 0.7
     patch_size: int = 96
     pad_frac: float = 0.15
@@ -127,7 +142,7 @@ class FitConfig:
         for name, allowed in (
             ("rotation", ("yaw", "so3")), ("translation", ("ray", "world")), ("background", ("plate", "photo", "black")),
             ("latent_init", ("reference", "avg")), ("size_from", ("detection", "mesh")), ("preset", SCHEDULES),
-            ("perceptual", (*PERCEPTUAL, "auto")),
+            ("perceptual", (*PERCEPTUAL, "auto")), ("colour_space", ("lab", "rgb")),
         ):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"FitConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
@@ -405,6 +420,29 @@ def _generate(G, objs: _Objects, step, cache: dict):
     return m
 
 
+@torch.no_grad()
+def _prefit_colours(G, objs: _Objects, vs: ViewSet, cfg: FitConfig, cache: dict, obj_of_view: torch.Tensor) -> None:
+    """Move w_T to the photographed colours (:func:`blinr.fit.appearance.prefit_texture`) on the raster of
+    the initial pose and shape; the geometry is kept for the first texture steps."""
+    ws, wt = objs.params["shape"], objs.params["texture"]
+    geo = G.geometry(ws)
+    cache["geometry"], cache["geometry_ws"] = geo, ws.detach().clone()
+    mesh = copy.copy(geo)
+    mesh.colors = G.colors_at(geo.verts, geo.vert_object, ws, wt)
+    R, t, s = objs.pose()
+    out = render_views(mesh, R, t, s, vs, shading=cfg.shading, cull_backfaces=cfg.cull_backfaces, keep_raster=True)
+    w_avg = torch.as_tensor(G.w_avg_texture).float().reshape(-1)
+    with torch.enable_grad():
+        new = prefit_texture(G, geo, ws, wt, w_avg, out, vs.photo, vs.valid, obj_of_view, **prefit_options(cfg))
+    wt.copy_(new)
+
+
+def prefit_options(cfg: FitConfig) -> dict:
+    """The keyword arguments of :func:`blinr.fit.appearance.prefit_texture` that ``cfg`` sets."""
+    return dict(iters=cfg.prefit_iters, lr=cfg.prefit_lr, w_reg=cfg.w_embed_texture, alpha=cfg.alpha, eps=cfg.colour_eps,
+                space=cfg.colour_space, w_quantile=cfg.w_quantile)
+
+
 def _losses(G, objs: _Objects, vs: ViewSet, metric, step, cfg: FitConfig, cache: dict, obj_of_view: torch.Tensor, n: int):
     """Per-object total loss (n,) and the per-object terms."""
     t0 = time.perf_counter()
@@ -418,7 +456,10 @@ def _losses(G, objs: _Objects, vs: ViewSet, metric, step, cfg: FitConfig, cache:
     for key, dt in (("generate", t1 - t0), ("render", t2 - t1), ("perceptual", time.perf_counter() - t2)):
         LAST_TIMINGS[key] = LAST_TIMINGS.get(key, 0.0) + dt
     rgb = masked_rgb_l2(out.rgb, vs.photo, out.alpha, vs.valid) if step.rgb else torch.zeros_like(perc)
-    per_view = cfg.w_rgb * rgb + cfg.w_perc * perc
+    colour = torch.zeros_like(perc)
+    if cfg.w_colour > 0 and "texture" in step.groups:
+        colour = robust_colour_loss(out.rgb, vs.photo, out.alpha, vs.valid, eps=cfg.colour_eps, space=cfg.colour_space)
+    per_view = cfg.w_rgb * rgb + cfg.w_perc * perc + cfg.w_colour * colour
     nviews = torch.bincount(obj_of_view, minlength=n).clamp_min(1).float()
     data = torch.zeros(n).index_add(0, obj_of_view, per_view) / nviews
     emb_s = embedding_regulariser(objs.params["shape"], torch.as_tensor(G.w_avg_shape).float().reshape(-1), cfg.alpha)
@@ -435,6 +476,7 @@ def _losses(G, objs: _Objects, vs: ViewSet, metric, step, cfg: FitConfig, cache:
     emb = emb + anchor
     terms = {
         "rgb": torch.zeros(n).index_add(0, obj_of_view, rgb.detach()) / nviews,
+        "colour": torch.zeros(n).index_add(0, obj_of_view, colour.detach()) / nviews,
         "perceptual": torch.zeros(n).index_add(0, obj_of_view, perc.detach()) / nviews,
         "embed": emb.detach(),
     }
@@ -525,12 +567,14 @@ def fit_frame(
     groups = [g for g in GROUPS if g in objs.params]
     opt = torch.optim.Adam([{"params": [objs.params[g]], "lr": sched.lr.get(g, 0.0), "name": g} for g in groups])
 
+    if cfg.prefit_iters > 0 and hasattr(G, "colors_at"):
+        _prefit_colours(G, objs, vs, cfg, cache, obj_of_view)
     if cfg.flip_test:
         _flip_test(G, objs, vs, metric, sched.steps[0] if sched.steps else None, cfg, cache, obj_of_view, n)
 
     occluded: dict[int, str] = {}
     hist: list[torch.Tensor] = []
-    terms_hist: dict[str, list[torch.Tensor]] = {"rgb": [], "perceptual": [], "embed": []}
+    terms_hist: dict[str, list[torch.Tensor]] = {"rgb": [], "colour": [], "perceptual": [], "embed": []}
     frozen: torch.Tensor | None = None
     extent = torch.zeros(n)
     for v in vs.views:

@@ -281,6 +281,10 @@ class Rendered:
     instance: torch.Tensor
     own: torch.Tensor
     depth: torch.Tensor
+    raster: dr.Raster | None = None  # with keep_raster: the raster, its faces and, per rasterized vertex,
+    faces: torch.Tensor | None = None  # the mesh vertex it is (``vert_index``): colour = interpolate(colors[vert_index])
+    vert_index: torch.Tensor | None = None
+    shade: torch.Tensor | None = None  # (B, S, S, 1) the Lambert factor the albedo was multiplied by (shading > 0)
 
 
 def _object_ranges(index: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -302,6 +306,7 @@ def render_views(
     light_dir=(0.3, -1.0, -0.4),
     cull_backfaces: bool = False,
     cull_outside: bool = True,
+    keep_raster: bool = False,
 ) -> Rendered:
     """Render every view in one rasterize call.
 
@@ -313,7 +318,8 @@ def render_views(
     (for closed meshes with outward normals, as the prior's DMTet and procedural meshes are).
     ``cull_outside`` drops faces lying wholly beyond one side of their view's window by more than
     1.5 px (in front of the camera): they cover no pixel and their edges' antialiasing band reaches
-    none, so the image and gradients are unchanged (~1/3 of the faces of a crowded frame's patches)."""
+    none, so the image and gradients are unchanged (~1/3 of the faces of a crowded frame's patches).
+    ``keep_raster`` returns the raster with the result (:class:`Rendered`)."""
     Hs, Ws = vs.size
     B = len(vs.views)
     dev, dtype = R.device, R.dtype
@@ -374,11 +380,13 @@ def render_views(
         attr = torch.cat([colors, _vertex_normals(verts_cam, faces)], -1)
     col = dr.interpolate(torch.cat([attr, torch.ones_like(attr[:, :1])], -1), rast, faces)  # (B, S, S, C+1)
     rgb = col[..., :3]
+    shade = None
     if shading > 0:
         n = F.normalize(col[..., 3:6], dim=-1)
         ld = F.normalize(torch.tensor(light_dir, dtype=dtype, device=dev), dim=0)
         lam = (n * -ld).sum(-1, keepdim=True).abs()
-        rgb = rgb * (1.0 - shading + shading * lam)
+        shade = 1.0 - shading + shading * lam
+        rgb = rgb * shade
     cov = col[..., -1:]
     bg = background.permute(0, 2, 3, 1)
     img = torch.cat([rgb + (1.0 - cov) * bg, cov], -1)  # background where uncovered
@@ -387,7 +395,8 @@ def render_views(
         img = dr.antialias(img, rast, verts_cam, faces, vs.K.to(dev, dtype), bg4)
     img = img.permute(0, 3, 1, 2)
     own = rast.object == torch.tensor([v.obj for v in vs.views], device=dev)[:, None, None]
-    return Rendered(rgb=img[:, :3], alpha=img[:, 3:4], instance=rast.object, own=own & rast.mask, depth=rast.depth)
+    kept = dict(raster=rast, faces=faces, vert_index=v_order[src_v], shade=shade) if keep_raster else {}
+    return Rendered(rgb=img[:, :3], alpha=img[:, 3:4], instance=rast.object, own=own & rast.mask, depth=rast.depth, **kept)
 
 
 @torch.no_grad()

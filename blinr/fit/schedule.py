@@ -13,9 +13,11 @@ Presets (see ../shared/REFERENCE.md sections 1-2):
   shape (lr 0.06), steps 3-5 yaw, translation (0.03) and scale (1e-6), levels 2-4 and no RGB term
   once shape or pose move.
 - ``none``: every group from the first step, all levels, RGB term on (the ablation).
-- ``blinr``: tuned here for the CPU working resolution and our prior (2 texture steps, then pose,
-  shape and scale together for 4 steps, then pose and scale for 2; RGB term only in the texture
-  steps; learning rates decayed (cosine) to 0.2x by the last step); the default. Its depth
+- ``blinr``: tuned here for the CPU working resolution and our prior (pose, shape and scale together
+  for 4 steps, then pose and scale for 2; no RGB term; learning rates decayed (cosine) to 0.2x by the
+  last step); the default. It has no texture steps: w_T is fitted before the schedule by the colour
+  pre-fit (:func:`blinr.fit.appearance.prefit_texture`, ``FitConfig.prefit_iters``), which replaced
+  the 2 texture-only steps of sessions 1-4 (docs/benchmarks.md, "Appearance"). Its depth
   learning rate is 0: on nuScenes scene-0916 every depth step we tried made the median centre
   error worse (the image fixes only the apparent size, scale / depth, and with the simulator's
   size noise that is no better a depth cue than the detection's own depth; see docs/benchmarks.md).
@@ -96,8 +98,8 @@ def make_schedule(name: str = "blinr", repeat: int = 1, steps: int | None = None
         base = [Step(frozenset(GROUPS), all_)] * n
         rates = dict(_LR_BLINR)
     elif name == "blinr":
-        base = [Step(tex, all_)] * 2
-        base += [Step(frozenset({"shape", "scale"}) | POSE, all_, rgb=False)] * 4
+        # no texture-only steps: the colour pre-fit (FitConfig.prefit_iters) fits w_T before the schedule
+        base = [Step(frozenset({"shape", "scale"}) | POSE, all_, rgb=False)] * 4
         base += [Step(POSE | {"scale"}, (1, 2, 3, 4), rgb=False)] * 2
         rates = dict(_LR_BLINR)
     else:

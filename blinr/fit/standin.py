@@ -3,7 +3,8 @@ weights: one fixed procedural car mesh (:mod:`blinr.prior.procedural`) in the no
 It is NOT a generator: ``w_S`` only stretches the template along its three axes (up to +-15 %) and
 ``w_T`` sets its paint colour (sigmoid of the first three entries). It has the Prior API that the fitter uses (``map_shape``,
 ``map_texture``, ``truncate``, ``w_avg_shape``, ``w_avg_texture``, ``config['z_dim']``,
-``generate(w_s, w_t)`` -> packed mesh)."""
+``generate(w_s, w_t)`` -> packed mesh, ``geometry(w_s)`` and ``colors_at(points, obj, w_s, w_t)`` for the
+colour pre-fit)."""
 
 from __future__ import annotations
 
@@ -51,19 +52,38 @@ class TemplatePrior(nn.Module):
         avg = self.w_avg_shape if shape else self.w_avg_texture
         return avg + psi * (w - avg)
 
-    def generate(self, w_s: torch.Tensor, w_t: torch.Tensor | None = None) -> PackedMesh:
+    @staticmethod
+    def _stretch(w_s: torch.Tensor) -> torch.Tensor:
+        return 1.0 + 0.15 * torch.tanh(w_s[:, :3])  # (n, 3)
+
+    def geometry(self, w_s: torch.Tensor) -> PackedMesh:
+        """The stretched templates, without colours."""
         if w_s.dim() == 1:
             w_s = w_s[None]
         n, nv, nf = len(w_s), len(self.template), len(self.template_faces)
-        stretch = 1.0 + 0.15 * torch.tanh(w_s[:, :3])  # (n, 3)
-        verts = (self.template[None] * stretch[:, None]).reshape(-1, 3)
+        verts = (self.template[None] * self._stretch(w_s)[:, None]).reshape(-1, 3)
         faces = (self.template_faces[None] + nv * torch.arange(n)[:, None, None]).reshape(-1, 3)
         vobj = torch.arange(n).repeat_interleave(nv)
         fobj = torch.arange(n).repeat_interleave(nf)
-        colors = None
+        return PackedMesh(verts, faces, vobj, fobj)
+
+    def colors_at(self, points: torch.Tensor, obj: torch.Tensor, w_s: torch.Tensor, w_t: torch.Tensor) -> torch.Tensor:
+        """Colours (N, 3) at surface points of objects ``obj``: the template colour of the nearest template
+        vertex (un-stretched), its paint replaced by sigmoid(w_T[:3])."""
+        local = points / self._stretch(w_s)[obj]
+        nearest = torch.cdist(local.detach(), self.template).argmin(1)
+        paint = self.paint[nearest]  # (N, 1)
+        colour = torch.sigmoid(w_t[:, :3])[obj]  # mid grey at w_t = 0
+        return paint * colour + (1.0 - paint) * self.template_colors[nearest]
+
+    def generate(self, w_s: torch.Tensor, w_t: torch.Tensor | None = None) -> PackedMesh:
+        if w_s.dim() == 1:
+            w_s = w_s[None]
+        m = self.geometry(w_s)
         if w_t is not None:
             if w_t.dim() == 1:
                 w_t = w_t[None]
+            n, nv = len(w_s), len(self.template)
             paint = torch.sigmoid(w_t[:, :3])[:, None]  # (n, 1, 3): mid grey at w_t = 0
-            colors = (self.paint[None] * paint + (1.0 - self.paint[None]) * self.template_colors[None]).reshape(-1, 3)
-        return PackedMesh(verts, faces, vobj, fobj, colors)
+            m.colors = (self.paint[None] * paint + (1.0 - self.paint[None]) * self.template_colors[None]).reshape(n * nv, 3)
+        return m

@@ -1,6 +1,8 @@
 """Affinity of Eq. 10 between tracks and observations, and camera field-of-view checks.
 
 A = w_iou * IoU_3D + w_latent * max(cos(z_track, z_obs), 0) + w_centroid * max(1 - d / d0, 0),
+(or, with ``latent_logistic`` (a, b), ``w_latent * sigmoid(a + b cos)``: the cosine calibrated to the
+probability that the two are the same car, on the pairs of benchmarks/appearance.py),
 with d the bird's-eye centre distance; pairs with d >= gate (or, with ``giou_gate`` set, a 3D GIoU
 below it) are implausible (no affinity, never matched). The latent term is 0 where either side has no embedding.
 
@@ -32,6 +34,9 @@ class AffinityWeights:
     centroid_scale: float = 8.5  # d0, metres
     gate: float = 15.0  # metres
     giou_gate: float | None = None  # also gate pairs whose 3D GIoU is below this (AB3DMOT's rule); None: off
+    # latent term as p(same car) = sigmoid(a + b * cos) of the centred cosine (benchmarks/appearance.py fits
+    # (a, b) on same/different-car pairs); None: max(cos, 0) as Eq. 10
+    latent_logistic: tuple[float, float] | None = None
 
 
 @dataclass
@@ -41,6 +46,7 @@ class Affinity:
     centroid: np.ndarray
     total: np.ndarray
     valid: np.ndarray  # False where gated out
+    cosine: np.ndarray | None = None  # the (centred) latent cosine the latent term comes from; 0 where missing
 
 
 def _stack(emb: Sequence[np.ndarray | None]) -> tuple[np.ndarray, np.ndarray]:
@@ -86,15 +92,32 @@ class RunningMean:
 
 def cosine_matrix(a: Sequence[np.ndarray | None], b: Sequence[np.ndarray | None]) -> np.ndarray:
     """Cosine similarity (N, M); 0 where either embedding is missing."""
+    return _cosines(a, b)[0]
+
+
+def _cosines(a: Sequence[np.ndarray | None], b: Sequence[np.ndarray | None]) -> tuple[np.ndarray, np.ndarray]:
+    """Cosine similarity (N, M) and whether both embeddings exist (N, M)."""
     if len(a) == 0 or len(b) == 0:
-        return np.zeros((len(a), len(b)))
+        return np.zeros((len(a), len(b))), np.zeros((len(a), len(b)), bool)
     ea, ha = _stack(a)
     eb, hb = _stack(b)
+    both = ha[:, None] & hb[None]
     if ea.shape[1] != eb.shape[1]:
         if ha.any() and hb.any():
             raise ValueError(f"track and observation embeddings differ in size ({ea.shape[1]} vs {eb.shape[1]})")
-        return np.zeros((len(a), len(b)))
-    return np.where(ha[:, None] & hb[None], ea @ eb.T, 0.0)
+        return np.zeros((len(a), len(b))), np.zeros((len(a), len(b)), bool)
+    return np.where(both, ea @ eb.T, 0.0), both
+
+
+def latent_similarity(a: Sequence[np.ndarray | None], b: Sequence[np.ndarray | None],
+                      logistic: tuple[float, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The affinity's latent term (N, M) in [0, 1] and the cosines it comes from: ``max(cos, 0)``, or with
+    ``logistic`` (a, b) the calibrated probability of the same car, ``sigmoid(a + b cos)``; 0 where either
+    embedding is missing."""
+    cos, both = _cosines(a, b)
+    if logistic is None:
+        return np.maximum(cos, 0.0), cos
+    return np.where(both, 1.0 / (1.0 + np.exp(-(logistic[0] + logistic[1] * cos))), 0.0), cos
 
 
 def affinity(
@@ -111,11 +134,14 @@ def affinity(
     valid = d < weights.gate
     if weights.giou_gate is not None and valid.size:
         valid &= giou_3d(tb, ob) >= weights.giou_gate
-    lat = np.maximum(cosine_matrix(track_emb, obs_emb), 0.0) if weights.latent else np.zeros_like(iou)
+    if weights.latent:
+        lat, cos = latent_similarity(track_emb, obs_emb, weights.latent_logistic)
+    else:
+        lat, cos = np.zeros_like(iou), cosine_matrix(track_emb, obs_emb)
     cen = np.maximum(1.0 - d / weights.centroid_scale, 0.0)
     total = weights.iou * iou + weights.latent * lat + weights.centroid * cen
     total = np.where(valid, total, 0.0)
-    return Affinity(iou=iou, latent=lat, centroid=cen, total=total, valid=valid)
+    return Affinity(iou=iou, latent=lat, centroid=cen, total=total, valid=valid, cosine=cos)
 
 
 def fov_margin(point_world: np.ndarray, camera: Camera, tolerance_deg: float = 15.0) -> float:

@@ -270,6 +270,7 @@ class InrTracker:
             t.affinity = {
                 "iou": float(aff.iou[r, c]),
                 "latent": float(aff.latent[r, c]),
+                "latent_cosine": float(aff.cosine[r, c]),
                 "centroid": float(aff.centroid[r, c]),
                 "total": float(aff.total[r, c]),
             }
