@@ -1,7 +1,11 @@
-"""The ``blinr`` command line: each sub-command lives in its own module under ``blinr.commands``.
+"""blinr: track cars in camera video by inverse rendering (fit a generative 3D car to every detection, then track).
 
-A command module defines ``register(subparsers)`` which adds its parser and sets
-``func`` (called with the parsed namespace, returns an exit code). Modules import heavy
+Start with "blinr demo" (synthetic street, INR and AB3DMOT, metrics and a video); "blinr COMMAND --help"
+tells each command's options.
+
+Developers: each sub-command lives in its own module under ``blinr.commands``. A command module defines
+``register(subparsers)`` which adds its parser and sets ``func`` (called with the parsed namespace,
+returns an exit code). Modules import heavy
 libraries (torch, bpy) inside their functions, so ``blinr --help`` stays fast.
 """
 
@@ -27,7 +31,7 @@ COMMAND_MODULES = [
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="blinr", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="blinr", description=__doc__.split("\n\nDevelopers:")[0])
     parser.add_argument("--version", action="version", version=f"blinr {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")

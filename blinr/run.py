@@ -143,6 +143,13 @@ class RunFolder:
         """Open an existing run folder (reads ``run.json``)."""
         path = Path(path)
         run_json = path / "run.json"
+        if not run_json.is_file() and path.is_dir():
+            inner = sorted(p.name for p in path.iterdir() if (p / "run.json").is_file())
+            if inner:  # e.g. a `blinr demo` folder, which holds one run folder per method
+                raise FileNotFoundError(
+                    f"{path} is not a run folder (no run.json); it holds the run folders {', '.join(inner)}: "
+                    f"pass one of them, e.g. {path / inner[0]}"
+                )
         meta = read_json(run_json, "run.json (is this a run folder?)")
         if not isinstance(meta, dict) or "command" not in meta:
             raise ValueError(f"{run_json}: field 'command' missing")

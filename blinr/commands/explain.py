@@ -14,15 +14,20 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from blinr.commands.track import _guarded
+
+    return _guarded(_explain, args)
+
+
+def _explain(args: argparse.Namespace) -> None:
     from blinr.explain import explain_track, load_records
 
     records = load_records(args.run)
     if args.frame not in records:
         have = f"{min(records)}..{max(records)}" if records else "none"
-        raise SystemExit(f"{args.run}: no record for frame {args.frame} (frames: {have})")
+        raise ValueError(f"{args.run}: no record for frame {args.frame} (frames: {have})")
     ids = [args.track] if args.track is not None else [int(t["track_id"]) for t in records[args.frame]["tracks"]]
     for tid in ids:
         for label, value in explain_track(records, args.frame, tid):
             print(f"{label:<32} {value}")
         print()
-    return 0
