@@ -40,3 +40,16 @@ def test_top_level_help_is_for_users(capsys):
     prior = build_parser()._subparsers._group_actions[0].choices["prior"]
     sample = prior._subparsers._group_actions[0].choices["sample"]
     assert all(a.help for a in sample._actions if a.dest != "help")  # every option says what it is
+
+
+def test_openmp_threads_wait_passively_unless_the_user_says_otherwise():
+    import subprocess
+    import sys
+
+    code = "import os, blinr, torch; print(os.environ['OMP_WAIT_POLICY'])"
+    env = {k: v for k, v in __import__("os").environ.items() if k != "OMP_WAIT_POLICY"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert out.stdout.strip() == "PASSIVE", out.stderr
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={**env, "OMP_WAIT_POLICY": "ACTIVE"},
+                         timeout=120)
+    assert out.stdout.strip() == "ACTIVE", out.stderr
