@@ -23,14 +23,30 @@ def _prefs(context):
     return addon.preferences if addon else None
 
 
-def _import_blinr(context):
-    """Import blinr.blender, adding the checkout path from the preferences when needed."""
-    prefs = _prefs(context)
-    if prefs is not None and prefs.blinr_path and prefs.blinr_path not in sys.path:
-        sys.path.insert(0, bpy.path.abspath(prefs.blinr_path))
-    import blinr.blender.runs  # noqa: F401
+MISSING_BLINR = ("blinr is not importable in Blender's Python ({exc}): install it there "
+                 "(<blender's python> -m pip install -e <checkout>) or set 'blinr checkout' in the add-on's preferences")
 
+
+def _import_blinr(context):
+    """Import blinr.blender, adding the checkout path from the preferences when needed; an ImportError
+    saying what to do when blinr (or one of its dependencies) is not importable."""
+    prefs = _prefs(context)
+    if prefs is not None and prefs.blinr_path and bpy.path.abspath(prefs.blinr_path) not in sys.path:
+        sys.path.insert(0, bpy.path.abspath(prefs.blinr_path))
+    try:
+        import blinr.blender.runs  # noqa: F401
+    except ImportError as exc:
+        raise ImportError(MISSING_BLINR.format(exc=exc)) from exc
     return sys.modules["blinr.blender.runs"]
+
+
+def blinr_problem(context) -> str | None:
+    """What keeps the panel from working (blinr not importable), or None; shown at the panel's top."""
+    try:
+        _import_blinr(context)
+    except ImportError as exc:
+        return str(exc)
+    return None
 
 
 def _loaded_run(context, reload: bool = False):
@@ -309,6 +325,12 @@ class BLINR_PT_panel(bpy.types.Panel):
     def draw(self, context):
         layout = self.layout
         s = context.scene.blinr
+        problem = blinr_problem(context)
+        if problem:
+            box = layout.box()
+            box.label(text="blinr is not importable", icon="ERROR")
+            for k in range(0, len(problem), 60):  # the panel does not wrap text
+                box.label(text=problem[k : k + 60])
         col = layout.column(align=True)
         col.prop(s, "run_path", text="")
         col.operator("blinr.open_run", icon="FILE_FOLDER")

@@ -220,6 +220,18 @@ def test_panel_shows_the_tracks_appearance_next_to_the_new_patch(addon, tmp_path
     assert "patches/000002_detection000_photo.png" in log
 
 
+def test_panel_says_what_is_missing_when_blinr_is_not_importable(addon, monkeypatch):
+    assert addon.blinr_problem(bpy.context) is None
+    monkeypatch.setitem(sys.modules, "blinr.blender.runs", None)  # as if blinr were not installed in Blender
+    problem = addon.blinr_problem(bpy.context)
+    assert "not importable" in problem and "preferences" in problem and "pip install" in problem
+    log: list[str] = []
+    addon.BLINR_PT_panel.draw(type("P", (), {"layout": _Layout(log)})(), bpy.context)
+    assert "blinr is not importable" in log
+    with pytest.raises(ImportError, match="add-on's preferences"):
+        addon._import_blinr(bpy.context)
+
+
 def test_fit_job_drives_the_fitter(addon, demo_run, monkeypatch):
     """The real fitjob with the fitter and the prior stubbed: frames, detections and results flow."""
     pytest.importorskip("torch")
