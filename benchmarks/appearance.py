@@ -96,8 +96,9 @@ def colour_hist(photo: np.ndarray, mask: np.ndarray, bins: int = 4) -> np.ndarra
     return h / h.sum()
 
 
-def run_fits(seq, dets, frames, cfg: FitConfig, prior) -> tuple[list[dict], float]:
-    rows, seconds = [], 0.0
+def run_fits(seq, dets, frames, cfg: FitConfig, prior) -> tuple[list[dict], float, int]:
+    """Rows of the fits with at least 16 own mask pixels, the fitting seconds and the number of fitted objects."""
+    rows, seconds, fitted = [], 0.0, 0
     for fi in frames:
         frame, fd = seq.frames[fi], dets[fi]
         if not fd:
@@ -105,6 +106,7 @@ def run_fits(seq, dets, frames, cfg: FitConfig, prior) -> tuple[list[dict], floa
         t0 = time.perf_counter()
         res = fit_frame(frame, fd, config=cfg, prior=prior)
         seconds += time.perf_counter() - t0
+        fitted += sum(r.fitted for r in res)
         for r in res:
             if not r.fitted or r.patch_mask is None or r.patch_mask.sum() < 16:
                 continue
@@ -117,7 +119,7 @@ def run_fits(seq, dets, frames, cfg: FitConfig, prior) -> tuple[list[dict], floa
                     hist=colour_hist(r.patch_photo, m), patch=(r.patch_photo, r.patch_render, m),
                 )
             )
-    return rows, seconds
+    return rows, seconds, fitted
 
 
 def auc(pos: list[float], neg: list[float]) -> float | None:
@@ -293,11 +295,11 @@ def main(argv=None) -> int:
         else:
             frames = list(QUICK_FRAMES) if args.quick and not args.sequence else list(range(len(seq.frames)))
         result[f"{name}_frames"] = frames if len(frames) < len(seq.frames) else "all"
-        rows, seconds = run_fits(seq, dets, frames, cfg, prior)
+        rows, seconds, fitted = run_fits(seq, dets, frames, cfg, prior)
         s = {**colour_scores(rows), **pair_scores(rows)}
         s["fits"] = len(rows)
         s["fits_tied"] = sum(r["gt"] is not None for r in rows)
-        s["fit_ms_per_object"] = round(1e3 * seconds / max(len(rows), 1), 1)
+        s["fit_ms_per_object"] = round(1e3 * seconds / max(fitted, 1), 1)
         scores = s.pop("_track_scores", ([], []))
         pooled[0].extend(scores[0])
         pooled[1].extend(scores[1])

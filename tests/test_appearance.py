@@ -75,12 +75,14 @@ def _one_car(G, colour, size=64):
     return vs, box
 
 
-@pytest.mark.parametrize("name", list(FLAT))
-def test_shipped_prior_reaches_flat_car_colours(shipped, name):
+@pytest.mark.parametrize("name,shading", [(name, 0.0) for name in FLAT] + [("red", 0.5), ("dark blue", 0.5)])
+def test_shipped_prior_reaches_flat_car_colours(shipped, name, shading):
     """The texture pre-fit with the defaults (iterations, rate, regulariser) makes the shipped prior's
-    render match a flat paint colour within 0.05 mean absolute error inside the car's interior."""
+    render match a flat paint colour within 0.05 mean absolute error inside the car's interior; with
+    Lambert shading too (the pre-fit keeps the render's shading factor), for colours whose albedo under
+    that shading stays below 1 (a flat light silver would need albedo > 1 on the dim sides)."""
     G = shipped.at_resolution(FitConfig().mesh_cells)
-    cfg = FitConfig()
+    cfg = FitConfig(shading=shading)
     vs, box = _one_car(G, FLAT[name])
     ws, wt = initial_latents(G, 1)
     geo = G.geometry(ws)
@@ -89,11 +91,11 @@ def test_shipped_prior_reaches_flat_car_colours(shipped, name):
     R = yaw_matrix(torch.tensor([box[6]], dtype=torch.float32))
     t = torch.tensor(box[None, :3], dtype=torch.float32)
     s = torch.tensor([box[3:6].max() / 0.9], dtype=torch.float32)
-    out = render_views(mesh, R, t, s, vs, keep_raster=True, cull_backfaces=True)
+    out = render_views(mesh, R, t, s, vs, shading=shading, keep_raster=True, cull_backfaces=True)
     new = prefit_texture(G, geo, ws, wt, G.w_avg_texture, out, vs.photo, vs.valid, torch.zeros(1, dtype=torch.long),
                          **prefit_options(cfg))
     mesh.colors = G.colors_at(geo.verts, geo.vert_object, ws, new)
-    after = render_views(mesh, R, t, s, vs, keep_raster=True, cull_backfaces=True)
+    after = render_views(mesh, R, t, s, vs, shading=shading, keep_raster=True, cull_backfaces=True)
     inside = interior_pixels(after.raster)
     px = after.rgb.permute(0, 2, 3, 1).reshape(-1, 3)[after.raster.pix[inside]]
     err = (px.mean(0) - torch.tensor(FLAT[name])).abs().mean().item()

@@ -95,16 +95,17 @@ def _subsample(view: torch.Tensor, keep: torch.Tensor, max_px: int) -> torch.Ten
 def prefit_texture(G, mesh, w_s: torch.Tensor, w_t: torch.Tensor, w_avg: torch.Tensor, rendered, photo: torch.Tensor,
                    valid: torch.Tensor, obj_of_view: torch.Tensor, *, iters: int = 40, lr: float = 0.15,
                    w_reg: float = 1.0, alpha: float = 0.7, eps: float = 0.02, space: str = "lab",
-                   w_quantile: float = 0.0, max_px: int = 256,
-                   active: torch.Tensor | None = None) -> torch.Tensor:
+                   w_quantile: float = 0.0, max_px: int = 256) -> torch.Tensor:
     """w_T (N, Dt) fitted to the photo's colours at the interior pixels of every view, geometry fixed.
 
     ``mesh``: the generated geometry (``verts``, ``vert_object``) the ``rendered`` result (from
     :func:`blinr.fit.render.render_views` with ``keep_raster=True``) was drawn from; ``photo`` (B, 3, S, S)
     and ``valid`` (B, 1, S, S) per view; ``obj_of_view`` (B,) the view's object. Each pixel's loss is the
     robust colour distance of :func:`robust_colour_loss`; views count by their object (mean over its
-    views of the view's pixel mean), plus ``w_reg`` x Eq. 9 toward ``w_avg``. ``active`` (N,) bool:
-    objects whose w_T may move (default all)."""
+    views of the view's pixel mean), plus ``w_quantile`` x the distance between the sorted colours of
+    render and photo per view (their colour distributions), plus ``w_reg`` x Eq. 9 toward ``w_avg``. At
+    most about ``max_px`` interior pixels per view are used. With shading in ``rendered``, the render's
+    shading factor is kept fixed and multiplies the colours."""
     rast = rendered.raster
     if rast is None or rast.pix.numel() == 0:
         return w_t
@@ -132,9 +133,9 @@ def prefit_texture(G, mesh, w_s: torch.Tensor, w_t: torch.Tensor, w_avg: torch.T
     opt = torch.optim.Adam([coef], lr=lr)
     if w_quantile > 0:
         # per view and channel, the photo's pixel values in sorted order (1D optimal transport targets)
-        offset = view[:, None].to(target.dtype) * 1000.0
-        t_sorted = torch.sort(target + offset, 0).values - torch.sort(offset, 0).values
-        order_off = torch.sort(offset, 0).values
+        offset = view[:, None].to(target.dtype) * 1000.0  # sorts by view first (colour values are < 1000 apart)
+        offset_sorted = torch.sort(offset, 0).values
+        t_sorted = torch.sort(target + offset, 0).values - offset_sorted
     for _ in range(iters):
         wt = w0 + coef
         col = G.colors_at(pts, pobj, ws, wt)  # (U, 3)
@@ -144,7 +145,7 @@ def prefit_texture(G, mesh, w_s: torch.Tensor, w_t: torch.Tensor, w_avg: torch.T
         r_col = to_colour_space(rgb, space)
         d = charbonnier_delta_e(r_col, target, eps)
         if w_quantile > 0:
-            r_sorted = torch.sort(r_col + offset, 0).values - order_off
+            r_sorted = torch.sort(r_col + offset, 0).values - offset_sorted
             d = d + w_quantile * ((r_sorted - t_sorted).abs().sum(1) / 100.0)
         per_view = torch.zeros(n_views, dtype=d.dtype).index_add(0, view, d) / per_view_px
         data = torch.zeros(n, dtype=d.dtype).index_add(0, obj_of_view, per_view) / views_of_obj
@@ -152,7 +153,5 @@ def prefit_texture(G, mesh, w_s: torch.Tensor, w_t: torch.Tensor, w_avg: torch.T
         loss = (data + w_reg * reg).sum()
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        if active is not None:
-            coef.grad[~active] = 0.0
         opt.step()
     return (w0 + coef).detach()

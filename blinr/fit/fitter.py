@@ -423,7 +423,8 @@ def _generate(G, objs: _Objects, step, cache: dict):
 @torch.no_grad()
 def _prefit_colours(G, objs: _Objects, vs: ViewSet, cfg: FitConfig, cache: dict, obj_of_view: torch.Tensor) -> None:
     """Move w_T to the photographed colours (:func:`blinr.fit.appearance.prefit_texture`) on the raster of
-    the initial pose and shape; the geometry is kept for the first texture steps."""
+    the initial pose and shape; the extracted geometry goes into ``cache`` (reused by a schedule whose first
+    steps leave w_S alone)."""
     ws, wt = objs.params["shape"], objs.params["texture"]
     geo = G.geometry(ws)
     cache["geometry"], cache["geometry_ws"] = geo, ws.detach().clone()
