@@ -167,16 +167,40 @@ def grad_rel_err(shifts: int = 6, h: float = 0.01, ss: int = 4) -> float:
     return float((ga - gf).norm() / gf.norm())
 
 
+MITSUBA_PROBE = "import drjit, mitsuba as mi; mi.set_variant('llvm_ad_rgb'); mi.load_dict({'type': 'scene'})"
+
+
+def mitsuba_unusable(timeout_s: float = 120.0) -> str | None:
+    """Why the Mitsuba peer cannot run here (None when it can). The probe runs in a child process: mitsuba's
+    LLVM variant aborts the whole interpreter with an LLVM dump when ``libllvm`` is missing, which no
+    ``try`` in this process could catch."""
+    import subprocess
+
+    try:
+        proc = subprocess.run([sys.executable, "-c", MITSUBA_PROBE], capture_output=True, text=True, timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        return f"the llvm_ad_rgb probe did not finish in {timeout_s:.0f} s"
+    if proc.returncode == 0:
+        return None
+    lines = [ln.strip() for ln in (proc.stderr or proc.stdout).splitlines() if ln.strip()]
+    if any("ModuleNotFoundError" in ln for ln in lines):
+        return "mitsuba is not installed"
+    last = lines[-1][:160] if lines else f"exit status {proc.returncode}"
+    return f"its llvm_ad_rgb variant does not load (is libllvm installed?): {last}"
+
+
 def mitsuba_b1(reps: int, guiding: str = "none") -> float | None:
     """Mitsuba 3 peer: same mesh/camera/res, llvm_ad_rgb, direct_projective at 4 spp, fwd+bwd to the vertex
     positions (through a translation offset). ``guiding`` is the integrator's guiding structure for indirect
-    visibility (its default "octree" is rebuilt on every render; nothing here needs it: no shadow receivers)."""
-    try:
-        import drjit
-        import mitsuba as mi
-    except Exception as exc:  # noqa: BLE001
-        print(f"mitsuba not available: {exc}", file=sys.stderr)
+    visibility (its default "octree" is rebuilt on every render; nothing here needs it: no shadow receivers).
+    None, after one line on stderr, when the peer cannot run here (see :func:`mitsuba_unusable`)."""
+    reason = mitsuba_unusable()
+    if reason is not None:
+        print(f"mitsuba peer skipped: {reason}", file=sys.stderr)
         return None
+    import drjit
+    import mitsuba as mi
+
     mi.set_variant("llvm_ad_rgb")
     mi.set_log_level(mi.LogLevel.Error)
     v, f, yaw, trans, K = patch_scene(1)
@@ -253,6 +277,8 @@ def main(argv: list[str] | None = None) -> dict:
         if mi_ms is not None:
             out["mitsuba_b1_ms"] = round(mi_ms, 1)
             out["speedup_vs_mitsuba"] = round(mi_ms / out["b1_ms"], 1)
+        else:
+            out["mitsuba_b1_ms"] = None
     for k, val in out.items():
         print(f"{k:>20}: {val}", file=sys.stderr)
     sys.stdout.flush()
