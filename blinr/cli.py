@@ -6,7 +6,8 @@ tells each command's options.
 Developers: each sub-command lives in its own module under ``blinr.commands``. A command module defines
 ``register(subparsers)`` which adds its parser and sets ``func`` (called with the parsed namespace,
 returns an exit code). Modules import heavy
-libraries (torch, bpy) inside their functions, so ``blinr --help`` stays fast.
+libraries (torch, bpy) inside their functions, so ``blinr --help`` stays fast. Bad input raises one of
+:func:`input_errors`; :func:`main` turns it into one ``blinr: error:`` line and exit code 2 (``-v``: traceback).
 """
 
 from __future__ import annotations
@@ -46,6 +47,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def input_errors() -> tuple[type[BaseException], ...]:
+    """What bad input, a refused output or a full / read-only disk raises: the user's to fix, not a bug."""
+    from blinr.detections.io import DetectionFileError
+    from blinr.io import OutputExistsError
+    from blinr.run import RunFolderMismatch
+    from blinr.track.pipeline import FitterUnavailable
+
+    return (OSError, ValueError, KeyError, DetectionFileError, OutputExistsError, RunFolderMismatch, FitterUnavailable)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -58,6 +69,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted; rerun the same command to resume", file=sys.stderr)
         return 130
+    except input_errors() as exc:
+        if args.verbose:
+            raise
+        print(f"blinr: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -8,6 +8,9 @@ truth -> an overlay video with track-coloured 3D boxes. Everything lands in one 
     OUT/images/NNNNNN.png     rendered frames          OUT/inr/, OUT/ab3dmot/   run folders
     OUT/detections.json       simulated detections     OUT/metrics.json         both methods
     OUT/inr_tracks.mp4        overlay video            OUT/summary.json         what was printed
+    OUT/demo.json             the demo's settings (a rerun with other settings is refused)
+
+A rerun on a finished folder recomputes nothing and returns its summary; an interrupted one resumes.
 """
 
 from __future__ import annotations
@@ -21,9 +24,29 @@ from typing import Any
 
 import numpy as np
 
-from blinr.io import atomic_write_json
+from blinr.datasets.jsonfile import read_json
+from blinr.io import OutputExistsError, atomic_write_json
 
 log = logging.getLogger(__name__)
+
+
+def _claim(out: Path, settings: dict[str, Any]) -> dict[str, Any] | None:
+    """Make ``out`` this demo's folder. Returns the stored summary when the same demo already finished there;
+    raises :class:`OutputExistsError` for a folder holding anything else (nothing a user made is touched)."""
+    marker = out / "demo.json"
+    if marker.is_file():
+        old = read_json(marker, "demo settings")
+        diffs = [f"{k} {old.get(k)!r} != {v!r}" for k, v in settings.items() if old.get(k) != v]
+        if diffs:
+            raise OutputExistsError(f"{marker}: holds a demo with other settings ({'; '.join(diffs)}); "
+                                    "choose another --out folder")
+        summary_path = out / "summary.json"
+        return read_json(summary_path, "demo summary") if summary_path.is_file() else None
+    if out.exists() and any(out.iterdir()):
+        raise OutputExistsError(f"{out} exists, is not empty and is not a blinr demo folder (no demo.json); "
+                                "choose another --out folder")
+    atomic_write_json(marker, settings, indent=2)
+    return None
 
 
 def default_out() -> Path:
@@ -44,6 +67,11 @@ def run_demo(out: Path, seed: int = 0, frames: int = 8, width: int = 480, height
 
     t0 = time.perf_counter()
     out = Path(out)
+    done = _claim(out, {"seed": seed, "frames": frames, "width": width, "height": height, "methods": list(methods)})
+    if done is not None:
+        log.info("%s: this demo already finished; its summary is shown (delete the folder to run it again)", out)
+        return done
+    resumed = (out / "images").is_dir()
     scenario = make_scenario(seed, frames=frames, width=width, height=height)
     sequence = make_sequence(scenario, out / "images", progress=progress)
     detections = simulate_detections(sequence, seed=seed)
@@ -77,6 +105,7 @@ def run_demo(out: Path, seed: int = 0, frames: int = 8, width: int = 480, height
         **{f"{m}_{k}": metrics[m][k] for m in methods for k in ("amota", "amotp", "mota", "recall", "ids")},
         **{f"{m}_s": seconds[m] for m in methods},
         "total_s": round(time.perf_counter() - t0, 1),
+        "resumed": resumed,  # true: the times are this invocation's, which resumed an interrupted demo
     }
     atomic_write_json(out / "summary.json", summary, indent=2)
     return summary

@@ -178,7 +178,8 @@ def make_sequence(scenario: Scenario, image_dir: Path, progress: bool = False) -
         path = image_dir / f"{i:06d}.png"
         buf = io.BytesIO()
         Image.fromarray((img * 255 + 0.5).astype(np.uint8)).save(buf, format="PNG")
-        atomic_write_bytes(path, buf.getvalue())
+        if not (path.is_file() and path.read_bytes() == buf.getvalue()):  # a resumed run keeps its identical images
+            atomic_write_bytes(path, buf.getvalue())
         cam = scenario.camera(i, path)
         anns = []
         for k, sc in enumerate(scenario.cars):

@@ -48,9 +48,17 @@ def test_demo_writes_a_complete_run_folder(tmp_path):
     assert len(list((out / "ab3dmot" / "frames").glob("*.json"))) == 3
     assert json.loads((out / "summary.json").read_text()) == summary
     assert 0.0 <= summary["ab3dmot_amota"] <= 1.0 and summary["detections"] > 0
-    # rerunning resumes the same run folders and gives the same numbers
+    assert summary["resumed"] is False
+    # rerunning a finished demo recomputes nothing: same summary (timings included), images not rewritten
+    stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
     again = run_demo(out, seed=0, frames=3, width=192, height=108, methods=("ab3dmot",), progress=False)
-    assert again["ab3dmot_amota"] == summary["ab3dmot_amota"]
+    assert again == summary
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()} == stamps
+    # an interrupted demo (no summary yet) resumes its run folders and gives the same numbers
+    (out / "summary.json").unlink()
+    (out / "ab3dmot" / "frames" / "000002.json").unlink()
+    resumed = run_demo(out, seed=0, frames=3, width=192, height=108, methods=("ab3dmot",), progress=False)
+    assert resumed["resumed"] is True and resumed["ab3dmot_amota"] == summary["ab3dmot_amota"]
     cfg = json.loads((out / "ab3dmot" / "run.json").read_text())["config"]
     assert cfg["preset"] == "nuscenes" and cfg["tracker_config"]["max_age"] == 2  # a resume by other tracker settings is refused
 
@@ -70,3 +78,18 @@ def test_explain_reads_affinity_terms_from_a_demo_run(tmp_path, capsys):
     assert "not alive" in dict(explain_track(records, 2, 10_000))["track"]
     assert main(["explain", str(tmp_path / "d" / "ab3dmot"), "--frame", "2"]) == 0
     assert "affinity iou" in capsys.readouterr().out
+
+
+def test_demo_refuses_other_settings_and_foreign_folders(tmp_path, capsys):
+    from blinr.cli import main
+
+    run_demo(tmp_path / "d", seed=0, frames=2, width=96, height=54, methods=("ab3dmot",), progress=False)
+    assert main(["demo", "--out", str(tmp_path / "d"), "--frames", "3", "--size", "96x54", "--methods", "ab3dmot"]) == 2
+    err = capsys.readouterr().err
+    assert "demo.json" in err and "frames 2 != 3" in err and "Traceback" not in err
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep me")
+    assert main(["demo", "--out", str(mine), "--frames", "2", "--size", "96x54", "--methods", "ab3dmot"]) == 2
+    assert "not a blinr demo folder" in capsys.readouterr().err
+    assert sorted(p.name for p in mine.iterdir()) == ["notes.txt"]

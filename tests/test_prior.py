@@ -218,7 +218,7 @@ def test_cli_dataset(tmp_path):
     assert [c["seed"] for c in index["cars"]] == [7, 8] and "params" in index["cars"][0]
     loaded = trimesh.load(tmp_path / "car_00000007.glb", force="mesh")
     assert loaded.is_watertight
-    assert main(["prior", "dataset", "--n", "2", "--seed", "7", "--out", str(tmp_path), "--resolution", "0.08"]) == 1
+    assert main(["prior", "dataset", "--n", "2", "--seed", "7", "--out", str(tmp_path), "--resolution", "0.08"]) == 2
 
 
 def test_cli_sample(G, tmp_path):
@@ -229,7 +229,7 @@ def test_cli_sample(G, tmp_path):
     from PIL import Image
 
     assert Image.open(out).size == (128, 128) and Image.open(tmp_path / "s_interp.png").size == (192, 64)
-    assert main(["prior", "sample", "--n", "4", "--out", str(out), "--size", "64"]) == 1
+    assert main(["prior", "sample", "--n", "4", "--out", str(out), "--size", "64"]) == 2
 
 
 def test_latent_sampler_matches_seeded_sampler():

@@ -6,7 +6,6 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 
@@ -26,13 +25,8 @@ def register(subparsers) -> None:
 
 def _build_addon(args) -> int:
     from blinr.blender.addon_build import build_addon_zip
-    from blinr.io import OutputExistsError
 
-    try:
-        path = build_addon_zip(args.out, overwrite=args.overwrite)
-    except (OutputExistsError, FileNotFoundError, ValueError) as exc:
-        print(f"blinr: error: {exc}", file=sys.stderr)
-        return 2
+    path = build_addon_zip(args.out, overwrite=args.overwrite)
     print(path)
     return 0
 

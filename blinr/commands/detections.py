@@ -9,7 +9,6 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 
@@ -53,28 +52,24 @@ def _simulate(args) -> int:
     from blinr.detections.simulate import SimulatorConfig, simulate_detections
     from blinr.io import check_new_output
 
-    try:
-        check_new_output(args.out, args.overwrite)
-        overrides = {}
-        if args.config is not None:
-            overrides = json.loads(args.config.read_text())
-            known = {f.name for f in fields(SimulatorConfig)}
-            bad = set(overrides) - known
-            if bad:
-                raise ValueError(f"{args.config}: unknown simulator field(s) {sorted(bad)}")
-            if "vis" in overrides:
-                overrides["vis"] = {int(k): float(v) for k, v in overrides["vis"].items()}
-            for k in ("labels", "fp_size"):
-                if k in overrides:
-                    overrides[k] = tuple(overrides[k])
-        cfg = SimulatorConfig(**{"labels": _labels(args.labels), **overrides})
-        seq = read_scene(args.dataroot, args.scene, args.version, cameras=args.cameras)
-        dets = simulate_detections(seq, seed=args.seed, config=cfg)
-        meta = {"use_camera": True, "blinr_simulator": {"seed": args.seed, "scene": seq.name, "config": cfg.to_dict()}}
-        write_detection_results(args.out, seq, dets, meta)
-    except (OSError, ValueError, KeyError) as exc:
-        print(f"blinr: error: {exc}", file=sys.stderr)
-        return 2
+    check_new_output(args.out, args.overwrite)
+    overrides = {}
+    if args.config is not None:
+        overrides = json.loads(args.config.read_text())
+        known = {f.name for f in fields(SimulatorConfig)}
+        bad = set(overrides) - known
+        if bad:
+            raise ValueError(f"{args.config}: unknown simulator field(s) {sorted(bad)}")
+        if "vis" in overrides:
+            overrides["vis"] = {int(k): float(v) for k, v in overrides["vis"].items()}
+        for k in ("labels", "fp_size"):
+            if k in overrides:
+                overrides[k] = tuple(overrides[k])
+    cfg = SimulatorConfig(**{"labels": _labels(args.labels), **overrides})
+    seq = read_scene(args.dataroot, args.scene, args.version, cameras=args.cameras)
+    dets = simulate_detections(seq, seed=args.seed, config=cfg)
+    meta = {"use_camera": True, "blinr_simulator": {"seed": args.seed, "scene": seq.name, "config": cfg.to_dict()}}
+    write_detection_results(args.out, seq, dets, meta)
     print(f"{sum(len(d) for d in dets)} simulated detections in {len(dets)} frames -> {args.out}")
     return 0
 
@@ -85,13 +80,9 @@ def _gt(args) -> int:
     from blinr.detections.io import write_detection_results
     from blinr.io import check_new_output
 
-    try:
-        check_new_output(args.out, args.overwrite)
-        seq = read_scene(args.dataroot, args.scene, args.version, cameras="all")
-        dets = gt_detections(seq, _labels(args.labels), mode=args.mode, score=args.score)
-        write_detection_results(args.out, seq, dets, {"use_camera": False, "use_lidar": False, "blinr_gt": args.mode})
-    except (OSError, ValueError, KeyError) as exc:
-        print(f"blinr: error: {exc}", file=sys.stderr)
-        return 2
+    check_new_output(args.out, args.overwrite)
+    seq = read_scene(args.dataroot, args.scene, args.version, cameras="all")
+    dets = gt_detections(seq, _labels(args.labels), mode=args.mode, score=args.score)
+    write_detection_results(args.out, seq, dets, {"use_camera": False, "use_lidar": False, "blinr_gt": args.mode})
     print(f"{sum(len(d) for d in dets)} ground-truth detections in {len(dets)} frames -> {args.out}")
     return 0

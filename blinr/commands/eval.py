@@ -10,7 +10,6 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 KEYS = ("amota", "amotp", "mota", "recall", "ids", "fp", "fn")
@@ -44,13 +43,9 @@ def _nuscenes(args) -> int:
     from blinr.io import atomic_write_json
     from blinr.metrics.nuscenes import evaluate_tracking, load_results
 
-    try:
-        results = load_results(args.results)
-        nusc = load_nuscenes(args.dataroot, args.version)
-        m = evaluate_tracking(nusc, results, class_name=args.class_name, source=str(args.results))
-    except (OSError, ValueError, KeyError) as exc:
-        print(f"blinr: error: {exc}", file=sys.stderr)
-        return 2
+    results = load_results(args.results)
+    nusc = load_nuscenes(args.dataroot, args.version)
+    m = evaluate_tracking(nusc, results, class_name=args.class_name, source=str(args.results))
     if args.out is not None:
         atomic_write_json(args.out, m, indent=2)
     summary = {k: m.get(k) for k in KEYS}
@@ -68,17 +63,13 @@ def _kitti(args) -> int:
     from blinr.datasets.kitti import read_kitti_sequence, read_label_file
     from blinr.metrics.clear import evaluate_clear
 
-    try:
-        seq = read_kitti_sequence(args.root, args.seq)
-        res = read_label_file(args.results)
-        bad = [f for f in res if not 0 <= f < len(seq.frames)]
-        if bad:
-            raise ValueError(f"{args.results}: frame {bad[0]} is not a frame of sequence {args.seq}")
-        preds = [[(a.instance_id, a.box) for a in res.get(i, []) if a.label == args.class_name] for i in range(len(seq.frames))]
-        m = evaluate_clear(seq, preds, args.class_name)
-    except (OSError, ValueError) as exc:
-        print(f"blinr: error: {exc}", file=sys.stderr)
-        return 2
+    seq = read_kitti_sequence(args.root, args.seq)
+    res = read_label_file(args.results)
+    bad = [f for f in res if not 0 <= f < len(seq.frames)]
+    if bad:
+        raise ValueError(f"{args.results}: frame {bad[0]} is not a frame of sequence {args.seq}")
+    preds = [[(a.instance_id, a.box) for a in res.get(i, []) if a.label == args.class_name] for i in range(len(seq.frames))]
+    m = evaluate_clear(seq, preds, args.class_name)
     if args.json:
         print(json.dumps(m))
     else:

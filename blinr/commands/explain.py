@@ -14,9 +14,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from blinr.commands.track import _guarded
-
-    return _guarded(_explain, args)
+    _explain(args)
+    return 0
 
 
 def _explain(args: argparse.Namespace) -> None:

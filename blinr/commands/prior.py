@@ -48,21 +48,6 @@ def register(subparsers) -> None:
     d.add_argument("--overwrite", action="store_true")
     d.set_defaults(func=_dataset)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
-    for sp in (t, s, d):
-        sp.set_defaults(func=_refusing_overwrite(sp.get_default("func")))
-
-
-def _refusing_overwrite(fn):
-    def run(args) -> int:
-        from blinr.io import OutputExistsError
-
-        try:
-            return fn(args)
-        except OutputExistsError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 1
-
-    return run
 
 
 def _train(args) -> int:

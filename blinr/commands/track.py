@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import logging
-import sys
 from pathlib import Path
 
 log = logging.getLogger(__name__)
@@ -215,27 +214,9 @@ def _done(seq, run, path) -> None:
     print(f"{len(seq.frames)} frames ({run.frames_resumed} resumed) tracked in {run.seconds:.2f} s -> {path}")
 
 
-def _guarded(fn, args) -> int:
-    """Run a command body; input errors become one ``blinr: error:`` line and exit code 2."""
-    try:
-        fn(args)
-    except _errors() as exc:
-        print(f"blinr: error: {exc}", file=sys.stderr)
-        return 2
-    return 0
-
-
-def _errors():
-    from blinr.detections.io import DetectionFileError
-    from blinr.io import OutputExistsError
-    from blinr.run import RunFolderMismatch
-    from blinr.track.pipeline import FitterUnavailable
-
-    return (OSError, ValueError, KeyError, DetectionFileError, OutputExistsError, RunFolderMismatch, FitterUnavailable)
-
-
 def _nuscenes(args) -> int:
-    return _guarded(_nuscenes_run, args)
+    _nuscenes_run(args)
+    return 0
 
 
 def _nuscenes_run(args) -> None:
@@ -310,7 +291,8 @@ def _nuscenes_run(args) -> None:
 
 
 def _kitti(args) -> int:
-    return _guarded(_kitti_run, args)
+    _kitti_run(args)
+    return 0
 
 
 def _kitti_run(args) -> None:
@@ -350,7 +332,8 @@ def _kitti_run(args) -> None:
 
 
 def _sequence(args) -> int:
-    return _guarded(_sequence_run, args)
+    _sequence_run(args)
+    return 0
 
 
 def _sequence_run(args) -> None:
