@@ -1,0 +1,29 @@
+"""The README's Python example runs as printed (a new user copies it first)."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def _block(marker: str) -> str:
+    m = re.search(rf"<!-- {marker} -->\n```python\n(.*?)```", README.read_text(), re.S)
+    assert m, f"README.md: no python block after <!-- {marker} -->"
+    return m.group(1)
+
+
+def test_python_example_runs(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    code = compile(_block("python-example"), "README.md (python-example)", "exec")
+    namespace: dict = {}
+    exec(code, namespace)  # our own README, not a user's file
+    lines = capsys.readouterr().out.strip().splitlines()
+    fits, result = namespace["fits"], namespace["result"]
+    assert len(lines) == len(fits) + 1 and any(f.fitted for f in fits)
+    fitted = [f for f in fits if f.fitted]
+    # step weights change along the schedule, so one object's total may rise; most fall
+    assert sum(f.losses[-1] < f.losses[0] for f in fitted) >= len(fitted) / 2
+    assert len(result.reported) == 3 and result.reported[-1], "tracks in the last frame"
+    assert len(list((tmp_path / "example_images").glob("*.png"))) == 3
