@@ -39,9 +39,10 @@ def wrap_angle(a):
 
 
 def yaw_from_quaternion(q: Sequence[float]) -> float:
-    """Yaw (rotation about +z) of a quaternion given as ``[w, x, y, z]`` (nuScenes order)."""
+    """Yaw (rotation about +z) of a quaternion given as ``[w, x, y, z]`` (nuScenes order); any non-zero
+    norm (the form below is invariant to the quaternion's scale)."""
     w, x, y, z = (float(v) for v in q)
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return math.atan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z)
 
 
 def quaternion_from_yaw(yaw: float) -> list[float]:

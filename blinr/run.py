@@ -43,6 +43,10 @@ class RunFolderMismatch(ValueError):
     """The folder holds a run made by another command or with other settings."""
 
 
+class CorruptFrameRecord(ValueError):
+    """A frame record that cannot be read back (damaged outside blinr: records are written atomically)."""
+
+
 def to_jsonable(obj: Any) -> Any:
     """Turn numpy arrays/scalars, paths, tuples and dataclass-free containers into JSON types.
 
@@ -120,7 +124,7 @@ class RunFolder:
             return old
         if path.exists() and any(path.iterdir()):
             raise OutputExistsError(f"{path} exists, is not empty and has no run.json; choose another --out folder")
-        meta = {
+        meta = {  # run.json first: a folder left by a failed create is empty (resumable), not "foreign"
             "schema_version": SCHEMA_VERSION,
             "blinr_version": __version__,
             "command": command,
@@ -133,9 +137,8 @@ class RunFolder:
             "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
             "config": config,
         }
-        path.mkdir(parents=True, exist_ok=True)
-        (path / "frames").mkdir(exist_ok=True)
         atomic_write_json(run_json, to_jsonable(meta), indent=2)
+        (path / "frames").mkdir(exist_ok=True)
         return cls(path, meta)
 
     @classmethod
@@ -185,11 +188,26 @@ class RunFolder:
         return atomic_write_json(self.frame_path(int(idx)), data)
 
     def read_frame(self, frame_index: int) -> dict[str, Any]:
+        """The record of ``frame_index``; :class:`CorruptFrameRecord` if it is not a readable JSON object of that frame."""
         p = self.frame_path(frame_index)
         try:
-            return json.loads(p.read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{p}: corrupt frame record ({exc})") from None
+            rec = json.loads(p.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise CorruptFrameRecord(f"{p}: unreadable frame record ({exc})") from None
+        if not isinstance(rec, dict) or rec.get("frame_index") != frame_index:
+            raise CorruptFrameRecord(f"{p}: unreadable frame record (not a JSON object with frame_index {frame_index})")
+        return rec
+
+    def set_aside(self, frame_index: int) -> Path:
+        """Rename a damaged frame record to ``NNNNNN.json.corrupt`` (kept for the user; no longer a record, so
+        the frame counts as not done). Returns the new path."""
+        src = self.frame_path(frame_index)
+        dst = src.with_name(src.name + ".corrupt")
+        n = 1
+        while dst.exists():
+            dst, n = src.with_name(f"{src.name}.corrupt{n}"), n + 1
+        src.rename(dst)
+        return dst
 
     def has_frame(self, frame_index: int) -> bool:
         return self.frame_path(frame_index).is_file()

@@ -33,7 +33,9 @@ class Camera:
         self.T_world_to_cam = np.asarray(self.T_world_to_cam, dtype=float)
         where = f"camera {self.name!r}" + (f" ({self.image_path})" if self.image_path else "")
         if self.K.shape != (3, 3) or not np.isfinite(self.K).all() or self.K[0, 0] <= 0 or self.K[1, 1] <= 0:
-            raise ValueError(f"{where}: intrinsics K must be a finite 3x3 matrix with positive focal lengths")
+            raise ValueError(f"{where}: field 'K' (intrinsics) must be a finite 3x3 matrix with positive focal lengths")
+        if abs(np.linalg.det(self.K)) < 1e-9 * abs(self.K[0, 0] * self.K[1, 1]):
+            raise ValueError(f"{where}: field 'K' (intrinsics) is singular: {self.K.tolist()}")
         if self.T_world_to_cam.shape != (4, 4) or not np.isfinite(self.T_world_to_cam).all():
             raise ValueError(f"{where}: T_world_to_cam must be a finite 4x4 matrix")
         if self.width <= 0 or self.height <= 0:

@@ -16,6 +16,9 @@ from blinr.frames import (
 def test_yaw_quaternion_round_trip():
     for yaw in np.linspace(-3.1, 3.1, 13):
         assert abs(yaw_from_quaternion(quaternion_from_yaw(yaw)) - yaw) < 1e-9
+        for scale in (0.5, 2.0, 1.003):  # a non-unit quaternion is the same rotation (was: a wrong yaw)
+            q = [scale * v for v in quaternion_from_yaw(yaw)]
+            assert abs(wrap_angle(yaw_from_quaternion(q) - yaw)) < 1e-9
 
 
 def test_wrap_angle_range():

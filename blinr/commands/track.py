@@ -275,6 +275,7 @@ def _nuscenes_run(args) -> None:
         fit_fn=fit_fn,
         progress=args.progress,
         tracker_overrides=overrides,
+        source=str(args.detections),
     )
     det_meta = {k: bool(meta.get(k, False)) for k in ("use_camera", "use_lidar", "use_radar", "use_map", "use_external")}
     if args.method == "inr":
@@ -325,7 +326,9 @@ def _kitti_run(args) -> None:
         run=rf,
         fit_fn=_fit_fn(args, rf),
         use_cameras_for_removal=False,
+        progress=args.progress,
         tracker_overrides=overrides,
+        source=str(det_path),
     )
     path = write_kitti_tracking(rf.path / "tracking_results.txt", seq, run.reported)
     _done(seq, run, path)
@@ -376,7 +379,9 @@ def _sequence_run(args) -> None:
         cameras=cams,
         run=rf,
         fit_fn=_fit_fn(args, rf),
+        progress=args.progress,
         tracker_overrides=overrides,
+        source=str(args.detections if args.detections is not None else Path(args.path) / "sequence.json"),
     )
     path = rf.write_json("tracking_results.json", nuscenes_results(seq, run.reported))
     _done(seq, run, path)

@@ -9,7 +9,9 @@ Validation (errors name the file and the field):
 - a token that is no sample of the sequence: if no token at all belongs to the sequence the file
   is for another scene (error); if the database knows it (another scene of a full database) it is
   skipped with a log line; otherwise it is an unknown sample token (error);
-- non-finite or malformed numbers, non-positive sizes, a zero quaternion: error;
+- non-finite or malformed numbers, non-positive sizes, a zero quaternion: error; a quaternion whose norm is
+  not 1 (beyond 1e-3) is normalised, with a log line;
+- a key given twice in one object (e.g. a sample token in ``results``): error;
 - samples of the sequence without an entry, or with an empty list: empty frames (logged).
 """
 
@@ -41,7 +43,7 @@ def _numbers(path, where: str, field: str, value: Any, n: int) -> list[float]:
         raise DetectionFileError(f"{path}: {where}: field '{field}' must be a list of {n} numbers, got {value!r}")
     try:
         out = [float(v) for v in value]
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise DetectionFileError(f"{path}: {where}: field '{field}' must be numbers, got {value!r}") from None
     if not all(math.isfinite(v) for v in out):
         raise DetectionFileError(f"{path}: {where}: field '{field}' is not finite: {value!r}")
@@ -64,7 +66,7 @@ def parse_detection(path, where: str, d: Any) -> Detection:
         raise DetectionFileError(f"{path}: {where}: field 'rotation' is a zero quaternion")
     try:
         score = float(d["detection_score"])
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise DetectionFileError(
             f"{path}: {where}: field 'detection_score' must be a number, got {d['detection_score']!r}"
         ) from None
@@ -80,7 +82,13 @@ def parse_detection(path, where: str, d: Any) -> Detection:
     name = d["detection_name"]
     if not isinstance(name, str) or not name:
         raise DetectionFileError(f"{path}: {where}: field 'detection_name' must be a non-empty string")
-    return Detection(box=box7_from_nuscenes(t, s, r), score=score, label=name, velocity=velocity, camera=d.get("camera"))
+    camera = d.get("camera")
+    if camera is not None and not isinstance(camera, str):
+        raise DetectionFileError(f"{path}: {where}: field 'camera' must be a camera name or null, got {camera!r}")
+    box = box7_from_nuscenes(t, s, r)
+    if not np.isfinite(box).all():  # finite but huge numbers (1e300) overflow in the conversion
+        raise DetectionFileError(f"{path}: {where}: fields 'translation' / 'size' / 'rotation' out of range: {t} {s} {r}")
+    return Detection(box=box, score=score, label=name, velocity=velocity, camera=camera)
 
 
 def read_detection_results(
@@ -115,6 +123,7 @@ def read_detection_results(
     if others:
         log.info("%s: %d sample(s) of other scenes skipped", path, len(others))
     per_frame: list[list[Detection]] = [[] for _ in sequence.frames]
+    non_unit = []
     for tok in in_seq:
         entries = results[tok]
         if not isinstance(entries, list):
@@ -125,7 +134,12 @@ def read_detection_results(
             if isinstance(d, dict) and d.get("sample_token", tok) != tok:
                 raise DetectionFileError(f"{path}: {where}: field 'sample_token' {d['sample_token']!r} differs from its key")
             dets.append(parse_detection(path, where, d))
+            if abs(math.hypot(*(float(v) for v in d["rotation"])) - 1.0) > 1e-3:  # (v ** 2 overflows at 1e155)
+                non_unit.append(where)
         per_frame[index[tok]] = dets
+    if non_unit:
+        log.warning("%s: field 'rotation' is not a unit quaternion in %d detection(s), e.g. %s; normalised",
+                    path, len(non_unit), non_unit[0])
     missing = [f.index for f in sequence.frames if f.token not in results]
     if missing:
         log.warning(

@@ -23,11 +23,11 @@ import numpy as np
 
 from blinr.datasets.types import Detection, Frame
 from blinr.datasets.types import Sequence as Seq
-from blinr.run import RunFolder
+from blinr.run import CorruptFrameRecord, RunFolder
 from blinr.scene import Camera
 from blinr.track.ab3dmot import AB3DMOT_PRESETS, Ab3dmot
 from blinr.track.affinity import AffinityWeights, best_camera
-from blinr.track.tracker import DEFAULT_PRESET, PRESETS, InrTracker, TrackOutput
+from blinr.track.tracker import DEFAULT_PRESET, OUTSIDE_VIEW, PRESETS, InrTracker, TrackOutput
 from blinr.track.tracker import preset as inr_preset
 from blinr.track.types import Observation
 
@@ -307,19 +307,63 @@ class TrackingRun:
     frames_resumed: int
 
 
-def _wanted(tracker, dets: Sequence[Detection], cameras: Sequence[Camera] = ()) -> tuple[list[int], list[int]]:
+def _wanted(tracker, dets: Sequence[Detection], cameras: Sequence[Camera] = ()) -> tuple[list[int], list[int], list[int]]:
     """Detections the tracker will observe: the tracker's class, score >= its threshold, inside some
     camera's widened field of view (it drops the others anyway). Returns those worth fitting (score
-    >= ``fit_min_score``) and the rest (observed with their own box)."""
+    >= ``fit_min_score``), the rest (observed with their own box), and those of the tracker's class and
+    score that no camera sees."""
     cfg = tracker.config
-    fit, own = [], []
+    fit, own, unseen = [], [], []
     for i, d in enumerate(dets):
         if (cfg.labels is not None and d.label not in cfg.labels) or d.score < cfg.min_score:
             continue
         if cameras and best_camera(d.box[:3], cameras, cfg.fov_tolerance_deg)[1] < 0:
+            unseen.append(i)
             continue
         (fit if d.score >= cfg.fit_min_score else own).append(i)
-    return fit, own
+    return fit, own, unseen
+
+
+def _cap_fits(frame: Frame, dets: Sequence[Detection], fit: list[int], own: list[int], most: int) -> tuple[list[int], list[int]]:
+    """At most ``most`` of ``fit`` (the best scores, ties by index) stay fitted; the others join ``own``."""
+    if len(fit) <= most:
+        return fit, own
+    best = set(sorted(fit, key=lambda i: (-dets[i].score, i))[:most])
+    log.warning("frame %d: %d detections, %d to fit; only the %d best-scoring are fitted (fit_max_per_frame), "
+                "the others are tracked with their own boxes", frame.index, len(dets), len(fit), most)
+    return [i for i in fit if i in best], sorted(own + [i for i in fit if i not in best])
+
+
+def _warn_if_no_class(labels: tuple[str, ...] | None, detections: list[list[Detection]], source: str) -> None:
+    """One warning when no detection has a class the tracker tracks: every track will be empty."""
+    if labels is None or any(d.label in labels for dets in detections for d in dets):
+        return
+    found = sorted({d.label for dets in detections for d in dets})
+    log.warning("%s: no detection of class %s in any of %d frames (classes found: %s); the tracks will be empty",
+                source, " or ".join(repr(c) for c in labels), len(detections), ", ".join(found) or "none")
+
+
+RECORD_FIELDS = ("token", "fits", "tracks")  # what a resume reads back from a frame record
+
+
+def _stored_record(run: RunFolder, frame: Frame) -> dict[str, Any] | None:
+    """The frame's record to resume from; None (the frame is recomputed) when it is damaged, which is set
+    aside as ``NNNNNN.json.corrupt`` with a warning. A record of other input is an error."""
+    try:
+        rec = run.read_frame(frame.index)
+        missing = [k for k in RECORD_FIELDS if k not in rec]
+        if missing:
+            raise CorruptFrameRecord(f"{run.frame_path(frame.index)}: unreadable frame record (fields {missing} missing)")
+    except CorruptFrameRecord as exc:
+        kept = run.set_aside(frame.index)
+        log.warning("%s; the frame is recomputed (the damaged record is kept as %s)", exc, kept)
+        return None
+    if rec["token"] != frame.token:
+        raise ValueError(
+            f"{run.frame_path(frame.index)}: token {rec['token']!r} is not frame {frame.index}'s {frame.token!r}; "
+            "the run folder belongs to other input"
+        )
+    return rec
 
 
 def run_tracking(
@@ -334,13 +378,16 @@ def run_tracking(
     fit_fn: FitFn | None = None,
     progress: bool = False,
     tracker_overrides: dict[str, Any] | None = None,
+    source: str | None = None,
 ) -> TrackingRun:
     """Track ``sequence`` with per-frame ``detections``; writes one record per frame to ``run``.
-    ``tracker_overrides``: settings replacing the preset's (see :func:`make_tracker`)."""
+    ``tracker_overrides``: settings replacing the preset's (see :func:`make_tracker`); ``source``: where the
+    detections came from (a file), for messages."""
     t0 = time.perf_counter()
     if len(detections) != len(sequence.frames):
         raise ValueError(f"{len(detections)} frames of detections for {len(sequence.frames)} frames")
     tracker = make_tracker(method, preset, tracker_overrides)
+    _warn_if_no_class(tracker.config.labels, detections, source or "detections")
     if method == "inr" and fit_fn is None:
         fit_fn = load_fitter(patch_dir=None if run is None else run.patches_dir)
     if use_cameras_for_removal is None:
@@ -356,23 +403,18 @@ def run_tracking(
         it = tqdm(it, desc=f"track {method}", unit="frame")
     for frame, dets in zip(it, detections, strict=True):
         cams = [c for c in frame.cameras if cameras is None or c.name in cameras]
-        rec = None
-        if frame.index in done:
-            rec = run.read_frame(frame.index)
-            if rec.get("token") != frame.token:
-                raise ValueError(
-                    f"{run.frame_path(frame.index)}: token {rec.get('token')!r} is not frame {frame.index}'s {frame.token!r}; "
-                    "the run folder belongs to other input"
-                )
+        rec = _stored_record(run, frame) if frame.index in done else None
         fit_skipped: list[dict[str, Any]] = []
         if method == "inr":
             if rec is not None:
                 fits = rec["fits"]
                 obs = observations_from_fits(fits, dets, _unfitted(rec.get("skipped", [])))
             else:
-                wanted, own_box = _wanted(tracker, dets, cams)
+                wanted, own_box, unseen = _wanted(tracker, dets, cams)
+                wanted, own_box = _cap_fits(frame, dets, wanted, own_box, tracker.config.fit_max_per_frame)
                 why = "not fitted: score {:.3f} < fit_min_score"
                 low = [{"detection_index": i, "reason": why.format(dets[i].score)} for i in own_box]
+                low += [{"detection_index": i, "reason": OUTSIDE_VIEW} for i in unseen]
                 fits, obs, fit_skipped = fit_frame_observations(
                     fit_fn, frame, dets, cams, wanted, None if run is None else run.path, skipped=low
                 )
@@ -385,6 +427,9 @@ def run_tracking(
         if rec is not None:
             resumed += 1
             continue
+        n_unseen = sum(s.get("reason") == OUTSIDE_VIEW for s in fit_skipped + result.skipped)
+        if n_unseen:
+            log.info("frame %d: %d detection(s) %s are not tracked", frame.index, n_unseen, OUTSIDE_VIEW)
         if run is not None:
             run.write_frame(
                 {

@@ -43,6 +43,8 @@ from blinr.track.types import Observation
 log = logging.getLogger(__name__)
 
 
+OUTSIDE_VIEW = "outside every camera's view"  # skip reason of an observation no camera sees
+
 @dataclass(frozen=True)
 class TrackerConfig:
     """Tracker settings; the field defaults are the ``paper`` preset (the default)."""
@@ -53,6 +55,7 @@ class TrackerConfig:
     accept: float = 0.48  # minimum affinity of a match
     min_score: float = 0.4  # observations below are not tracked
     fit_min_score: float = 0.4  # detections below are tracked with their own box, not fitted (--method inr)
+    fit_max_per_frame: int = 100  # at most this many are fitted per frame (best scores); the rest keep their own box
     n_life: int = 7  # a lost track is removed when its lost counter exceeds this
     ema: str = "running"  # running (2 / (T + 1)) | fixed (ema_alpha)
     ema_alpha: float = 0.2  # weight of the new embedding (fixed EMA)
@@ -234,7 +237,7 @@ class InrTracker:
             for o in obs:
                 _, margin = best_camera(o.box[:3], cameras, cfg.fov_tolerance_deg)
                 if margin < 0:
-                    skipped.append({"detection_index": o.detection_index, "reason": "outside every camera's view"})
+                    skipped.append({"detection_index": o.detection_index, "reason": OUTSIDE_VIEW})
                 else:
                     inside.append(o)
             obs = inside
