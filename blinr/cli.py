@@ -26,6 +26,7 @@ COMMAND_MODULES = [
     "blinr.commands.track",
     "blinr.commands.eval",
     "blinr.commands.explain",
+    "blinr.commands.report",
     "blinr.commands.synth",
     "blinr.commands.blender",
 ]

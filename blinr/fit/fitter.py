@@ -19,10 +19,12 @@ psi 0.7 (``latent_init="avg"`` starts from the average latents instead).
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import logging
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -178,7 +180,8 @@ class FitResult:
     in; ``patch_render`` (S, S, 3) float render over black, ``patch_mask`` (S, S) bool its own
     instance mask (after occlusion), ``patch_photo`` (S, S, 3) the same window of the photo, and
     ``patch_box`` that window (x0, y0, x1, y1, source pixels) in ``camera``; ``patch_paths`` if
-    written."""
+    written; ``stage_renders`` the same window rendered after each optimisation stage (``stage_labels``:
+    "init", "colour pre-fit", then what each run of schedule steps moved; the last is the final render)."""
 
     detection_index: int
     box_init: np.ndarray
@@ -200,6 +203,8 @@ class FitResult:
     patch_mask: np.ndarray | None = None
     patch_photo: np.ndarray | None = None
     patch_paths: dict[str, str] = field(default_factory=dict)
+    stage_labels: list[str] = field(default_factory=list)
+    stage_renders: list[np.ndarray] = field(default_factory=list)
 
 
 # ------------------------------------------------------------------------------------------ inputs
@@ -421,10 +426,10 @@ def _generate(G, objs: _Objects, step, cache: dict):
 
 
 @torch.no_grad()
-def _prefit_colours(G, objs: _Objects, vs: ViewSet, cfg: FitConfig, cache: dict, obj_of_view: torch.Tensor) -> None:
+def _prefit_colours(G, objs: _Objects, vs: ViewSet, cfg: FitConfig, cache: dict, obj_of_view: torch.Tensor) -> torch.Tensor:
     """Move w_T to the photographed colours (:func:`blinr.fit.appearance.prefit_texture`) on the raster of
     the initial pose and shape; the extracted geometry goes into ``cache`` (reused by a schedule whose first
-    steps leave w_S alone)."""
+    steps leave w_S alone). Returns the initial render of every view (V, 3, S, S), before the pre-fit."""
     ws, wt = objs.params["shape"], objs.params["texture"]
     geo = G.geometry(ws)
     cache["geometry"], cache["geometry_ws"] = geo, ws.detach().clone()
@@ -436,6 +441,13 @@ def _prefit_colours(G, objs: _Objects, vs: ViewSet, cfg: FitConfig, cache: dict,
     with torch.enable_grad():
         new = prefit_texture(G, geo, ws, wt, w_avg, out, vs.photo, vs.valid, obj_of_view, **prefit_options(cfg))
     wt.copy_(new)
+    return out.rgb.detach()
+
+
+def stage_label(groups: frozenset[str]) -> str:
+    """A person's name for what a run of schedule steps moved: "shape+scale+pose", "scale+pose", "texture"..."""
+    names = {"texture": "texture", "shape": "shape", "scale": "scale", "rotation": "pose", "translation": "pose", "depth": "pose"}
+    return "+".join(dict.fromkeys(names[g] for g in GROUPS if g in groups)) or "none"
 
 
 def prefit_options(cfg: FitConfig) -> dict:
@@ -484,6 +496,29 @@ def _losses(G, objs: _Objects, vs: ViewSet, metric, step, cfg: FitConfig, cache:
     return data + emb, terms, out, mesh
 
 
+@contextlib.contextmanager
+def deterministic_torch() -> Iterator[None]:
+    """torch's deterministic algorithms while inside (the previous setting is restored after).
+
+    With more than one intra-op thread, the backward of indexing (``index_put_`` with ``accumulate``, e.g. of
+    ``verts[faces]``) adds float32 values in parallel with atomics, in an order that changes from run to run:
+    the same fit differed in the last bits between identical runs, so a resumed run was not byte-identical to
+    an uninterrupted one. The deterministic kernels add in a fixed order. ``warn_only``: an op without a
+    deterministic kernel warns instead of failing; uninitialised memory is not filled with NaN (no cost)."""
+    import torch.utils.deterministic as tud
+
+    before = (torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled())
+    fill = tud.fill_uninitialized_memory
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    tud.fill_uninitialized_memory = False
+    try:
+        yield
+    finally:
+        tud.fill_uninitialized_memory = fill
+        torch.use_deterministic_algorithms(before[0], warn_only=before[1])
+
+
+@deterministic_torch()
 def fit_frame(
     frame: Frame,
     detections: list[Detection],
@@ -497,7 +532,8 @@ def fit_frame(
 
     ``images``: camera name -> RGB (H, W, 3) float in [0, 1] (or uint8); cameras missing from it are
     loaded from their ``image_path`` (FitInputError naming the file if missing or corrupt).
-    ``prior``: the generator (default ``blinr.prior.load_prior()``). Seeded and deterministic."""
+    ``prior``: the generator (default ``blinr.prior.load_prior()``). Seeded and deterministic, also with several
+    torch threads (:func:`deterministic_torch`)."""
     cfg = config or FitConfig()
     torch.manual_seed(cfg.seed)
     t_start = time.perf_counter()
@@ -568,8 +604,12 @@ def fit_frame(
     groups = [g for g in GROUPS if g in objs.params]
     opt = torch.optim.Adam([{"params": [objs.params[g]], "lr": sched.lr.get(g, 0.0), "name": g} for g in groups])
 
-    if cfg.prefit_iters > 0 and hasattr(G, "colors_at"):
-        _prefit_colours(G, objs, vs, cfg, cache, obj_of_view)
+    # the primary view's render after each optimisation stage, for the explanation's optimisation strip
+    stages: list[tuple[str, torch.Tensor]] = []
+    primary_views = torch.tensor([primary[j] for j in range(n)], dtype=torch.long)
+    prefit = cfg.prefit_iters > 0 and hasattr(G, "colors_at")
+    if prefit:
+        stages.append(("init", _prefit_colours(G, objs, vs, cfg, cache, obj_of_view)[primary_views]))
     if cfg.flip_test:
         _flip_test(G, objs, vs, metric, sched.steps[0] if sched.steps else None, cfg, cache, obj_of_view, n)
 
@@ -590,6 +630,10 @@ def fit_frame(
             objs.params[g].requires_grad_(g in step.groups)
             objs.params[g].grad = None
         loss, terms, out, _ = _losses(G, objs, vs, metric, step, cfg, cache, obj_of_view, n)
+        if k_step == 0:
+            stages.append(("colour pre-fit" if prefit else "init", out.rgb.detach()[primary_views]))
+        elif step.groups != sched.steps[k_step - 1].groups:
+            stages.append((stage_label(sched.steps[k_step - 1].groups), out.rgb.detach()[primary_views]))
         if frozen is None:
             # objects (almost) hidden behind others in all their views get no updates: Adam would turn their
             # vanishing gradients into full-size random steps
@@ -623,6 +667,8 @@ def fit_frame(
             terms_hist[k].append(v)
         R, t, s = objs.pose()
         out = render_views(mesh, R, t, s, vs, background=None, shading=cfg.shading, cull_backfaces=cfg.cull_backfaces)
+        if sched.steps:
+            stages.append((stage_label(sched.steps[-1].groups), out.rgb[primary_views]))
         yaw = objs.yaw()
         extent = _mesh_extent(mesh, n) if cfg.size_from == "mesh" else None
 
@@ -653,6 +699,8 @@ def fit_frame(
         r.patch_render = out.rgb[vi].permute(1, 2, 0).numpy().copy()
         r.patch_mask = out.own[vi].numpy().copy()
         r.patch_photo = vs.photo[vi].permute(1, 2, 0).numpy().copy()
+        r.stage_labels = [label for label, _ in stages]
+        r.stage_renders = [img[j].permute(1, 2, 0).numpy().copy() for _, img in stages]
         if j in occluded:
             r.fitted, r.skip_reason = False, occluded[j]
             r.box = r.box_init.copy()
@@ -708,4 +756,9 @@ def _write_patches(folder: Path, frame_index: int, r: FitResult) -> dict[str, st
         p = folder / f"{stem}_{key}.png"
         Image.fromarray(img).save(p)
         paths[key] = str(p)
+    if r.stage_renders:  # one strip, the stages side by side (JPEG: they are for people, the final PNG is exact)
+        strip = (np.clip(np.concatenate(r.stage_renders, axis=1), 0, 1) * 255 + 0.5).astype(np.uint8)
+        p = folder / f"{stem}_stages.jpg"
+        Image.fromarray(strip).save(p, quality=90)
+        paths["stages"] = str(p)
     return paths

@@ -176,6 +176,8 @@ def fit_records_from_results(
             "patch_render": _rel(paths.get("render"), run_root),
             "patch_photo": _rel(paths.get("photo"), run_root),
             "mask": _rel(paths.get("mask"), run_root),
+            "patch_stages": _rel(paths.get("stages"), run_root),
+            "stage_labels": [str(x) for x in (_get(res, "stage_labels", []) or [])],
             "mesh": _rel(_get(res, "mesh_path"), run_root),
         }
         fits.append(rec)
@@ -404,6 +406,7 @@ def run_tracking(
     for frame, dets in zip(it, detections, strict=True):
         cams = [c for c in frame.cameras if cameras is None or c.name in cameras]
         rec = _stored_record(run, frame) if frame.index in done else None
+        t_frame = time.perf_counter()
         fit_skipped: list[dict[str, Any]] = []
         if method == "inr":
             if rec is not None:
@@ -422,7 +425,9 @@ def run_tracking(
             fits, obs = [], observations_from_detections(dets)
             if use_cameras_for_removal and cams:  # AB3DMOT has no cameras: keep what the cameras see
                 obs = [o for o in obs if best_camera(o.box[:3], cams, tracker_fov_tolerance)[1] >= 0]
+        t_fit = time.perf_counter()
         result = tracker.step(obs, cams if use_cameras_for_removal else None)
+        t_track = time.perf_counter()
         reported.append(result.reported)
         if rec is not None:
             resumed += 1
@@ -443,6 +448,9 @@ def run_tracking(
                     "skipped": fit_skipped + result.skipped,
                 }
             )
+            # seconds per stage beside the records (they differ run to run; the records do not)
+            seconds = {"fit_s": round(t_fit - t_frame, 4), "track_s": round(t_track - t_fit, 4)}
+            run.write_json(f"timing/{frame.index:06d}.json", seconds)
     return TrackingRun(reported=reported, seconds=time.perf_counter() - t0, frames_resumed=resumed)
 
 

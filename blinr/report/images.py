@@ -1,0 +1,216 @@
+"""The report's pictures, from frame records (``docs/run_format.md``) and the patches a run folder holds.
+
+- :func:`camera_mosaic`: every camera of a frame, the fitted renders composited over the photo and the
+  reported tracks' 3D boxes in their track colours (the paper's Fig. 5);
+- :func:`bev_png`: a bird's-eye view (world x / y, metres) with GT, detections, fitted boxes and tracks
+  with their history (matplotlib);
+- :func:`object_strip`: one fit's photo patch beside its renders at each optimisation stage;
+- :func:`loss_svg`: a fit's total loss per step as a small inline SVG.
+
+Images are RGB uint8 arrays; boxes BOX7 in the world; cameras OpenCV (``blinr.scene.Camera``).
+"""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from blinr.frames import box7_corners
+from blinr.overlay import draw_tracks, track_colour
+from blinr.scene import Camera
+
+#: nuScenes' camera layout (front row, back row); other cameras follow in record order
+MOSAIC_ORDER = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")
+RENDER_ALPHA = 0.85  # opacity of a fitted render over the photo
+
+
+def _read_rgb(path: Path) -> np.ndarray | None:
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR) if path.is_file() else None
+    return None if img is None else np.ascontiguousarray(img[:, :, ::-1])
+
+
+def _asset(run_path: Path, rel: str | None) -> Path | None:
+    if not rel:
+        return None
+    p = Path(rel)
+    return p if p.is_absolute() else run_path / p
+
+
+def _placeholder(width: int, height: int, text: str) -> np.ndarray:
+    img = np.full((height, width, 3), 60, np.uint8)
+    cv2.putText(img, text, (8, height // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (230, 230, 230), 1, cv2.LINE_AA)
+    return img
+
+
+def composite_fits(photo: np.ndarray, fits: Sequence[Mapping], run_path: Path) -> np.ndarray:
+    """``photo`` with each fit's render (its ``patch_render`` where its ``mask`` is set) pasted into its
+    ``patch_box`` (x0, y0, x1, y1 in the photo's pixels)."""
+    out = photo.copy()
+    h, w = out.shape[:2]
+    for fit in fits:
+        render, mask, box = _asset(run_path, fit.get("patch_render")), _asset(run_path, fit.get("mask")), fit.get("patch_box")
+        if render is None or mask is None or box is None:
+            continue
+        rgb, m = _read_rgb(render), cv2.imread(str(mask), cv2.IMREAD_GRAYSCALE) if mask.is_file() else None
+        if rgb is None or m is None:
+            continue
+        x0, y0, x1, y1 = (float(v) for v in box)
+        if x1 - x0 < 2 or y1 - y0 < 2:
+            continue
+        # the patch covers the window [x0, x1) x [y0, y1); paste the part inside the photo
+        size = (max(1, int(round(x1 - x0))), max(1, int(round(y1 - y0))))
+        rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_LINEAR)
+        a = cv2.resize(m, size, interpolation=cv2.INTER_LINEAR).astype(np.float32)[..., None] / 255.0 * RENDER_ALPHA
+        ix0, iy0 = int(round(x0)), int(round(y0))
+        sx0, sy0 = max(0, -ix0), max(0, -iy0)
+        dx0, dy0 = max(0, ix0), max(0, iy0)
+        dx1, dy1 = min(w, ix0 + size[0]), min(h, iy0 + size[1])
+        if dx1 <= dx0 or dy1 <= dy0:
+            continue
+        sl = (slice(dy0, dy1), slice(dx0, dx1))
+        src = (slice(sy0, sy0 + dy1 - dy0), slice(sx0, sx0 + dx1 - dx0))
+        out[sl] = (out[sl] * (1 - a[src]) + rgb[src] * a[src]).astype(np.uint8)
+    return out
+
+
+def camera_view(rec: Mapping, cam: Mapping, run_path: Path, width: int) -> np.ndarray:
+    """One camera of a frame record at ``width`` pixels: photo, fitted renders, reported track boxes."""
+    height = max(1, int(round(width * cam["height"] / cam["width"])))
+    path = Path(cam["image_path"]) if cam.get("image_path") else None
+    photo = _read_rgb(path) if path is not None else None
+    if photo is None:
+        return _placeholder(width, height, f"{cam['name']}: image not found")
+    fits = [f for f in rec.get("fits", []) if f.get("camera") == cam["name"]]
+    img = composite_fits(photo, fits, run_path)
+    s = width / img.shape[1]
+    img = cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA)
+    K = np.asarray(cam["K"], float).copy()
+    K[:2] *= s
+    K[:2, 2] += 0.5 * s - 0.5  # pixel centres: (0, 0) is the centre of the top-left pixel at both sizes
+    small = Camera(cam["name"], K, np.asarray(cam["T_world_to_cam"], float), width, height)
+    tracks = [(int(t["track_id"]), t["box"]) for t in rec.get("tracks", []) if t.get("reported")]
+    img = draw_tracks(img, small, tracks)
+    (tw, th), _ = cv2.getTextSize(cam["name"], cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
+    cv2.rectangle(img, (2, 2), (10 + tw, 8 + th), (0, 0, 0), -1)
+    cv2.putText(img, cam["name"], (6, 4 + th), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+    return img
+
+
+def camera_mosaic(rec: Mapping, run_path: Path, width: int = 400, columns: int = 3) -> np.ndarray:
+    """Every camera of ``rec`` (:data:`MOSAIC_ORDER` first), ``width`` pixels each, ``columns`` per row."""
+    cams = sorted(rec.get("cameras", []), key=lambda c: (MOSAIC_ORDER.index(c["name"]) if c["name"] in MOSAIC_ORDER
+                                                         else len(MOSAIC_ORDER)))
+    if not cams:
+        return _placeholder(width, width // 2, "no cameras in this record")
+    views = [camera_view(rec, c, run_path, width) for c in cams]
+    h = max(v.shape[0] for v in views)
+    cols = min(columns, len(views))
+    rows = -(-len(views) // cols)
+    out = np.zeros((rows * h, cols * width, 3), np.uint8)
+    for k, v in enumerate(views):
+        r, c = divmod(k, cols)
+        out[r * h: r * h + v.shape[0], c * width: (c + 1) * width] = v
+    return out
+
+
+def _outline(ax, box, **kw) -> None:
+    c = box7_corners(np.asarray(box, float)[None])[0][:4, :2]
+    ax.plot(np.r_[c[:, 0], c[:1, 0]], np.r_[c[:, 1], c[:1, 1]], **kw)
+
+
+def bev_png(records: Mapping[int, Mapping], frame: int, gt: Sequence[tuple[str, np.ndarray]] | None = None,
+            history: int = 10, radius: float = 50.0, dpi: int = 72) -> bytes:
+    """PNG bird's-eye view of ``frame``, centred on its first camera, ``radius`` metres around: GT (black),
+    detections (grey), fitted boxes (dashed) and reported tracks in their colours with their last
+    ``history`` centres."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rec = records[frame]
+    cams = rec.get("cameras", [])
+    centre = np.linalg.inv(np.asarray(cams[0]["T_world_to_cam"], float))[:2, 3] if cams else np.zeros(2)
+    fig, ax = plt.subplots(figsize=(5, 5), dpi=dpi)
+    try:
+        for _, box in gt or []:
+            _outline(ax, box, color="black", lw=1.0)
+        for d in rec.get("detections", []):
+            _outline(ax, d["box"], color="0.6", lw=0.6)
+        track_of_det = {t.get("detection_index"): int(t["track_id"]) for t in rec.get("tracks", [])
+                        if t.get("detection_index") is not None}
+        for f in rec.get("fits", []):
+            tid = track_of_det.get(f.get("detection_index"))
+            col = "0.3" if tid is None else np.array(track_colour(tid)) / 255.0
+            _outline(ax, f["box"], color=col, lw=0.8, ls="--")
+        earlier = [i for i in sorted(records) if i <= frame][-history:]
+        for t in rec.get("tracks", []):
+            if not t.get("reported"):
+                continue
+            tid = int(t["track_id"])
+            col = np.array(track_colour(tid)) / 255.0
+            _outline(ax, t["box"], color=col, lw=1.6)
+            path = [next(np.asarray(u["box"][:2], float) for u in records[i]["tracks"] if int(u["track_id"]) == tid)
+                    for i in earlier if any(int(u["track_id"]) == tid for u in records[i]["tracks"])]
+            if len(path) > 1:
+                ax.plot(*np.array(path).T, color=col, lw=1.0, alpha=0.7)
+            ax.text(t["box"][0], t["box"][1], str(tid), color=col, fontsize=7, clip_on=True)
+        ax.plot(*centre, marker="^", color="red", ms=6)
+        ax.set_xlim(centre[0] - radius, centre[0] + radius)
+        ax.set_ylim(centre[1] - radius, centre[1] + radius)
+        ax.set_aspect("equal")
+        ax.set_xlabel("world x (m)")
+        ax.set_ylabel("world y (m)")
+        ax.set_title(f"frame {frame}: GT black, detections grey, fits dashed, tracks coloured", fontsize=7)
+        fig.tight_layout()
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png")
+    finally:
+        plt.close(fig)
+    return buf.getvalue()
+
+
+def object_strip(fit: Mapping, run_path: Path, size: int = 96) -> np.ndarray | None:
+    """The photo patch, then the render at each recorded optimisation stage (``patch_stages`` with
+    ``stage_labels``; runs without them: the final render), each ``size`` pixels, labelled below."""
+    tiles: list[tuple[str, np.ndarray]] = []
+    photo = _asset(run_path, fit.get("patch_photo"))
+    img = _read_rgb(photo) if photo else None
+    if img is None:
+        return None
+    tiles.append(("photo", img))
+    stages = _asset(run_path, fit.get("patch_stages"))
+    strip = _read_rgb(stages) if stages else None
+    labels = list(fit.get("stage_labels") or [])
+    if strip is not None and labels:
+        w = strip.shape[1] // len(labels)
+        tiles += [(lab, strip[:, k * w:(k + 1) * w]) for k, lab in enumerate(labels)]
+    else:
+        final = _asset(run_path, fit.get("patch_render"))
+        rgb = _read_rgb(final) if final else None
+        if rgb is not None:
+            tiles.append(("final", rgb))
+    bar = 14
+    out = np.full((size + bar, size * len(tiles), 3), 255, np.uint8)
+    for k, (lab, t) in enumerate(tiles):
+        out[:size, k * size:(k + 1) * size] = cv2.resize(t, (size, size), interpolation=cv2.INTER_AREA)
+        cv2.putText(out, lab[:16], (k * size + 2, size + bar - 3), cv2.FONT_HERSHEY_SIMPLEX, 0.32, (0, 0, 0), 1, cv2.LINE_AA)
+    return out
+
+
+def loss_svg(values: Sequence[float], width: int = 160, height: int = 40) -> str:
+    """Inline SVG polyline of ``values`` (e.g. a fit's total loss before each step and after the last)."""
+    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], float)
+    if len(v) < 2:
+        return ""
+    lo, hi = float(v.min()), float(v.max())
+    span = hi - lo or 1.0
+    pts = " ".join(f"{2 + k * (width - 4) / (len(v) - 1):.1f},{height - 2 - (x - lo) / span * (height - 4):.1f}"
+                   for k, x in enumerate(v))
+    return (f'<svg class="loss" width="{width}" height="{height}" viewBox="0 0 {width} {height}">'
+            f'<title>total loss per step: {v[0]:.3f} -> {v[-1]:.3f}</title>'
+            f'<polyline fill="none" stroke="#c33" stroke-width="1.5" points="{pts}"/></svg>')
