@@ -6,6 +6,7 @@ Boxes are BOX7 in the world; cameras are :class:`blinr.scene.Camera` (OpenCV fra
 from __future__ import annotations
 
 import colorsys
+import itertools
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
@@ -61,18 +62,21 @@ def draw_tracks(image: np.ndarray, camera: Camera, tracks: Iterable[tuple[int, S
     return out
 
 
-def write_mp4(frames: Sequence[np.ndarray], path: str | Path, fps: float = 5.0) -> Path:
-    """Write RGB uint8 frames (all the same size) as an MP4 (mp4v), atomically."""
+def write_mp4(frames: Iterable[np.ndarray], path: str | Path, fps: float = 5.0) -> Path:
+    """Write RGB uint8 frames (all the same size) as an MP4 (mp4v), atomically. ``frames`` may be
+    any iterable (e.g. a generator reading them from disk), so a long video need not be held in memory."""
     path = Path(path)
-    if not frames:
+    it = iter(frames)
+    first = next(it, None)
+    if first is None:
         raise ValueError(f"{path}: no frames to write")
-    h, w = frames[0].shape[:2]
+    h, w = first.shape[:2]
     tmp = path.with_name(f".{path.stem}.tmp.mp4")
     writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
     if not writer.isOpened():
         raise RuntimeError(f"{path}: OpenCV could not open an MP4 writer")
     try:
-        for f in frames:
+        for f in itertools.chain([first], it):
             if f.shape[:2] != (h, w):
                 raise ValueError(f"{path}: frame size {f.shape[:2]} differs from the first frame's {(h, w)}")
             writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
@@ -81,3 +85,24 @@ def write_mp4(frames: Sequence[np.ndarray], path: str | Path, fps: float = 5.0) 
     data = tmp.read_bytes()
     tmp.unlink()
     return atomic_write_bytes(path, data)
+
+
+#: nuScenes' camera layout for mosaics (front row, back row); other cameras follow in the given order
+MOSAIC_ORDER = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")
+
+
+def tile_cameras(views: Sequence[tuple[str, np.ndarray]], columns: int = 3) -> np.ndarray:
+    """One RGB image of ``(camera name, image)`` views, :data:`MOSAIC_ORDER` first, ``columns`` per row (cells
+    as large as the largest view; smaller views sit top-left on black)."""
+    if not views:
+        raise ValueError("tile_cameras: no views")
+    order = sorted(views, key=lambda nv: MOSAIC_ORDER.index(nv[0]) if nv[0] in MOSAIC_ORDER else len(MOSAIC_ORDER))
+    h = max(v.shape[0] for _, v in order)
+    w = max(v.shape[1] for _, v in order)
+    cols = min(columns, len(order))
+    rows = -(-len(order) // cols)
+    out = np.zeros((rows * h, cols * w, 3), np.uint8)
+    for k, (_, v) in enumerate(order):
+        r, c = divmod(k, cols)
+        out[r * h: r * h + v.shape[0], c * w: c * w + v.shape[1]] = v[..., :3]
+    return out

@@ -185,3 +185,23 @@ def test_replay_of_a_real_nuscenes_run(nuscenes_scene_dir, tmp_path):
     img = cv2.imread(str(out["frames"][0]))
     assert img.shape == (45, 80, 3) and img.std() > 10  # the photo shows through
     assert sum(o.name.endswith("_box") for o in bpy.data.objects) >= 3
+
+
+def test_six_camera_replay_from_the_cli(nuscenes_scene_dir, tmp_path):
+    """`blinr blender replay RUN --camera all`: every camera rendered, one nuScenes-layout mosaic per frame."""
+    from blinr.cli import main
+
+    run = tmp_path / "run"
+    assert main(["track", "nuscenes", "--dataroot", str(nuscenes_scene_dir), "--scene", "scene-0916", "--detections",
+                 str(nuscenes_scene_dir / "detections" / "centerpoint_val.json"), "--frames", "0:2",
+                 "--method", "ab3dmot", "--out", str(run)]) == 0
+    assert main(["blender", "replay", str(run), "--out", str(tmp_path / "replay"), "--camera", "all", "--photos",
+                 "--scale", "5", "--samples", "1"]) == 0
+    import cv2
+
+    cams = sorted(p.name for p in (tmp_path / "replay" / "cameras").iterdir())
+    assert len(cams) == 6 and "CAM_BACK_LEFT" in cams
+    mosaic = cv2.imread(str(tmp_path / "replay" / "frames" / "000001.png"))
+    assert mosaic.shape == (2 * 45, 3 * 80, 3) and (tmp_path / "replay" / "replay.mp4").stat().st_size > 0
+    front = cv2.imread(str(tmp_path / "replay" / "cameras" / "CAM_FRONT" / "frames" / "000001.png"))
+    assert np.array_equal(mosaic[:45, 80:160], front)  # CAM_FRONT sits top centre

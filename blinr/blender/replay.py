@@ -4,7 +4,7 @@ over the camera photos, and saved as a .blend.
 
 Headless::
 
-    python -m blinr.blender.replay RUN --out DIR [--camera NAME --samples 8 --scale 50 --photos]
+    python -m blinr.blender.replay RUN --out DIR [--camera NAME|all --samples 8 --scale 50 --photos]
     blender -b --python blinr/blender/replay.py -- RUN --out DIR ...
 """
 
@@ -18,6 +18,7 @@ if __name__ == "__main__" and not __package__:  # blender -b --python blinr/blen
 
 import argparse  # noqa: E402
 import sys  # noqa: E402
+from collections.abc import Sequence  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -166,7 +167,7 @@ def render_replay(run_path, out_dir, *, camera: str | None = None, samples: int 
         _camera_backgrounds(scene.camera, run, cam_name)
     scene.render.resolution_percentage = int(resolution_percentage)
     scene.render.film_transparent = bool(photos)
-    pngs, images = [], []
+    pngs = []
     fdir = out_dir / "frames"
     for s in run.scenes:
         p = fdir / f"{s.frame_index:06d}.png"
@@ -187,15 +188,49 @@ def render_replay(run_path, out_dir, *, camera: str | None = None, samples: int 
         rgb = _hud(rgb, f"frame {s.frame_index}  tracks {n_ok}  lost {len(states) - n_ok}")
         cv2.imwrite(str(p), rgb[:, :, ::-1])
         pngs.append(p)
-        images.append(rgb)
     fps = scene.render.fps
-    mp4 = write_mp4(images, out_dir / "replay.mp4", fps=float(fps))
+    # read back from the (lossless) PNGs: holding every frame for the MP4 grew the process by one image per frame
+    frames_rgb = (np.ascontiguousarray(cv2.imread(str(p), cv2.IMREAD_COLOR)[:, :, ::-1]) for p in pngs)
+    mp4 = write_mp4(frames_rgb, out_dir / "replay.mp4", fps=float(fps))
     blend = None
     if save_blend:
         blend = out_dir / "replay.blend"
         scene.frame_set(scene.frame_start)
         bpy.ops.wm.save_as_mainfile(filepath=str(blend), check_existing=False, compress=True)
     return {"frames": pngs, "mp4": mp4, "blend": blend, "problems": run.problems}
+
+
+def render_replay_cameras(run_path, out_dir, cameras: Sequence[str] | None = None, **kwargs) -> dict:
+    """The replay from every camera of the run (or ``cameras``): each into ``out_dir/cameras/<name>/``
+    (:func:`render_replay`; only the first camera's .blend is saved), then one mosaic per frame in
+    nuScenes' layout, ``out_dir/frames/NNNNNN.png``, and ``out_dir/replay.mp4``. Returns the same dict as
+    :func:`render_replay`, with ``cameras``."""
+    import cv2
+
+    from blinr.blender.runs import load_run
+    from blinr.io import atomic_write_bytes
+    from blinr.overlay import tile_cameras, write_mp4
+
+    out_dir = Path(out_dir)
+    run = load_run(run_path, meshes=False)
+    names = list(cameras) if cameras else list(dict.fromkeys(c.name for s in run.scenes for c in s.cameras))
+    if not names:
+        raise BlenderInputError(f"{run_path}: the frame records have no cameras to render from")
+    per_cam, problems = {}, []
+    for k, name in enumerate(names):
+        res = render_replay(run_path, out_dir / "cameras" / name, camera=name, save_blend=(k == 0), **kwargs)
+        per_cam[name] = {p.name: p for p in res["frames"]}
+        problems += [f"{name}: {msg}" for msg in res["problems"]]
+    pngs = []
+    for frame_png in per_cam[names[0]]:
+        views = [(n, cv2.imread(str(per_cam[n][frame_png]), cv2.IMREAD_COLOR)[:, :, ::-1]) for n in names
+                 if frame_png in per_cam[n]]
+        _, buf = cv2.imencode(".png", np.ascontiguousarray(tile_cameras(views)[:, :, ::-1]))
+        pngs.append(atomic_write_bytes(out_dir / "frames" / frame_png, buf.tobytes()))
+    frames_rgb = (np.ascontiguousarray(cv2.imread(str(p), cv2.IMREAD_COLOR)[:, :, ::-1]) for p in pngs)
+    mp4 = write_mp4(frames_rgb, out_dir / "replay.mp4", fps=2.0)
+    return {"frames": pngs, "mp4": mp4, "blend": out_dir / "cameras" / names[0] / "replay.blend", "problems": problems,
+            "cameras": names}
 
 
 def _ground_z(run) -> float:
@@ -234,7 +269,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """The job's options (shared by ``python -m blinr.blender.replay`` and ``blinr blender replay``)."""
     ap.add_argument("run", type=Path, help="run folder (run.json, frames/)")
     ap.add_argument("--out", type=Path, required=True, help="output folder (frames/*.png, replay.mp4, replay.blend)")
-    ap.add_argument("--camera", default=None, help="camera to render from (default: the first)")
+    ap.add_argument("--camera", default=None, help="camera to render from (default: the first; 'all': every camera, as a mosaic)")
     ap.add_argument("--samples", type=int, default=8)
     ap.add_argument("--scale", type=int, default=100, help="resolution percentage")
     ap.add_argument("--photos", action="store_true", help="composite over the camera photos")
@@ -247,9 +282,12 @@ def add_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 
 def run_args(args: argparse.Namespace) -> int:
-    out = render_replay(args.run, args.out, camera=args.camera, samples=args.samples, resolution_percentage=args.scale,
-                        photos=args.photos, meshes=not args.no_meshes, max_frames=args.max_frames, threads=args.threads,
-                        track_colors=args.track_colors, generate=args.generate)
+    kwargs = dict(samples=args.samples, resolution_percentage=args.scale, photos=args.photos, meshes=not args.no_meshes,
+                  max_frames=args.max_frames, threads=args.threads, track_colors=args.track_colors, generate=args.generate)
+    if args.camera == "all":
+        out = render_replay_cameras(args.run, args.out, **kwargs)
+    else:
+        out = render_replay(args.run, args.out, camera=args.camera, **kwargs)
     for p in out["problems"]:
         print(f"blinr: warning: {p}", file=sys.stderr)
     print(f"replay: {len(out['frames'])} frames -> {out['mp4']} ({out['blend']})")

@@ -20,11 +20,9 @@ import cv2
 import numpy as np
 
 from blinr.frames import box7_corners
-from blinr.overlay import draw_tracks, track_colour
+from blinr.overlay import draw_tracks, tile_cameras, track_colour
 from blinr.scene import Camera
 
-#: nuScenes' camera layout (front row, back row); other cameras follow in record order
-MOSAIC_ORDER = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")
 RENDER_ALPHA = 0.85  # opacity of a fitted render over the photo
 
 
@@ -101,20 +99,12 @@ def camera_view(rec: Mapping, cam: Mapping, run_path: Path, width: int) -> np.nd
 
 
 def camera_mosaic(rec: Mapping, run_path: Path, width: int = 400, columns: int = 3) -> np.ndarray:
-    """Every camera of ``rec`` (:data:`MOSAIC_ORDER` first), ``width`` pixels each, ``columns`` per row."""
-    cams = sorted(rec.get("cameras", []), key=lambda c: (MOSAIC_ORDER.index(c["name"]) if c["name"] in MOSAIC_ORDER
-                                                         else len(MOSAIC_ORDER)))
+    """Every camera of ``rec`` (nuScenes' layout first, :data:`blinr.overlay.MOSAIC_ORDER`), ``width`` pixels
+    each, ``columns`` per row."""
+    cams = rec.get("cameras", [])
     if not cams:
         return _placeholder(width, width // 2, "no cameras in this record")
-    views = [camera_view(rec, c, run_path, width) for c in cams]
-    h = max(v.shape[0] for v in views)
-    cols = min(columns, len(views))
-    rows = -(-len(views) // cols)
-    out = np.zeros((rows * h, cols * width, 3), np.uint8)
-    for k, v in enumerate(views):
-        r, c = divmod(k, cols)
-        out[r * h: r * h + v.shape[0], c * width: (c + 1) * width] = v
-    return out
+    return tile_cameras([(c["name"], camera_view(rec, c, run_path, width)) for c in cams], columns)
 
 
 def _outline(ax, box, **kw) -> None:
