@@ -62,10 +62,23 @@ def register(subparsers) -> None:
         )
         q.add_argument("--progress", action="store_true", help="show a progress bar")
 
-    n = sub.add_parser("nuscenes", help="a nuScenes scene with detection-results JSON")
+    def many(q):
+        g = q.add_argument_group("many scenes (--scenes / --paths)")
+        g.add_argument("--workers", type=int, default=None, help="scenes at a time (default: the cores); each worker gets "
+                       "cores / workers torch threads")
+        g.add_argument("--ray", default=None, metavar="ADDRESS", help="run the scenes on a Ray cluster (auto, HOST:PORT, "
+                       "ray://HOST:10001; pip install -e '.[cluster]'); paths must be shared by the nodes")
+        g.add_argument("--retries", type=int, default=2, help="tries after a scene's first failure (default 2)")
+        g.add_argument("--report", action="store_true", help="also write each scene's HTML report to OUT/reports/<scene>")
+        g.add_argument("--replay", action="store_true", help="also render each scene's six-camera Blender replay")
+
+    n = sub.add_parser("nuscenes", help="nuScenes scene(s) with detection-results JSON")
     n.add_argument("--dataroot", type=Path, required=True)
     n.add_argument("--version", default="v1.0-mini")
-    n.add_argument("--scene", required=True)
+    which = n.add_mutually_exclusive_group(required=True)
+    which.add_argument("--scene", help="one scene: --out is its run folder")
+    which.add_argument("--scenes", help="many scenes: all (those the dataroot holds) | split:NAME (a devkit split) | "
+                       "scene-a,scene-b; --out gets one run folder per scene and the merged submission (docs/scale.md)")
     n.add_argument("--detections", type=Path, required=True, help="nuScenes detection-results JSON")
     n.add_argument("--cameras", default="all", help="CAM_FRONT,CAM_BACK,... or all")
     n.add_argument("--eval", action="store_true", help="also evaluate (car) and write metrics.json")
@@ -73,6 +86,7 @@ def register(subparsers) -> None:
         "--frames", default=None, help="START:STOP keyframe slice (a quick partial run; the rest counts as empty in --eval)"
     )
     common(n)
+    many(n)
     n.set_defaults(func=_nuscenes)
 
     k = sub.add_parser("kitti", help="a KITTI tracking sequence (label_02 / calib layout)")
@@ -87,13 +101,17 @@ def register(subparsers) -> None:
     common(k)
     k.set_defaults(func=_kitti)
 
-    s = sub.add_parser("sequence", help="a blinr sequence folder (docs/sequence_format.md)")
-    s.add_argument("--path", type=Path, required=True)
+    s = sub.add_parser("sequence", help="blinr sequence folder(s) (docs/sequence_format.md)")
+    which = s.add_mutually_exclusive_group(required=True)
+    which.add_argument("--path", type=Path, help="one sequence: --out is its run folder")
+    which.add_argument("--paths", type=Path, nargs="+", help="many sequences: --out gets one run folder per sequence "
+                       "(named after its folder) and the merged submission (docs/scale.md)")
     s.add_argument(
         "--detections", type=Path, default=None, help="detection-results JSON (default: the sequence's own detections)"
     )
     s.add_argument("--cameras", default=None, help="comma-separated camera names (default all of the sequence)")
     common(s)
+    many(s)
     s.set_defaults(func=_sequence)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
@@ -215,6 +233,10 @@ def _done(seq, run, path) -> None:
 
 
 def _nuscenes(args) -> int:
+    if args.scenes:
+        from blinr.commands.track_many import nuscenes_many
+
+        return nuscenes_many(args)
     _nuscenes_run(args)
     return 0
 
@@ -335,6 +357,10 @@ def _kitti_run(args) -> None:
 
 
 def _sequence(args) -> int:
+    if args.paths:
+        from blinr.commands.track_many import sequences_many
+
+        return sequences_many(args)
     _sequence_run(args)
     return 0
 
