@@ -52,6 +52,16 @@ class KittiFormatError(ValueError):
     pass
 
 
+def _read_text(path: Path, what: str) -> str:
+    """The text of ``path``; FileNotFoundError / KittiFormatError naming the file (and ``what`` it should be)."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: {what} not found") from None
+    except UnicodeDecodeError as exc:
+        raise KittiFormatError(f"{path}: {what} is not UTF-8 text ({exc})") from None
+
+
 def kitti_type(label: str) -> str:
     return _TO_KITTI.get(label.lower(), label[:1].upper() + label[1:])
 
@@ -60,10 +70,7 @@ def read_calib(path: str | os.PathLike) -> dict[str, np.ndarray]:
     """KITTI tracking calib: P0-P3 (3x4), R_rect (3x3), Tr_velo_cam, Tr_imu_velo (3x4)."""
     path = Path(path)
     out: dict[str, np.ndarray] = {}
-    try:
-        lines = path.read_text().splitlines()
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: calibration file not found") from None
+    lines = _read_text(path, "calibration file").splitlines()
     for n, line in enumerate(lines, 1):
         if not line.strip():
             continue
@@ -115,6 +122,15 @@ def _image_size(path: Path | None) -> tuple[int, int] | None:
         return im.size
 
 
+def _checked_box7(path, n: int, h: float, w: float, l: float, x: float, y: float, z: float, ry: float) -> np.ndarray:
+    """:func:`box7_from_kitti` of line ``n``; finite numbers near the float limit (1e308) that overflow are an error."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        box = box7_from_kitti(h, w, l, x, y, z, ry)
+    if not np.isfinite(box).all():
+        raise KittiFormatError(f"{path}:{n}: size / location out of range (h w l = {h} {w} {l}, x y z = {x} {y} {z})")
+    return box
+
+
 def parse_label_line(path, n: int, line: str):
     parts = line.split()
     if len(parts) not in (17, 18):
@@ -133,10 +149,7 @@ def read_label_file(path: str | os.PathLike) -> dict[int, list[Annotation]]:
     """label_02 file -> annotations per frame (DontCare dropped)."""
     path = Path(path)
     per: dict[int, list[Annotation]] = {}
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: label file not found") from None
+    text = _read_text(path, "label file")
     for n, line in enumerate(text.splitlines(), 1):
         if not line.strip():
             continue
@@ -150,7 +163,7 @@ def read_label_file(path: str | os.PathLike) -> dict[int, list[Annotation]]:
         if len(v) > 14:
             extra["score"] = v[14]
         per.setdefault(frame, []).append(
-            Annotation(box7_from_kitti(h, w, l, x, y, z, ry), typ.lower(), str(tid), -1, int(occ), typ, extra)
+            Annotation(_checked_box7(path, n, h, w, l, x, y, z, ry), typ.lower(), str(tid), -1, int(occ), typ, extra)
         )
     return per
 
@@ -192,10 +205,7 @@ def read_kitti_detections(path: str | os.PathLike, sequence: Sequence) -> list[l
     pedestrian, 2 car, 3 cyclist) -> detections per frame of ``sequence``."""
     path = Path(path)
     per: list[list[Detection]] = [[] for _ in sequence.frames]
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: detections file not found") from None
+    text = _read_text(path, "detections file")
     for n, line in enumerate(text.splitlines(), 1):
         if not line.strip():
             continue
@@ -215,7 +225,7 @@ def read_kitti_detections(path: str | os.PathLike, sequence: Sequence) -> list[l
             raise KittiFormatError(f"{path}:{n}: non-positive size h w l = {h} {w} {l}")
         if not 0 <= frame < len(per):
             raise KittiFormatError(f"{path}:{n}: frame {frame} is not a frame of sequence {sequence.name} (0..{len(per) - 1})")
-        per[frame].append(Detection(box7_from_kitti(h, w, l, x, y, z, ry), score, AB3DMOT_TYPES.get(typ, str(typ))))
+        per[frame].append(Detection(_checked_box7(path, n, h, w, l, x, y, z, ry), score, AB3DMOT_TYPES.get(typ, str(typ))))
     return per
 
 

@@ -39,13 +39,43 @@ class SequenceFormatError(ValueError):
 def _arr(path, where: str, field: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
     try:
         a = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise SequenceFormatError(f"{path}: {where}: field '{field}' must be numbers") from None
     if a.shape != shape:
         raise SequenceFormatError(f"{path}: {where}: field '{field}' must have shape {shape}, got {a.shape}")
     if not np.isfinite(a).all():
         raise SequenceFormatError(f"{path}: {where}: field '{field}' is not finite")
     return a
+
+
+def _int(path, where: str, field: str, value: Any) -> int:
+    try:
+        return int(value)
+    except (TypeError, ValueError, OverflowError):
+        raise SequenceFormatError(f"{path}: {where}: field '{field}' must be an integer, got {value!r}") from None
+
+
+def _float(path, where: str, field: str, value: Any) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError, OverflowError):
+        raise SequenceFormatError(f"{path}: {where}: field '{field}' must be a number, got {value!r}") from None
+    if not math.isfinite(v):
+        raise SequenceFormatError(f"{path}: {where}: field '{field}' is not finite")
+    return v
+
+
+def _objects(path, where: str, field: str, value: Any) -> list[dict[str, Any]]:
+    """``value`` as a list of objects (field ``field`` of ``where``)."""
+    if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+        raise SequenceFormatError(f"{path}: {where}: field '{field}' must be a list of objects")
+    return value
+
+
+def _optional_str(path, where: str, field: str, value: Any) -> str | None:
+    if value is not None and not isinstance(value, str):
+        raise SequenceFormatError(f"{path}: {where}: field '{field}' must be a string or null, got {value!r}")
+    return value
 
 
 def _box(path, where: str, value: Any) -> np.ndarray:
@@ -64,7 +94,13 @@ def read_sequence(folder: str | os.PathLike) -> tuple[Sequence, list[list[Detect
     if not isinstance(doc, dict) or doc.get("format") not in ACCEPTED_FORMATS:
         got = doc.get("format") if isinstance(doc, dict) else None
         raise SequenceFormatError(f"{path}: field 'format' must be one of {ACCEPTED_FORMATS}, got {got!r}")
-    if int(doc.get("format_version", 1)) > FORMAT_VERSION:
+    try:
+        version = int(doc.get("format_version", 1))
+    except (TypeError, ValueError, OverflowError):
+        raise SequenceFormatError(
+            f"{path}: field 'format_version' must be an integer, got {doc.get('format_version')!r}"
+        ) from None
+    if version > FORMAT_VERSION:
         raise SequenceFormatError(
             f"{path}: format_version {doc.get('format_version')} is newer than this blinr ({FORMAT_VERSION})"
         )
@@ -73,33 +109,35 @@ def read_sequence(folder: str | os.PathLike) -> tuple[Sequence, list[list[Detect
     frames, dets_all, any_dets = [], [], False
     for k, f in enumerate(doc["frames"]):
         where = f"frames[{k}]"
+        if not isinstance(f, dict):
+            raise SequenceFormatError(f"{path}: {where}: expected an object, got {type(f).__name__}")
         for key in ("index", "timestamp", "token"):
             if key not in f:
                 raise SequenceFormatError(f"{path}: {where}: field '{key}' missing")
-        ts = float(f["timestamp"])
-        if not math.isfinite(ts):
-            raise SequenceFormatError(f"{path}: {where}: field 'timestamp' is not finite")
+        ts = _float(path, where, "timestamp", f["timestamp"])
         cams = []
-        for j, c in enumerate(f.get("cameras", [])):
+        for j, c in enumerate(_objects(path, where, "cameras", f.get("cameras", []))):
             w = f"{where}.cameras[{j}]"
-            img = c.get("image_path")
+            img = _optional_str(path, w, "image_path", c.get("image_path"))
             try:
                 cams.append(
                     Camera(
                         str(c["name"]),
                         _arr(path, w, "K", c["K"], (3, 3)),
                         _arr(path, w, "T_world_to_cam", c["T_world_to_cam"], (4, 4)),
-                        int(c["width"]),
-                        int(c["height"]),
+                        _int(path, w, "width", c["width"]),
+                        _int(path, w, "height", c["height"]),
                         (folder / img) if img else None,
                     )
                 )
             except KeyError as exc:
                 raise SequenceFormatError(f"{path}: {w}: field {exc} missing") from None
             except ValueError as exc:
+                if isinstance(exc, SequenceFormatError):
+                    raise
                 raise SequenceFormatError(f"{path}: {w}: {exc}") from None
         anns = []
-        for j, a in enumerate(f.get("annotations", [])):
+        for j, a in enumerate(_objects(path, where, "annotations", f.get("annotations", []))):
             w = f"{where}.annotations[{j}]"
             if "label" not in a or "instance_id" not in a:
                 raise SequenceFormatError(f"{path}: {w}: fields 'label' and 'instance_id' are required")
@@ -108,8 +146,8 @@ def read_sequence(folder: str | os.PathLike) -> tuple[Sequence, list[list[Detect
                     _box(path, w, a.get("box")),
                     str(a["label"]),
                     str(a["instance_id"]),
-                    int(a.get("num_pts", -1)),
-                    int(a.get("visibility", -1) if a.get("visibility") is not None else -1),
+                    _int(path, w, "num_pts", a.get("num_pts", -1)),
+                    _int(path, w, "visibility", a.get("visibility", -1) if a.get("visibility") is not None else -1),
                     str(a.get("category", "")),
                 )
             )
@@ -117,15 +155,16 @@ def read_sequence(folder: str | os.PathLike) -> tuple[Sequence, list[list[Detect
         if f.get("detections") is not None:
             any_dets = True
             dets = []
-            for j, d in enumerate(f["detections"]):
+            for j, d in enumerate(_objects(path, where, "detections", f["detections"])):
                 w = f"{where}.detections[{j}]"
-                score = float(d.get("score", float("nan")))
-                if not math.isfinite(score):
+                if d.get("score") is None:
                     raise SequenceFormatError(f"{path}: {w}: field 'score' missing or not finite")
-                dets.append(Detection(_box(path, w, d.get("box")), score, str(d.get("label", "car")), camera=d.get("camera")))
+                score = _float(path, w, "score", d["score"])
+                camera = _optional_str(path, w, "camera", d.get("camera"))
+                dets.append(Detection(_box(path, w, d.get("box")), score, str(d.get("label", "car")), camera=camera))
         dets_all.append(dets or [])
         t_ego = _arr(path, where, "T_ego_to_world", f.get("T_ego_to_world", np.eye(4).tolist()), (4, 4))
-        frames.append(Frame(int(f["index"]), ts, str(f["token"]), cams, t_ego, anns))
+        frames.append(Frame(_int(path, where, "index", f["index"]), ts, str(f["token"]), cams, t_ego, anns))
     tokens = [f.token for f in frames]
     if len(set(tokens)) != len(tokens):
         dup = next(t for t in tokens if tokens.count(t) > 1)
