@@ -86,15 +86,16 @@ def _unmatched(rec: Mapping[str, Any], labels: tuple[str, ...] | None, min_score
     return out
 
 
-def _track_reason(t: Mapping[str, Any]) -> str:
+def _track_reason(t: Mapping[str, Any], fitted: bool) -> str:
     state = t.get("state")
     if state == "removed":
         return f"ended: {t.get('removed_reason', '')}"
     if state == "lost":
         return f"no detection matched ({t.get('lost_count')} frame(s) lost)"
+    own = "" if fitted or t.get("detection_index") is None else " (the detection's own box: it was not fitted)"
     if state == "new":
-        return "born from an unmatched detection"
-    return "matched"
+        return "born from an unmatched detection" + own
+    return "matched" + own
 
 
 def build_report(run_path: str | os.PathLike, out: str | os.PathLike, *, dataroot: str | os.PathLike | None = None,
@@ -180,7 +181,8 @@ def _write_pages(root: Path, run_path: Path, records: Mapping[int, Mapping], tl,
             fit = fit_of.get(det) if det is not None else None
             prev = last_fit.get(tid)
             row = {"track_id": tid, "state": t.get("state", "-"), "detection": det, "affinity": t.get("affinity"),
-                   "reason": _track_reason(t), "latent_distance": latent_distance(fit, prev[1]) if fit and prev else None}
+                   "reason": _track_reason(t, fit is not None),
+                   "latent_distance": latent_distance(fit, prev[1]) if fit and prev else None}
             if prev is not None and (assets / f"render_{prev[0]:06d}_d{int(prev[1]['detection_index']):03d}.jpg").is_file():
                 row["prev_render"] = f"../assets/render_{prev[0]:06d}_d{int(prev[1]['detection_index']):03d}.jpg"
             if fit is not None and (assets / f"photo_{f:06d}_d{int(det):03d}.jpg").is_file():

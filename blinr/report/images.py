@@ -188,7 +188,7 @@ def object_strip(fit: Mapping, run_path: Path, size: int = 96) -> np.ndarray | N
     out = np.full((size + bar, size * len(tiles), 3), 255, np.uint8)
     for k, (lab, t) in enumerate(tiles):
         out[:size, k * size:(k + 1) * size] = cv2.resize(t, (size, size), interpolation=cv2.INTER_AREA)
-        cv2.putText(out, lab[:16], (k * size + 2, size + bar - 3), cv2.FONT_HERSHEY_SIMPLEX, 0.32, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(out, lab[:20], (k * size + 2, size + bar - 3), cv2.FONT_HERSHEY_SIMPLEX, 0.27, (0, 0, 0), 1, cv2.LINE_AA)
     return out
 
 
