@@ -208,18 +208,6 @@ def expand(counts: torch.Tensor, chunk: int):
         yield loc + a, torch.arange(m, device=cnt.device) - (cs - cnt)[loc]
 
 
-def enumerate_boxes(x0: torch.Tensor, y0: torch.Tensor, x1: torch.Tensor, y1: torch.Tensor, chunk: int):
-    """Yield (ids, px, py) for all integer pixels in inclusive boxes, in chunks of about ``chunk`` candidates.
-
-    Boxes with x1 < x0 or y1 < y0 are empty. ids index the boxes.
-    """
-    bw = (x1 - x0 + 1).clamp_min(0)
-    bh = (y1 - y0 + 1).clamp_min(0)
-    for ids, local in expand(bw * bh, chunk):
-        w = bw[ids]
-        yield ids, x0[ids] + local % w, y0[ids] + local // w
-
-
 def _plane_rows(tri: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Per face (F, 3, 3) vertices: C (F, 3, 3) with rows (c1, c2, n) = (e2 x v0, v0 x e1, e1 x e2), and n . v0 (F,).
 

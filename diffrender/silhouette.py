@@ -313,19 +313,3 @@ def antialias(color: torch.Tensor, rast: Raster, verts_cam: torch.Tensor, faces:
         return flat.index_put_((pix,), out).view(nb, h, w, c_dim)
     return flat.index_put((pix,), out).view(nb, h, w, c_dim)
 
-
-def _segment_distance(q: torch.Tensor, dvec: torch.Tensor, length: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    """Distance of points q (relative to the segment start) to segments ``dvec``, signed by the side of the line.
-
-    Beyond an end (t outside [0, 1]) it is the distance to that endpoint, so that coverage has no gaps at the
-    vertices of the silhouette polyline. ``t`` (the foot-point parameter) only selects the branch.
-    """
-    perp = (dvec[:, 0] * q[:, 1] - dvec[:, 1] * q[:, 0]) / length
-    sign = torch.where(perp >= 0, 1.0, -1.0).to(q.dtype)
-    d0 = (q.square().sum(-1) + 1e-12).sqrt()
-    d1 = ((q - dvec).square().sum(-1) + 1e-12).sqrt()
-    return torch.where(t < 0, sign * d0, torch.where(t > 1, sign * d1, perp))
-
-
-def _filter(keep: torch.Tensor, *ts: torch.Tensor):
-    return tuple(t[keep] for t in ts)

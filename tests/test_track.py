@@ -311,3 +311,11 @@ def test_explain_shows_the_tracks_appearance_next_to_the_new_patch():
     # a record without the cosine (older runs, AB3DMOT) shows no such line
     del records[5]["tracks"][0]["affinity"]["latent_cosine"]
     assert "affinity latent_cosine" not in dict(explain_track(records, 5, 3))
+
+
+def test_load_fitter_refuses_unknown_settings():
+    """A fitter setting that no FitConfig field takes is an error, not silently dropped (#17)."""
+    from blinr.track.pipeline import load_fitter
+
+    with pytest.raises(ValueError, match="bogus_weight"):
+        load_fitter({"bogus_weight": 1.0, "seed": 0}, prior="standin")

@@ -104,15 +104,14 @@ class BoxKalman:
     def update(self, box: np.ndarray) -> np.ndarray:
         box = np.asarray(box, dtype=float)
         z = self._obs_from_box(box)
-        k = self._yaw_index
-        ko = 4 if self.paper else 3
+        k = self._yaw_index  # the observation holds yaw at the state's index (both layouts start alike)
         pred = wrap_angle(self.kf.x[k, 0])
-        diff = wrap_angle(z[ko] - pred)
+        diff = wrap_angle(z[k] - pred)
         if abs(diff) > math.pi / 2:  # orientation correction: turn the prediction around
             pred = wrap_angle(pred + math.pi)
-            diff = wrap_angle(z[ko] - pred)
+            diff = wrap_angle(z[k] - pred)
         self.kf.x[k, 0] = pred
-        z[ko] = pred + diff
+        z[k] = pred + diff
         self.kf.update(z)
         self.kf.x[k, 0] = wrap_angle(self.kf.x[k, 0])
         if self.paper:

@@ -230,7 +230,10 @@ def load_fitter(options: dict[str, Any] | None = None, patch_dir: str | Path | N
         ) from exc
 
     known = {f.name for f in dataclasses.fields(FitConfig)}
-    opts = {k: v for k, v in dict(options or {}).items() if k in known}
+    unknown = sorted(set(options or {}) - known)
+    if unknown:  # a setting dropped silently would make a run that is not what its config says
+        raise ValueError(f"fitter options: unknown FitConfig field(s) {', '.join(unknown)}")
+    opts = dict(options or {})
     if patch_dir is not None and "patch_dir" in known:
         opts["patch_dir"] = str(patch_dir)
     cfg = FitConfig(**opts)
@@ -436,6 +439,11 @@ def run_tracking(
         if n_unseen:
             log.info("frame %d: %d detection(s) %s are not tracked", frame.index, n_unseen, OUTSIDE_VIEW)
         if run is not None:
+            # seconds per stage beside the records (they differ run to run; the records do not). Written before the
+            # record, which marks the frame done: a run killed between the two recomputes the frame (and rewrites
+            # its timing) instead of resuming a frame that has no timing
+            seconds = {"fit_s": round(t_fit - t_frame, 4), "track_s": round(t_track - t_fit, 4)}
+            run.write_json(f"timing/{frame.index:06d}.json", seconds)
             run.write_frame(
                 {
                     "frame_index": frame.index,
@@ -448,9 +456,6 @@ def run_tracking(
                     "skipped": fit_skipped + result.skipped,
                 }
             )
-            # seconds per stage beside the records (they differ run to run; the records do not)
-            seconds = {"fit_s": round(t_fit - t_frame, 4), "track_s": round(t_track - t_fit, 4)}
-            run.write_json(f"timing/{frame.index:06d}.json", seconds)
     return TrackingRun(reported=reported, seconds=time.perf_counter() - t0, frames_resumed=resumed)
 
 
