@@ -203,7 +203,7 @@ def test_training_loop_learns_and_resumes(tmp_path):
     first, last = recs[0], [r for r in recs if r["chamfer"] == 0][-1]
     assert last["sdf"] < first["sdf"] and last["seg"] < first["seg"]
     assert (tmp_path / "prior.pt").exists() and (tmp_path / "checkpoint.pt").exists()
-    ck = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    ck = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
     assert ck["step"] == 40
     cfg.steps = 45
     G = train(tmp_path, cfg, progress=False, weights_out=tmp_path / "prior2.pt")  # resumes at 40
@@ -282,3 +282,24 @@ def test_resampling_is_exact_on_shared_lattice_points_and_follows_the_weights():
     H2 = G.at_resolution((16, 8, 8))
     assert H2 is not H and torch.allclose(H2.sdf_mean, H.sdf_mean + 0.5)
     assert G.at_resolution((16, 8, 8)) is H2
+
+
+class _Code:
+    """An object whose unpickling would run code."""
+
+    def __reduce__(self):
+        return (print, ("this must never run",))
+
+
+def test_prior_files_are_read_as_data(tmp_path):
+    """load_prior reads tensors and plain containers only: a pickled object (code) or garbage is refused, naming the file."""
+    from blinr.prior import load_prior
+
+    bad = tmp_path / "evil.pt"
+    torch.save({"config": _Code(), "state": {}}, bad)
+    with pytest.raises(ValueError, match="evil.pt: not a blinr prior file"):
+        load_prior(path=bad)
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a torch file")
+    with pytest.raises(ValueError, match="junk.pt"):
+        load_prior(path=junk)

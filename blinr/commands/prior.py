@@ -21,6 +21,7 @@ def register(subparsers) -> None:
     t.add_argument("--seed", type=int, default=0, help="seed of the training cars and the initialisation")
     t.add_argument("--max-minutes", type=float, default=None, help="stop (and save) after this many minutes of training")
     t.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1 is fastest on a shared 2-core CPU)")
+    t.add_argument("--ckpt-every", type=int, default=500, help="write OUT/checkpoint.pt every N steps (a rerun resumes there)")
     t.add_argument("--no-resume", action="store_true", help="ignore an existing checkpoint")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.add_argument("--overwrite", action="store_true", help="replace an existing --weights-out file")
@@ -57,7 +58,8 @@ def _train(args) -> int:
     out = Path(args.out)
     weights_out = Path(args.weights_out) if args.weights_out else out / "prior.pt"
     check_new_output(weights_out, args.overwrite)
-    cfg = TrainConfig(n_train=args.n_train, steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed, threads=args.threads)
+    cfg = TrainConfig(n_train=args.n_train, steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed, threads=args.threads,
+                      ckpt_every=args.ckpt_every)
     G = train(
         out, cfg, resume=not args.no_resume, progress=not args.no_progress, weights_out=weights_out, max_minutes=args.max_minutes
     )

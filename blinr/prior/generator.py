@@ -16,6 +16,7 @@ half-extent about 0.45); the grid spans x in [-0.5, 0.5], y and z in [-0.25, 0.2
 from __future__ import annotations
 
 import math
+import pickle
 from pathlib import Path
 
 import torch
@@ -250,7 +251,12 @@ def load_prior(device="cpu", path=None) -> Generator:
     path = Path(path) if path is not None else WEIGHTS_PATH
     if not path.exists():
         raise FileNotFoundError(f"no prior weights at {path}; train them with `blinr prior train`")
-    ck = torch.load(path, map_location="cpu", weights_only=False)
+    try:  # data only: tensors and plain containers, never code (a prior file is a file users hand us)
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError) as exc:
+        raise ValueError(f"{path}: not a blinr prior file ({exc})") from None
+    if not isinstance(ck, dict) or not {"config", "state"} <= set(ck):
+        raise ValueError(f"{path}: not a blinr prior file (fields 'config' and 'state' expected)")
     G = Generator(ck["config"])
     missing, unexpected = G.load_state_dict({k: v.float() for k, v in ck["state"].items()}, strict=False)
     missing = [k for k in missing if k not in ("grid_verts", "boundary")]

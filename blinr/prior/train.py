@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import pickle
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -140,6 +141,30 @@ def chamfer_loss(verts: torch.Tensor, vert_object: torch.Tensor, targets: list[n
     return torch.stack(losses).mean() if losses else verts.sum() * 0
 
 
+def load_checkpoint(path: Path, device="cpu") -> dict:
+    """A training checkpoint, read as data (``weights_only``: tensors and plain containers, no code)."""
+    try:
+        return torch.load(path, map_location=device, weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError) as exc:
+        raise ValueError(f"{path}: not a blinr training checkpoint ({exc})") from None
+
+
+def _truncate_log(path: Path, step: int) -> None:
+    """Keep the log lines up to ``step`` (the checkpoint's; the steps after it are trained again)."""
+    if not path.is_file():
+        return
+    from blinr.io import atomic_write_text
+
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            if int(json.loads(line).get("step", 0)) <= step:
+                keep.append(line)
+        except (ValueError, AttributeError):
+            continue
+    atomic_write_text(path, "".join(ln + "\n" for ln in keep))
+
+
 def train(
     out_dir,
     cfg: TrainConfig | None = None,
@@ -168,7 +193,7 @@ def train(
     step, elapsed = 0, 0.0
     rng = np.random.default_rng(cfg.seed)
     if resume and ckpt_path.exists():
-        ck = torch.load(ckpt_path, map_location=device, weights_only=False)
+        ck = load_checkpoint(ckpt_path, device)
         G.load_state_dict(ck["G"])
         opt.load_state_dict(ck["opt"])
         step, elapsed = ck["step"], ck.get("elapsed", 0.0)
@@ -207,6 +232,7 @@ def train(
     trunc = G.config["trunc"]
     cell = float(G.grid.cell_size.min())
     ch_start = int(cfg.chamfer_from * cfg.steps)
+    _truncate_log(out / "train_log.jsonl", step)  # a resume repeats the steps after its checkpoint: drop their lines
     logf = open(out / "train_log.jsonl", "a")
     t0 = time.time()
     bar = tqdm(total=cfg.steps, initial=step, desc="train prior", disable=not progress, mininterval=2.0)
