@@ -204,4 +204,5 @@ def test_six_camera_replay_from_the_cli(nuscenes_scene_dir, tmp_path):
     mosaic = cv2.imread(str(tmp_path / "replay" / "frames" / "000001.png"))
     assert mosaic.shape == (2 * 45, 3 * 80, 3) and (tmp_path / "replay" / "replay.mp4").stat().st_size > 0
     front = cv2.imread(str(tmp_path / "replay" / "cameras" / "CAM_FRONT" / "frames" / "000001.png"))
+    assert (tmp_path / "replay" / "replay.blend").is_file()
     assert np.array_equal(mosaic[:45, 80:160], front)  # CAM_FRONT sits top centre

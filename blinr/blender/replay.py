@@ -19,6 +19,7 @@ if __name__ == "__main__" and not __package__:  # blender -b --python blinr/blen
 import argparse  # noqa: E402
 import sys  # noqa: E402
 from collections.abc import Sequence  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -126,16 +127,78 @@ def render_replay(run_path, out_dir, *, camera: str | None = None, samples: int 
     ``track_colors``: paint the fitted meshes in their track colour instead of their texture;
     ``generate``: make meshes from the fitted latents (through the prior) where no GLB was stored.
     Returns ``{"frames": [png], "mp4": path, "blend": path or None, "problems": [...]}``."""
-    import bpy
-    import cv2
-
-    from blinr.blender.render import render_png
-    from blinr.blender.runs import load_run
-    from blinr.blender.scene import add_ground_plane, add_lighting, build_scene
-    from blinr.blender.util import reset_blender
     from blinr.overlay import write_mp4
 
     out_dir = Path(out_dir)
+    rp = _prepare(run_path, camera=camera, meshes=meshes, boxes=boxes, labels=labels, photos=photos, ground=ground,
+                  max_frames=max_frames, reset=reset, track_colors=track_colors, generate=generate)
+    rp.scene.render.resolution_percentage = int(resolution_percentage)
+    pngs = _render_frames(rp, rp.scene.camera.name, out_dir / "frames", samples, seed, threads, photos)
+    mp4 = write_mp4(_read_back(pngs), out_dir / "replay.mp4", fps=float(rp.scene.render.fps))
+    blend = _save_blend(rp, out_dir / "replay.blend", photos) if save_blend else None
+    return {"frames": pngs, "mp4": mp4, "blend": blend, "problems": rp.run.problems}
+
+
+def render_replay_cameras(run_path, out_dir, cameras: Sequence[str] | None = None, *, samples: int = 8,
+                          resolution_percentage: int = 100, photos: bool = False, seed: int = 0, threads: int | None = None,
+                          save_blend: bool = True, **prepare) -> dict:
+    """The replay from every camera of the run (or ``cameras``), on one scene built once: each camera's frames
+    in ``out_dir/cameras/<name>/frames/``, one mosaic per frame in nuScenes' layout in ``out_dir/frames/``,
+    ``out_dir/replay.mp4`` of the mosaics and ``out_dir/replay.blend`` (the first camera active).
+    ``prepare``: the scene options of :func:`render_replay`. Returns its dict, with ``cameras``."""
+    import cv2
+
+    from blinr.blender.scene import set_active_camera
+    from blinr.io import atomic_write_bytes
+    from blinr.overlay import tile_cameras, write_mp4
+
+    out_dir = Path(out_dir)
+    rp = _prepare(run_path, camera=None, photos=photos, **prepare)
+    rp.scene.render.resolution_percentage = int(resolution_percentage)
+    names = list(cameras) if cameras else list(rp.built.cameras)
+    per_cam = {}
+    for name in names:
+        cam_obj = set_active_camera(rp.built, rp.run.scenes, name)
+        for lab in rp.labels.values():  # the labels face the camera that renders
+            for con in lab.constraints:
+                con.target = cam_obj
+        per_cam[name] = {p.name: p for p in _render_frames(rp, name, out_dir / "cameras" / name / "frames", samples, seed,
+                                                             threads, photos)}
+    pngs = []
+    for frame_png in per_cam[names[0]]:
+        views = [(n, cv2.imread(str(per_cam[n][frame_png]), cv2.IMREAD_COLOR)[:, :, ::-1])
+                 for n in names if frame_png in per_cam[n]]
+        _, buf = cv2.imencode(".png", np.ascontiguousarray(tile_cameras(views)[:, :, ::-1]))
+        pngs.append(atomic_write_bytes(out_dir / "frames" / frame_png, buf.tobytes()))
+    mp4 = write_mp4(_read_back(pngs), out_dir / "replay.mp4", fps=float(rp.scene.render.fps))
+    blend = None
+    if save_blend:
+        cam_obj = set_active_camera(rp.built, rp.run.scenes, names[0])
+        for lab in rp.labels.values():
+            for con in lab.constraints:
+                con.target = cam_obj
+        blend = _save_blend(rp, out_dir / "replay.blend", photos)
+    return {"frames": pngs, "mp4": mp4, "blend": blend, "problems": rp.run.problems, "cameras": names}
+
+
+@dataclass
+class _Prepared:
+    scene: object
+    built: object
+    run: object
+    labels: dict
+
+
+def _prepare(run_path, *, camera, meshes: bool = True, boxes: bool = True, labels: bool = True, photos: bool = False,
+             ground: bool | None = None, max_frames: int | None = None, reset: bool = True, track_colors: bool = False,
+             generate: bool = False) -> _Prepared:
+    """Load the run and build its animated scene once: meshes, boxes, labels, state styles, lights, ground."""
+    import bpy
+
+    from blinr.blender.runs import load_run
+    from blinr.blender.scene import add_ground_plane, add_lighting, build_scene
+    from blinr.blender.util import reset_blender
+
     frames = None
     run = load_run(run_path, meshes=False)
     if max_frames is not None:
@@ -157,22 +220,27 @@ def render_replay(run_path, out_dir, *, camera: str | None = None, samples: int 
                         root_name="blinr" if reset else "blinr_replay")
     if scene.camera is None:
         raise BlenderInputError(f"{run_path}: the frame records have no cameras to render from")
-    cam_name = scene.camera.name
     add_lighting(scene)
     if ground if ground is not None else not photos:
         add_ground_plane(scene, z=_ground_z(run))
     label_objs = _add_labels(built, run, scene, scene.camera) if labels else {}
     _style_states(built, run, label_objs)
-    if photos:
-        _camera_backgrounds(scene.camera, run, cam_name)
-    scene.render.resolution_percentage = int(resolution_percentage)
     scene.render.film_transparent = bool(photos)
+    return _Prepared(scene=scene, built=built, run=run, labels=label_objs)
+
+
+def _render_frames(rp: _Prepared, cam_name: str, fdir: Path, samples: int, seed: int, threads: int | None,
+                   photos: bool) -> list[Path]:
+    """Render every frame from the active camera ``cam_name`` into ``fdir`` (over its photos with ``photos``),
+    with a line of text: frame index, tracks, lost."""
+    import cv2
+
+    from blinr.blender.render import render_png
+
     pngs = []
-    fdir = out_dir / "frames"
-    for s in run.scenes:
+    for s in rp.run.scenes:
         p = fdir / f"{s.frame_index:06d}.png"
-        scene.render.film_transparent = bool(photos)
-        render_png(p, scene, samples=samples, seed=seed, frame=s.frame_index, threads=threads, transparent=bool(photos))
+        render_png(p, rp.scene, samples=samples, seed=seed, frame=s.frame_index, threads=threads, transparent=bool(photos))
         img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
         rgb = img[:, :, 2::-1] if img.shape[2] >= 3 else img
         if photos:
@@ -180,57 +248,35 @@ def render_replay(run_path, out_dir, *, camera: str | None = None, samples: int 
             bg = _photo(cam, img.shape[1], img.shape[0])
             if bg is None:
                 bg = np.full_like(rgb, 40)
-                run.problems.append(f"frame {s.frame_index}: no photo for camera {cam_name!r}")
+                rp.run.problems.append(f"frame {s.frame_index}: no photo for camera {cam_name!r}")
             a = img[:, :, 3:4].astype(np.float32) / 255.0 if img.shape[2] == 4 else 1.0
             rgb = (rgb.astype(np.float32) * a + bg.astype(np.float32) * (1 - a) + 0.5).astype(np.uint8)
-        states = [t.get("state", "") for t in run.records[s.frame_index]["tracks"]]
+        states = [t.get("state", "") for t in rp.run.records[s.frame_index]["tracks"]]
         n_ok = sum(st in ("tracked", "new") for st in states)
         rgb = _hud(rgb, f"frame {s.frame_index}  tracks {n_ok}  lost {len(states) - n_ok}")
         cv2.imwrite(str(p), rgb[:, :, ::-1])
         pngs.append(p)
-    fps = scene.render.fps
-    # read back from the (lossless) PNGs: holding every frame for the MP4 grew the process by one image per frame
-    frames_rgb = (np.ascontiguousarray(cv2.imread(str(p), cv2.IMREAD_COLOR)[:, :, ::-1]) for p in pngs)
-    mp4 = write_mp4(frames_rgb, out_dir / "replay.mp4", fps=float(fps))
-    blend = None
-    if save_blend:
-        blend = out_dir / "replay.blend"
-        scene.frame_set(scene.frame_start)
-        bpy.ops.wm.save_as_mainfile(filepath=str(blend), check_existing=False, compress=True)
-    return {"frames": pngs, "mp4": mp4, "blend": blend, "problems": run.problems}
+    return pngs
 
 
-def render_replay_cameras(run_path, out_dir, cameras: Sequence[str] | None = None, **kwargs) -> dict:
-    """The replay from every camera of the run (or ``cameras``): each into ``out_dir/cameras/<name>/``
-    (:func:`render_replay`; only the first camera's .blend is saved), then one mosaic per frame in
-    nuScenes' layout, ``out_dir/frames/NNNNNN.png``, and ``out_dir/replay.mp4``. Returns the same dict as
-    :func:`render_replay`, with ``cameras``."""
+def _read_back(pngs: Sequence[Path]):
+    """The frames as RGB, read back from the (lossless) PNGs one at a time: holding every frame for the MP4
+    grew the process by one image per frame."""
     import cv2
 
-    from blinr.blender.runs import load_run
-    from blinr.io import atomic_write_bytes
-    from blinr.overlay import tile_cameras, write_mp4
+    return (np.ascontiguousarray(cv2.imread(str(p), cv2.IMREAD_COLOR)[:, :, ::-1]) for p in pngs)
 
-    out_dir = Path(out_dir)
-    run = load_run(run_path, meshes=False)
-    names = list(cameras) if cameras else list(dict.fromkeys(c.name for s in run.scenes for c in s.cameras))
-    if not names:
-        raise BlenderInputError(f"{run_path}: the frame records have no cameras to render from")
-    per_cam, problems = {}, []
-    for k, name in enumerate(names):
-        res = render_replay(run_path, out_dir / "cameras" / name, camera=name, save_blend=(k == 0), **kwargs)
-        per_cam[name] = {p.name: p for p in res["frames"]}
-        problems += [f"{name}: {msg}" for msg in res["problems"]]
-    pngs = []
-    for frame_png in per_cam[names[0]]:
-        views = [(n, cv2.imread(str(per_cam[n][frame_png]), cv2.IMREAD_COLOR)[:, :, ::-1]) for n in names
-                 if frame_png in per_cam[n]]
-        _, buf = cv2.imencode(".png", np.ascontiguousarray(tile_cameras(views)[:, :, ::-1]))
-        pngs.append(atomic_write_bytes(out_dir / "frames" / frame_png, buf.tobytes()))
-    frames_rgb = (np.ascontiguousarray(cv2.imread(str(p), cv2.IMREAD_COLOR)[:, :, ::-1]) for p in pngs)
-    mp4 = write_mp4(frames_rgb, out_dir / "replay.mp4", fps=2.0)
-    return {"frames": pngs, "mp4": mp4, "blend": out_dir / "cameras" / names[0] / "replay.blend", "problems": problems,
-            "cameras": names}
+
+def _save_blend(rp: _Prepared, path: Path, photos: bool) -> Path:
+    """The animated scene as a .blend (the active camera shows each frame's photo behind it with ``photos``)."""
+    import bpy
+
+    if photos:
+        _camera_backgrounds(rp.scene.camera, rp.run, rp.scene.camera.name)
+    rp.scene.frame_set(rp.scene.frame_start)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    bpy.ops.wm.save_as_mainfile(filepath=str(path), check_existing=False, compress=True)
+    return path
 
 
 def _ground_z(run) -> float:

@@ -98,6 +98,21 @@ def build_scene(frames: list[Scene] | Scene, *, meshes: bool = True, boxes: bool
         prefs.keyframe_new_interpolation_type = old_interp
 
 
+def set_active_camera(built: BuiltScene, frames, name: str):
+    """Render from camera ``name`` of ``built``: it becomes the scene's camera and the render resolution and
+    pixel aspect follow its intrinsics (``frames``: the scenes the cameras came from). Returns the camera."""
+    if name not in built.cameras:
+        raise KeyError(f"no camera named {name!r} (have {sorted(built.cameras)})")
+    scene = built.scene
+    scene.camera = built.cameras[name]
+    c0 = next(c for f in frames for c in f.cameras if c.name == name)
+    st = camera_settings(c0.K, c0.width, c0.height, c0.name)
+    r = scene.render
+    r.resolution_x, r.resolution_y = st["resolution_x"], st["resolution_y"]
+    r.pixel_aspect_x, r.pixel_aspect_y = st["pixel_aspect_x"], st["pixel_aspect_y"]
+    return scene.camera
+
+
 def _build(frames, scene, meshes, boxes, track_colors, camera, index_by, root_name) -> BuiltScene:
     import bpy
 
@@ -126,15 +141,7 @@ def _build(frames, scene, meshes, boxes, track_colors, camera, index_by, root_na
                 opencv_to_blender_camera(cam.K, cam.T_world_to_cam, cam.width, cam.height, scene=scene, cam_obj=obj,
                                          frame=f.frame_index if animated else None)
     if out.cameras:
-        active_name = camera or next(iter(out.cameras))
-        if active_name not in out.cameras:
-            raise KeyError(f"no camera named {camera!r} (have {sorted(out.cameras)})")
-        scene.camera = out.cameras[active_name]
-        c0 = next(c for f in frames for c in f.cameras if c.name == active_name)
-        st = camera_settings(c0.K, c0.width, c0.height, c0.name)  # the render settings follow the active camera
-        r = scene.render
-        r.resolution_x, r.resolution_y = st["resolution_x"], st["resolution_y"]
-        r.pixel_aspect_x, r.pixel_aspect_y = st["pixel_aspect_x"], st["pixel_aspect_y"]
+        set_active_camera(out, frames, camera or next(iter(out.cameras)))
     # objects: collect each key's observations over time
     obs: dict = {}
     for f in frames:
