@@ -319,3 +319,12 @@ def test_load_fitter_refuses_unknown_settings():
 
     with pytest.raises(ValueError, match="bogus_weight"):
         load_fitter({"bogus_weight": 1.0, "seed": 0}, prior="standin")
+
+
+@pytest.mark.parametrize(("field", "value"), [("kalman", "bogus"), ("n_life", -1), ("min_score", 1.5), ("ema", "often"),
+                                              ("fit_max_per_frame", 0), ("accept", "high")])
+def test_tracker_config_checks_itself(field, value):
+    from blinr.track.tracker import preset
+
+    with pytest.raises(ValueError, match=f"TrackerConfig.{field}"):
+        preset("paper", **{field: value})

@@ -37,7 +37,7 @@ import numpy as np
 
 from blinr.scene import Camera
 from blinr.track.affinity import Affinity, AffinityWeights, RunningMean, affinity, best_camera
-from blinr.track.kalman import BoxKalman
+from blinr.track.kalman import MODELS, BoxKalman
 from blinr.track.types import Observation
 
 log = logging.getLogger(__name__)
@@ -64,6 +64,24 @@ class TrackerConfig:
     labels: tuple[str, ...] | None = ("car",)
     latent_norm: str = "running"  # running: cosine of latents minus their running mean | none: raw cosine
     report_lost: int = 0  # a lost track's prediction is reported for its first report_lost lost frames
+
+    def __post_init__(self) -> None:
+        """Checks itself, as FitConfig does: a bad preset or override fails here, naming the field."""
+        for name, allowed in (("kalman", tuple(MODELS)), ("ema", ("running", "fixed")), ("output_box", ("state", "observation")),
+                              ("latent_norm", ("running", "none"))):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"TrackerConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        for name, lo, hi in (("min_score", 0.0, 1.0), ("fit_min_score", 0.0, 1.0), ("ema_alpha", 0.0, 1.0),
+                             ("fov_tolerance_deg", 0.0, 180.0)):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not lo <= v <= hi:
+                raise ValueError(f"TrackerConfig.{name} must be a number in [{lo:g}, {hi:g}], got {v!r}")
+        for name, lo in (("n_life", 0), ("report_lost", 0), ("fit_max_per_frame", 1)):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+                raise ValueError(f"TrackerConfig.{name} must be an integer >= {lo}, got {v!r}")
+        if not isinstance(self.accept, (int, float)) or isinstance(self.accept, bool):
+            raise ValueError(f"TrackerConfig.accept must be a number, got {self.accept!r}")
 
     def with_(self, **kw: Any) -> TrackerConfig:
         if "weights" in kw and isinstance(kw["weights"], dict):
