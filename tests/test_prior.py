@@ -208,6 +208,22 @@ def test_training_loop_learns_and_resumes(tmp_path):
     cfg.steps = 45
     G = train(tmp_path, cfg, progress=False, weights_out=tmp_path / "prior2.pt")  # resumes at 40
     assert G.meta["steps_done"] == 45
+    cfg.lr = 1e-3  # another training: refused, not mixed into this one
+    with pytest.raises(ValueError, match="lr 0.003 != 0.001"):
+        train(tmp_path, cfg, progress=False, weights_out=tmp_path / "prior3.pt")
+
+
+def test_cli_train_rerun_on_a_finished_training_recomputes_nothing(tmp_path, capsys):
+    from blinr.cli import main
+
+    argv = ["prior", "train", "--out", str(tmp_path), "--n-train", "24", "--steps", "4", "--batch", "8", "--ckpt-every", "2",
+            "--no-progress"]
+    assert main(argv) == 0
+    stamp = (tmp_path / "prior.pt").stat().st_mtime_ns
+    capsys.readouterr()
+    assert main(argv) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["already_trained"] is True
+    assert (tmp_path / "prior.pt").stat().st_mtime_ns == stamp
 
 
 def test_cli_dataset(tmp_path):

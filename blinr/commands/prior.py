@@ -53,13 +53,20 @@ def register(subparsers) -> None:
 
 def _train(args) -> int:
     from blinr.io import check_new_output
-    from blinr.prior.train import TrainConfig, train
+    from blinr.prior.train import TrainConfig, check_same_config, load_checkpoint, train
 
     out = Path(args.out)
     weights_out = Path(args.weights_out) if args.weights_out else out / "prior.pt"
-    check_new_output(weights_out, args.overwrite)
     cfg = TrainConfig(n_train=args.n_train, steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed, threads=args.threads,
                       ckpt_every=args.ckpt_every)
+    ckpt = out / "checkpoint.pt"
+    if weights_out.exists() and not args.overwrite and ckpt.is_file() and not args.no_resume:
+        ck = load_checkpoint(ckpt)
+        check_same_config(ckpt, ck, cfg)
+        if ck["step"] >= cfg.steps:  # this training finished: a rerun recomputes nothing
+            print(json.dumps({"weights": str(weights_out), "steps_done": int(ck["step"]), "already_trained": True}))
+            return 0
+    check_new_output(weights_out, args.overwrite)
     G = train(
         out, cfg, resume=not args.no_resume, progress=not args.no_progress, weights_out=weights_out, max_minutes=args.max_minutes
     )

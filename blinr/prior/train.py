@@ -149,6 +149,17 @@ def load_checkpoint(path: Path, device="cpu") -> dict:
         raise ValueError(f"{path}: not a blinr training checkpoint ({exc})") from None
 
 
+def check_same_config(path: Path, ck: dict, cfg: TrainConfig) -> None:
+    """A checkpoint is resumed only by the settings that made it, so two trainings never mix; ``steps`` may grow
+    (train longer), and threads and checkpoint / log intervals do not change what is learnt."""
+    old, new = dict(ck.get("config") or {}), asdict(cfg)
+    free = {"steps", "threads", "ckpt_every", "log_every"}
+    diffs = [f"{k} {old.get(k)!r} != {new[k]!r}" for k in new if k not in free and k in old and old[k] != new[k]]
+    if diffs:
+        raise ValueError(f"{path}: made by a training with other settings ({'; '.join(diffs)}); choose another --out "
+                         "folder, or rerun with the settings it was made with")
+
+
 def _truncate_log(path: Path, step: int) -> None:
     """Keep the log lines up to ``step`` (the checkpoint's; the steps after it are trained again)."""
     if not path.is_file():
@@ -194,6 +205,7 @@ def train(
     rng = np.random.default_rng(cfg.seed)
     if resume and ckpt_path.exists():
         ck = load_checkpoint(ckpt_path, device)
+        check_same_config(ckpt_path, ck, cfg)
         G.load_state_dict(ck["G"])
         opt.load_state_dict(ck["opt"])
         step, elapsed = ck["step"], ck.get("elapsed", 0.0)
