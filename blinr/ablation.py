@@ -96,11 +96,31 @@ def bar_chart_png(summary: Mapping[str, Mapping[str, Any]]) -> bytes:
     return buf.getvalue()
 
 
-def read_metrics(run: Path) -> dict[str, Any]:
+def read_metrics(run: Path, in_view_of=None) -> dict[str, Any]:
+    """The devkit's metrics of a finished variant run; with ``in_view_of`` (the scene's Sequence, read with the
+    run's cameras) those against the GT its cameras see (``metrics_in_view.json``, computed once): a
+    CAM_FRONT run scored against the GT all around the car has recall < 0.1 and AMOTA 0 whatever it does."""
     p = run / "metrics.json"
     if not p.is_file():
         raise FileNotFoundError(f"{p}: the run has no metrics (it did not finish?)")
-    return json.loads(p.read_text())
+    if in_view_of is None:
+        return json.loads(p.read_text())
+    q = run / "metrics_in_view.json"
+    if q.is_file():
+        return json.loads(q.read_text())
+    from blinr.explain import load_records
+    from blinr.io import atomic_write_json
+    from blinr.metrics.sequence import evaluate_sequence, reported_from_records, restrict_to_view
+
+    records = load_records(run)
+    index = {f.token: f for f in in_view_of.frames}
+    frames = sorted(i for i, r in records.items() if r["token"] in index)
+    from blinr.datasets.types import Sequence
+
+    seq = Sequence(in_view_of.name, [index[records[i]["token"]] for i in frames])
+    m = evaluate_sequence(*restrict_to_view(seq, reported_from_records(records, frames)))
+    atomic_write_json(q, m, indent=2)
+    return m
 
 
 def seeds_of(spec: str) -> Sequence[int]:

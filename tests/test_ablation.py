@@ -41,6 +41,8 @@ def test_ablate_runs_resumable_variants(nuscenes_scene_dir, tmp_path, capsys):
     out = json.loads((tmp_path / "ablation.json").read_text())
     assert set(out["summary"]) == {"full", "no-fit"} and (tmp_path / "ablation.png").stat().st_size > 1000
     assert "| no-fit |" in (tmp_path / "ablation.md").read_text()
+    assert (tmp_path / "full" / "seed0" / "metrics_in_view.json").is_file()  # CAM_FRONT: scored against the GT it sees
+    assert json.loads((tmp_path / "ablation.json").read_text())["scored_against"] == "GT in the cameras' view"
     cfg = json.loads((tmp_path / "no-fit" / "seed0" / "run.json").read_text())["config"]
     assert cfg["fit"] == "none"
     stamp = (tmp_path / "full" / "seed0" / "metrics.json").stat().st_mtime_ns

@@ -33,9 +33,13 @@ def run(args: argparse.Namespace) -> int:
 
     from blinr.ablation import VARIANTS, bar_chart_png, markdown_table, parse_variants, read_metrics, seeds_of, summarize
     from blinr.cli import main
+    from blinr.datasets.nuscenes import parse_cameras, read_scene
     from blinr.io import atomic_write_bytes, atomic_write_json, atomic_write_text
 
     variants, seeds = parse_variants(args.variants), seeds_of(args.seeds)
+    cams = parse_cameras(args.cameras)
+    # fewer than all six cameras: score against the GT they see (the devkit's full-scene GT surrounds the car)
+    in_view = read_scene(args.dataroot, args.scene, args.version, cameras=cams) if len(cams) < 6 else None
     base = ["--dataroot", str(args.dataroot), "--version", args.version, "--scene", args.scene, "--cameras", args.cameras]
     metrics: dict[str, dict[int, dict]] = {v: {} for v in variants}
     for seed in seeds:
@@ -53,9 +57,10 @@ def run(args: argparse.Namespace) -> int:
                 argv += ["--preset", args.preset] if args.preset else []
                 if main(argv) != 0:
                     raise ValueError(f"{out}: variant {variant!r}, seed {seed} failed (see above); rerun to resume")
-            metrics[variant][seed] = read_metrics(out)
+            metrics[variant][seed] = read_metrics(out, in_view)
     summary = summarize(metrics)
     atomic_write_json(args.out / "ablation.json", {"scene": args.scene, "cameras": args.cameras, "frames": args.frames,
+                                                   "scored_against": "GT in the cameras' view" if in_view else "full scene",
                                                    "detections": "simulated" if args.simulate else str(args.detections),
                                                    "seeds": list(seeds), "summary": summary,
                                                    "runs": {v: {str(s): m for s, m in ms.items()} for v, ms in metrics.items()}},

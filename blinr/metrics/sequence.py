@@ -8,15 +8,19 @@ the prediction from the trackers' reported tracks per frame. Scoring is the devk
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import defaultdict
+from collections.abc import Mapping
 from collections.abc import Sequence as Seq
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
 from blinr.datasets.types import Sequence
-from blinr.frames import nuscenes_from_box7
+from blinr.frames import nuscenes_from_box7, project_points
+from blinr.scene import Camera
 
 
 def _box_fields(token: str, box: np.ndarray, ego: np.ndarray) -> dict[str, Any]:
@@ -59,3 +63,31 @@ def evaluate_sequence(sequence: Sequence, reported: Seq[Seq[Any]], class_name: s
     out = evaluate_track_boxes({sequence.name: gt}, {sequence.name: pred}, class_name)
     out["scenes"] = [sequence.name]
     return out
+
+
+def reported_from_records(records: Mapping[int, Mapping], frames: Seq[int], label: str = "car") -> list[list[Any]]:
+    """Per frame of ``frames`` (record indices), the reported tracks of a run folder's records, as the objects
+    :func:`evaluate_sequence` scores (``track_id``, ``box`` BOX7, ``score``, ``label``, ``velocity`` None)."""
+    return [[SimpleNamespace(track_id=int(t["track_id"]), box=np.asarray(t["box"], float), score=float(t.get("score") or 0.0),
+                             label=t.get("label", label), velocity=None)
+             for t in records[i]["tracks"] if t.get("reported")] for i in frames]
+
+
+def in_view(box: np.ndarray, cameras: Seq[Camera], min_depth: float = 0.5) -> bool:
+    """Whether some camera sees the box centre: in front of it and inside its image."""
+    for cam in cameras:
+        uv, z = project_points(cam.K, cam.T_world_to_cam, np.asarray(box, float)[None, :3])
+        if z[0] > min_depth and -0.5 <= uv[0, 0] <= cam.width - 0.5 and -0.5 <= uv[0, 1] <= cam.height - 0.5:
+            return True
+    return False
+
+
+def restrict_to_view(sequence: Sequence, reported: Seq[Seq[Any]]) -> tuple[Sequence, list[list[Any]]]:
+    """The sequence with only the annotations its own cameras see, and the reported tracks likewise: the
+    ground truth of a run that looked through those cameras only (e.g. a CAM_FRONT run of a nuScenes scene,
+    whose full GT surrounds the car)."""
+    frames, out = [], []
+    for f, tracks in zip(sequence.frames, reported, strict=True):
+        frames.append(dataclasses.replace(f, annotations=[a for a in f.annotations if in_view(a.box, f.cameras)]))
+        out.append([t for t in tracks if in_view(t.box, f.cameras)])
+    return Sequence(sequence.name, frames), out

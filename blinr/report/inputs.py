@@ -81,17 +81,12 @@ def load_inputs(run: RunFolder, records: Mapping[int, Mapping], dataroot: Path |
 
 def _evaluate(name: str, frames: Mapping[int, Any], records: Mapping[int, Mapping], label: str) -> dict[str, Any] | None:
     """nuScenes tracking metrics (devkit) of the records' reported tracks against the GT of ``frames``."""
-    from types import SimpleNamespace
-
     from blinr.datasets.types import Sequence
-    from blinr.metrics.sequence import evaluate_sequence
+    from blinr.metrics.sequence import evaluate_sequence, reported_from_records
 
     order = sorted(frames)
-    reported = [[SimpleNamespace(track_id=int(t["track_id"]), box=np.asarray(t["box"], float), score=float(t.get("score") or 0.0),
-                                 label=t.get("label", label), velocity=None)
-                 for t in records[i]["tracks"] if t.get("reported")] for i in order]
     try:
-        return evaluate_sequence(Sequence(name, [frames[i] for i in order]), reported, label)
+        return evaluate_sequence(Sequence(name, [frames[i] for i in order]), reported_from_records(records, order, label), label)
     except (ValueError, KeyError) as exc:
         log.warning("metrics not computed: %s", exc)
         return None
