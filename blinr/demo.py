@@ -93,10 +93,9 @@ def run_demo(out: Path, seed: int = 0, frames: int = 8, width: int = 480, height
     atomic_write_json(out / "metrics.json", metrics, indent=2)
 
     show = "inr" if "inr" in reported_by_method else methods[0]
-    video = []
-    for frame, tracks in zip(sequence.frames, reported_by_method[show], strict=True):
-        img = np.asarray(Image.open(frame.cameras[0].image_path).convert("RGB"))
-        video.append(draw_tracks(img, frame.cameras[0], [(t.track_id, t.box) for t in tracks]))
+    video = (draw_tracks(np.asarray(Image.open(frame.cameras[0].image_path).convert("RGB")), frame.cameras[0],
+                         [(t.track_id, t.box) for t in tracks])
+             for frame, tracks in zip(sequence.frames, reported_by_method[show], strict=True))  # one frame at a time
     write_mp4(video, out / f"{show}_tracks.mp4", fps=2.0)
     summary = {
         "out": str(out),

@@ -23,6 +23,7 @@ import numpy as np
 
 from blinr.datasets.types import Detection, Frame
 from blinr.datasets.types import Sequence as Seq
+from blinr.memory import release_freed_memory
 from blinr.run import CorruptFrameRecord, RunFolder
 from blinr.scene import Camera
 from blinr.track.ab3dmot import AB3DMOT_PRESETS, Ab3dmot
@@ -428,6 +429,8 @@ def run_tracking(
             fits, obs = [], observations_from_detections(dets)
             if use_cameras_for_removal and cams:  # AB3DMOT has no cameras: keep what the cameras see
                 obs = [o for o in obs if best_camera(o.box[:3], cams, tracker_fov_tolerance)[1] >= 0]
+        if method == "inr" and rec is None:
+            release_freed_memory()  # the fit's working set: else the process keeps the largest frame's pages
         t_fit = time.perf_counter()
         result = tracker.step(obs, cams if use_cameras_for_removal else None)
         t_track = time.perf_counter()
