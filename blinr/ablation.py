@@ -73,27 +73,16 @@ def markdown_table(summary: Mapping[str, Mapping[str, Any]]) -> str:
 
 def bar_chart_png(summary: Mapping[str, Mapping[str, Any]]) -> bytes:
     """AMOTA per variant with its spread (matplotlib)."""
-    import io
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from blinr.overlay import png_figure
 
     names = list(summary)
-    fig, ax = plt.subplots(figsize=(6, 3), dpi=100)
-    try:
+    with png_figure((6, 3)) as (_, ax, out):
         ax.bar(names, [summary[n]["amota"] for n in names], yerr=[summary[n]["amota_std"] for n in names], capsize=3,
                color="#4a7")
         ax.set_ylabel("AMOTA")
         ax.set_title("fitter ablation (mean ± spread over seeds)", fontsize=9)
         ax.tick_params(axis="x", labelsize=8, rotation=20)
-        fig.tight_layout()
-        buf = io.BytesIO()
-        fig.savefig(buf, format="png")
-    finally:
-        plt.close(fig)
-    return buf.getvalue()
+    return out["png"]
 
 
 def read_metrics(run: Path, in_view_of=None) -> dict[str, Any]:

@@ -6,6 +6,8 @@ Boxes are BOX7 in the world; cameras are :class:`blinr.scene.Camera` (OpenCV fra
 from __future__ import annotations
 
 import colorsys
+import contextlib
+import io
 import itertools
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -106,3 +108,29 @@ def tile_cameras(views: Sequence[tuple[str, np.ndarray]], columns: int = 3) -> n
         r, c = divmod(k, cols)
         out[r * h: r * h + v.shape[0], c * w: c * w + v.shape[1]] = v[..., :3]
     return out
+
+
+@contextlib.contextmanager
+def png_figure(figsize: tuple[float, float], dpi: int = 100):
+    """A matplotlib (Agg) figure and axes to draw on; on leaving, ``out["png"]`` holds the figure as PNG bytes
+    and the figure is closed (also on an error)::
+
+        with png_figure((5, 5)) as (fig, ax, out):
+            ax.plot(...)
+        data = out["png"]
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=figsize, dpi=dpi)
+    out = {"png": b""}
+    try:
+        yield fig, ax, out
+        fig.tight_layout()
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png")
+        out["png"] = buf.getvalue()
+    finally:
+        plt.close(fig)

@@ -28,3 +28,16 @@ def nuscenes_scene_dir() -> Path:
 def kitti_mini_dir() -> Path:
     """KITTI tracking sequences 0001 and 0016 (labels, calib, detections, 3 images each)."""
     return _data_dir("kitti-tracking-mini")
+
+
+@pytest.fixture(scope="module")
+def small_sequence_dir(tmp_path_factory) -> Path:
+    """A small blinr sequence folder: synthetic street, 6 frames at 192x108, simulated detections."""
+    from blinr.datasets.sequence import write_sequence
+    from blinr.detections.simulate import simulate_detections
+    from blinr.synthetic import make_scenario, make_sequence
+
+    folder = tmp_path_factory.mktemp("seq")
+    seq = make_sequence(make_scenario(seed=0, frames=6, width=192, height=108), folder / "images")
+    write_sequence(folder, seq, simulate_detections(seq, seed=0))
+    return folder

@@ -29,16 +29,9 @@ LATENT_TOL = 1.5
 
 
 @pytest.fixture(scope="module")
-def sequence_dir(tmp_path_factory) -> Path:
-    """A small blinr sequence folder: synthetic street, 6 frames at 192x108, simulated detections."""
-    from blinr.datasets.sequence import write_sequence
-    from blinr.detections.simulate import simulate_detections
-    from blinr.synthetic import make_scenario, make_sequence
-
-    folder = tmp_path_factory.mktemp("seq")
-    seq = make_sequence(make_scenario(seed=0, frames=N_FRAMES, width=192, height=108), folder / "images")
-    write_sequence(folder, seq, simulate_detections(seq, seed=0))
-    return folder
+def sequence_dir(small_sequence_dir) -> Path:
+    """The shared 6-frame synthetic sequence (tests/conftest.py)."""
+    return small_sequence_dir
 
 
 @pytest.fixture(scope="module")

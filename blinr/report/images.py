@@ -12,7 +12,6 @@ Images are RGB uint8 arrays; boxes BOX7 in the world; cameras OpenCV (``blinr.sc
 
 from __future__ import annotations
 
-import io
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -20,7 +19,7 @@ import cv2
 import numpy as np
 
 from blinr.frames import box7_corners
-from blinr.overlay import draw_tracks, tile_cameras, track_colour
+from blinr.overlay import draw_tracks, png_figure, tile_cameras, track_colour
 from blinr.scene import Camera
 
 RENDER_ALPHA = 0.85  # opacity of a fitted render over the photo
@@ -117,16 +116,10 @@ def bev_png(records: Mapping[int, Mapping], frame: int, gt: Sequence[tuple[str, 
     """PNG bird's-eye view of ``frame``, centred on its first camera, ``radius`` metres around: GT (black),
     detections (grey), fitted boxes (dashed) and reported tracks in their colours with their last
     ``history`` centres."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     rec = records[frame]
     cams = rec.get("cameras", [])
     centre = np.linalg.inv(np.asarray(cams[0]["T_world_to_cam"], float))[:2, 3] if cams else np.zeros(2)
-    fig, ax = plt.subplots(figsize=(5, 5), dpi=dpi)
-    try:
+    with png_figure((5, 5), dpi) as (_, ax, out):
         for _, box in gt or []:
             _outline(ax, box, color="black", lw=1.0)
         for d in rec.get("detections", []):
@@ -156,12 +149,7 @@ def bev_png(records: Mapping[int, Mapping], frame: int, gt: Sequence[tuple[str, 
         ax.set_xlabel("world x (m)")
         ax.set_ylabel("world y (m)")
         ax.set_title(f"frame {frame}: GT black, detections grey, fits dashed, tracks coloured", fontsize=7)
-        fig.tight_layout()
-        buf = io.BytesIO()
-        fig.savefig(buf, format="png")
-    finally:
-        plt.close(fig)
-    return buf.getvalue()
+    return out["png"]
 
 
 def object_strip(fit: Mapping, run_path: Path, size: int = 96) -> np.ndarray | None:
