@@ -188,3 +188,17 @@ def test_failing_scene_is_reported_and_the_others_finish(tmp_path, sequences, ca
 def test_threads_never_oversubscribe():
     assert threads_per_worker(2, cores=2) == 1 and threads_per_worker(1, cores=16) == 16
     assert threads_per_worker(4, cores=2) == 1 and threads_per_worker(3, cores=16) == 5
+
+
+def test_reports_per_scene_go_through_the_scheduler(tmp_path, sequences):
+    """--report: each finished scene's HTML report is a task of its own (docs/scale.md)."""
+    out = tmp_path / "out"
+    argv = ["track", "sequence", "--paths", *map(str, sequences), "--method", "ab3dmot", "--out", str(out), "--workers", "2",
+            "--report"]
+    assert main(argv) == 0
+    for p in sequences:
+        assert (out / "reports" / p.name / "index.html").is_file()
+        assert (out / "logs" / f"report-{p.name}.log").is_file()
+    stamp = (out / "reports" / sequences[0].name / "report.json").stat().st_mtime_ns
+    assert main(argv) == 0  # finished reports are not rebuilt
+    assert (out / "reports" / sequences[0].name / "report.json").stat().st_mtime_ns == stamp
