@@ -111,8 +111,8 @@ def build_report(run_path: str | os.PathLike, out: str | os.PathLike, *, dataroo
         raise ValueError(f"{run_path}: the run has no frame records yet")
     tracker_cfg = run.meta.get("config", {}).get("tracker_config", {})
     labels = tuple(tracker_cfg["labels"]) if tracker_cfg.get("labels") else None
-    inputs = load_inputs(run, records, Path(dataroot) if dataroot else None, label=(labels or ("car",))[0])
-    tl = build_timeline(records, inputs.gt, label=(labels or ("car",))[0])
+    inputs = load_inputs(run, records, Path(dataroot) if dataroot else None, label=(labels or ("car",))[0].lower())
+    tl = build_timeline(records, inputs.gt, label=(labels or ("car",))[0].lower())
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp"))
     try:

@@ -75,7 +75,7 @@ def build_timeline(records: Mapping[int, Mapping], gt: Mapping[int, Sequence[tup
             alive.setdefault(tid, []).append(f)
             if t.get("reported"):
                 reported.setdefault(tid, []).append(f)
-                if t.get("label", label) == label:
+                if str(t.get("label", label)).lower() == label.lower():
                     rep.append(t)
             if t.get("state") == "removed":
                 events.append(Event("end", f, tid, str(t.get("removed_reason", ""))))
