@@ -286,8 +286,14 @@ def test_fit_is_deterministic_and_writes_patches(synthetic, prior, tmp_path):
     for x, y in zip(a, b, strict=True):
         np.testing.assert_array_equal(x.box, y.box)
         assert x.losses == y.losses
-    assert set(a[0].patch_paths) == {"render", "photo", "mask"}
+    assert set(a[0].patch_paths) == {"render", "photo", "mask", "stages"}
     assert all((tmp_path / p).exists() for p in a[0].patch_paths.values())
+    # the optimisation strip: init, after the colour pre-fit, the final render (preset none: one run of steps)
+    assert a[0].stage_labels == ["init", "colour pre-fit", "texture+shape+scale+pose"]
+    from PIL import Image
+
+    strip = np.asarray(Image.open(a[0].patch_paths["stages"]))
+    assert strip.shape[1] == 3 * strip.shape[0] and len(a[0].stage_renders) == 3
 
 
 def test_object_seen_by_two_cameras(prior):
