@@ -40,7 +40,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from blinr.commands.track import parse_settings  # noqa: E402
 from blinr.detections.simulate import SimulatorConfig  # noqa: E402
 from blinr.fit import FitConfig, fit_frame  # noqa: E402
-from blinr.fit import fitter as fitter_mod  # noqa: E402
 from blinr.frames import transform_points, wrap_angle  # noqa: E402
 
 SHARED = Path(os.environ.get("BLINR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
@@ -209,8 +208,8 @@ def step_time_8obj(seq, dets, cfg: FitConfig, prior, reps: int = 3) -> float | N
         if len(front) >= 8:
             frame = dataclasses.replace(seq.frames[fi], cameras=[c for c in seq.frames[fi].cameras if c.name == "CAM_FRONT"])
             c = dataclasses.replace(cfg, preset="none", steps=reps + 1, repeat=1)
-            fit_frame(frame, front[:8], config=c, prior=prior)
-            return statistics.median(fitter_mod.LAST_TIMINGS["steps"][1:]) * 1e3
+            fits = fit_frame(frame, front[:8], config=c, prior=prior)
+            return statistics.median(fits.timings.steps[1:]) * 1e3
     return None
 
 
@@ -289,38 +288,30 @@ def scale_scan(seq, dets, matches, frame_ids, cfg: FitConfig, prior, grid=None, 
     slope (loss / loss(0) - lam x log-scale, lam chosen so the median argmin equals the median a*)."""
     import torch
 
-    from blinr.fit.fitter import _check_image, _losses, _Objects, initial_latents, load_image, reindex_views
-    from blinr.fit.perceptual import make_perceptual
-    from blinr.fit.render import build_views, render_views
+    from blinr.fit.fitter import FitProblem, prepare_fit
+    from blinr.fit.render import render_views
     from blinr.fit.schedule import make_schedule
 
     grid = np.arange(-0.15, 0.1501, 0.025) if grid is None else np.asarray(grid)
     sched = make_schedule(cfg.preset, repeat=cfg.repeat, steps=cfg.steps, lr=cfg.lr)
     tex_steps = [st for st in sched.steps if st.groups == frozenset({"texture"})]
     pose_step = next((st for st in sched.steps if "scale" in st.groups), sched.steps[-1])
-    metric = make_perceptual(cfg.perceptual, cfg.vgg_weights, seed=cfg.seed)
     curves, target = [], []
     for fi in frame_ids:
         frame, fd = seq.frames[fi], dets[fi]
         idx = [i for i, d in enumerate(fd) if d.label in cfg.labels]
         if not idx:
             continue
-        cams = list(frame.cameras)
-        boxes = [np.asarray(fd[i].box, float) for i in idx]
-        imgs = {c.name: _check_image(c.name, load_image(c.image_path), c) for c in cams}
-        vs, no_view = build_views(cams, boxes, imgs, cfg.patch_size, cfg.pad_frac, cfg.pad_image_frac, cfg.min_px)
-        keep = [k for k in range(len(idx)) if k not in no_view]
-        if not keep:
+        problem = prepare_fit(frame, [fd[i] for i in idx], config=cfg, prior=prior)  # the fitter's own setup
+        if not isinstance(problem, FitProblem):
             continue
-        n = len(keep)
-        oov, _, pT = reindex_views(vs, keep, cams)
-        ws, wt = initial_latents(prior, n, cfg.latent_init)
-        objs = _Objects(np.stack([boxes[k] for k in keep]), pT, ws, wt, cfg)
-        cache: dict = {}
+        objs, vs, oov, n, metric = problem.objs, problem.vs, problem.obj_of_view, problem.n, problem.metric
+        keep = [problem.todo[k] for k in problem.keep]  # positions in idx of the fitted objects
+        boxes = [np.asarray(fd[i].box, float) for i in idx]
         opt = torch.optim.Adam([objs.params["texture"]], lr=sched.lr["texture"])
         for st in tex_steps:
             objs.params["texture"].requires_grad_(True)
-            loss, _, _, _ = _losses(prior, objs, vs, metric, st, cfg, cache, oov, n)
+            loss, _, _, _ = problem.losses(st)
             opt.zero_grad()
             loss.sum().backward()
             opt.step()
@@ -328,7 +319,7 @@ def scale_scan(seq, dets, matches, frame_ids, cfg: FitConfig, prior, grid=None, 
         L = np.zeros((len(grid), n))
         own = None
         with torch.no_grad():
-            mesh = prior.generate(objs.params["shape"], objs.params["texture"])
+            mesh = problem.G.generate(objs.params["shape"], objs.params["texture"])
             bg = {"plate": vs.plate, "photo": vs.photo}.get(cfg.background)
             nv = torch.bincount(oov, minlength=n).clamp_min(1).float()
             for gi, c in enumerate(grid):

@@ -219,7 +219,7 @@ def test_faces_outside_a_window_are_culled_without_changing_the_render(prior, cu
     for cull in (False, True):
         bg = torch.full((2, 3, 40, 40), 0.5)
         r = render_views(mesh, R, t, s, vs, background=bg, cull_backfaces=cull_backfaces, cull_outside=cull)
-        faces.append(render_views.last_faces)
+        faces.append(r.n_faces)
         (g,) = torch.autograd.grad((r.rgb * torch.linspace(0, 1, 40)).sum() + r.alpha.sum(), t)
         out.append(r)
         grads.append(g)
@@ -441,3 +441,24 @@ def test_flip_test_turns_a_pi_flipped_heading(synthetic, prior):
     cfg = FitConfig(preset="none", steps=1, flip_test=True, lr={"rotation": 0.0})
     r = fit_frame(frame, dets, {"CAM": photo}, cfg, prior=prior)[0]
     assert abs(np.arctan2(np.sin(r.box[6] - GT[0, 6]), np.cos(r.box[6] - GT[0, 6]))) < 0.2
+
+
+def test_fit_phases_and_timings_in_the_result(synthetic, prior):
+    """fit_frame = prepare_fit -> optimise -> collect; its timings come back with the results (no module state)."""
+    from blinr.fit.fitter import FitProblem, FrameFits, collect, optimise, prepare_fit
+
+    frame, photo, _ = synthetic
+    dets = [Detection(box=b, score=0.9, label="car") for b in _perturbed(2)[:2]]
+    cfg = FitConfig(preset="none", steps=3)
+    whole = fit_frame(frame, dets, {"CAM": photo}, cfg, prior=prior)
+    assert isinstance(whole, FrameFits) and len(whole.timings.steps) == 3
+    assert whole.timings.objects == 2 and whole.timings.setup > 0 and whole.timings.final > 0
+    assert whole.timings.render > 0 and whole.timings.generate > 0
+    problem = prepare_fit(frame, dets, {"CAM": photo}, cfg, prior=prior)
+    assert isinstance(problem, FitProblem) and problem.n == 2
+    optimise(problem)
+    collect(problem)
+    for a, b in zip(whole, problem.results, strict=True):
+        np.testing.assert_array_equal(a.box, b.box)
+    nothing = prepare_fit(frame, [Detection(box=dets[0].box, score=0.9, label="bus")], {"CAM": photo}, cfg, prior=prior)
+    assert isinstance(nothing, FrameFits) and not nothing[0].fitted and nothing.timings.steps == []

@@ -44,9 +44,6 @@ from blinr.scene import Camera
 log = logging.getLogger(__name__)
 
 CANONICAL_EXTENT = 0.9  # the prior's cars: largest half-extent ~0.45 (docs/architecture.md)
-#: wall-clock seconds of the last :func:`fit_frame` call: ``setup`` (images, views), ``steps`` (one per
-#: Adam step: forward + backward + update), ``final`` (last evaluation and patches); for benchmarks
-LAST_TIMINGS: dict = {}
 
 
 class FitInputError(ValueError):
@@ -425,25 +422,6 @@ def _generate(G, objs: _Objects, step, cache: dict):
     return m
 
 
-@torch.no_grad()
-def _prefit_colours(G, objs: _Objects, vs: ViewSet, cfg: FitConfig, cache: dict, obj_of_view: torch.Tensor) -> torch.Tensor:
-    """Move w_T to the photographed colours (:func:`blinr.fit.appearance.prefit_texture`) on the raster of
-    the initial pose and shape; the extracted geometry goes into ``cache`` (reused by a schedule whose first
-    steps leave w_S alone). Returns the initial render of every view (V, 3, S, S), before the pre-fit."""
-    ws, wt = objs.params["shape"], objs.params["texture"]
-    geo = G.geometry(ws)
-    cache["geometry"], cache["geometry_ws"] = geo, ws.detach().clone()
-    mesh = copy.copy(geo)
-    mesh.colors = G.colors_at(geo.verts, geo.vert_object, ws, wt)
-    R, t, s = objs.pose()
-    out = render_views(mesh, R, t, s, vs, shading=cfg.shading, cull_backfaces=cfg.cull_backfaces, keep_raster=True)
-    w_avg = torch.as_tensor(G.w_avg_texture).float().reshape(-1)
-    with torch.enable_grad():
-        new = prefit_texture(G, geo, ws, wt, w_avg, out, vs.photo, vs.valid, obj_of_view, **prefit_options(cfg))
-    wt.copy_(new)
-    return out.rgb.detach()
-
-
 def stage_label(groups: frozenset[str]) -> str:
     """A person's name for what a run of schedule steps moved: "shape+scale+pose", "scale+pose", "texture"..."""
     names = {"texture": "texture", "shape": "shape", "scale": "scale", "rotation": "pose", "translation": "pose", "depth": "pose"}
@@ -454,46 +432,6 @@ def prefit_options(cfg: FitConfig) -> dict:
     """The keyword arguments of :func:`blinr.fit.appearance.prefit_texture` that ``cfg`` sets."""
     return dict(iters=cfg.prefit_iters, lr=cfg.prefit_lr, w_reg=cfg.w_embed_texture, alpha=cfg.alpha, eps=cfg.colour_eps,
                 space=cfg.colour_space, w_quantile=cfg.w_quantile)
-
-
-def _losses(G, objs: _Objects, vs: ViewSet, metric, step, cfg: FitConfig, cache: dict, obj_of_view: torch.Tensor, n: int):
-    """Per-object total loss (n,) and the per-object terms."""
-    t0 = time.perf_counter()
-    mesh = _generate(G, objs, step, cache)
-    t1 = time.perf_counter()
-    R, t, s = objs.pose()
-    bg = {"plate": vs.plate, "photo": vs.photo}.get(cfg.background)
-    out = render_views(mesh, R, t, s, vs, background=bg, shading=cfg.shading, cull_backfaces=cfg.cull_backfaces)
-    t2 = time.perf_counter()
-    perc = metric(out.rgb, _metric_target(metric, vs.photo, step.layers, cache), layers=step.layers, valid=vs.valid)
-    for key, dt in (("generate", t1 - t0), ("render", t2 - t1), ("perceptual", time.perf_counter() - t2)):
-        LAST_TIMINGS[key] = LAST_TIMINGS.get(key, 0.0) + dt
-    rgb = masked_rgb_l2(out.rgb, vs.photo, out.alpha, vs.valid) if step.rgb else torch.zeros_like(perc)
-    colour = torch.zeros_like(perc)
-    if cfg.w_colour > 0 and "texture" in step.groups:
-        colour = robust_colour_loss(out.rgb, vs.photo, out.alpha, vs.valid, eps=cfg.colour_eps, space=cfg.colour_space)
-    per_view = cfg.w_rgb * rgb + cfg.w_perc * perc + cfg.w_colour * colour
-    nviews = torch.bincount(obj_of_view, minlength=n).clamp_min(1).float()
-    data = torch.zeros(n).index_add(0, obj_of_view, per_view) / nviews
-    emb_s = embedding_regulariser(objs.params["shape"], torch.as_tensor(G.w_avg_shape).float().reshape(-1), cfg.alpha)
-    emb_t = embedding_regulariser(objs.params["texture"], torch.as_tensor(G.w_avg_texture).float().reshape(-1), cfg.alpha)
-    emb = cfg.w_embed_shape * emb_s + cfg.w_embed_texture * emb_t
-    anchor = torch.zeros(n)
-    if cfg.w_anchor > 0:
-        # detector-uncertainty prior: the image pins the apparent size (scale / depth); how a change of it is
-        # shared between depth and scale follows the detector's relative errors of the two
-        anchor = (objs.params["scale"] / cfg.scale_sigma) ** 2
-        if "depth" in objs.params:
-            anchor = anchor + (objs.params["depth"] / objs.sigma_depth) ** 2
-        anchor = 0.5 * cfg.w_anchor * anchor
-    emb = emb + anchor
-    terms = {
-        "rgb": torch.zeros(n).index_add(0, obj_of_view, rgb.detach()) / nviews,
-        "colour": torch.zeros(n).index_add(0, obj_of_view, colour.detach()) / nviews,
-        "perceptual": torch.zeros(n).index_add(0, obj_of_view, perc.detach()) / nviews,
-        "embed": emb.detach(),
-    }
-    return data + emb, terms, out, mesh
 
 
 @contextlib.contextmanager
@@ -518,6 +456,154 @@ def deterministic_torch() -> Iterator[None]:
         torch.use_deterministic_algorithms(before[0], warn_only=before[1])
 
 
+@dataclass
+class FitTimings:
+    """Wall-clock seconds of one :func:`fit_frame` call: ``setup`` (checks, images, views, prior, latents),
+    ``steps`` (one per Adam step: forward + backward + update), ``final`` (last evaluation, patches), and
+    inside those the time spent in ``generate`` / ``render`` / ``perceptual``; ``views``, ``objects``."""
+
+    setup: float = 0.0
+    steps: list[float] = field(default_factory=list)
+    final: float = 0.0
+    generate: float = 0.0
+    render: float = 0.0
+    perceptual: float = 0.0
+    views: int = 0
+    objects: int = 0
+
+
+class FrameFits(list):
+    """What :func:`fit_frame` returns: the list of :class:`FitResult` (one per detection, in order) with the
+    call's :class:`FitTimings` as ``timings``."""
+
+    def __init__(self, results=(), timings: FitTimings | None = None):
+        super().__init__(results)
+        self.timings = timings or FitTimings()
+
+
+@dataclass
+class FitProblem:
+    """One frame's fit between its phases: :func:`prepare_fit` builds it, :func:`optimise` moves ``objs``,
+    :func:`collect` writes the fitted objects into ``results``. ``keep[j]`` indexes ``todo`` for fitted
+    object j; ``todo[k]`` is a detection index; views are per object and camera (``vs``)."""
+
+    frame: Frame
+    cfg: FitConfig
+    results: FrameFits
+    todo: list[int]
+    keep: list[int]
+    cams: list[Camera]
+    vs: ViewSet
+    obj_of_view: torch.Tensor
+    primary: dict[int, int]
+    G: object
+    objs: _Objects
+    sched: object
+    metric: object
+    kept_boxes: np.ndarray
+    cache: dict = field(default_factory=dict)
+    # filled by optimise(): the render of each object's primary view after each stage, the per-step losses
+    stages: list[tuple[str, torch.Tensor]] = field(default_factory=list)
+    hist: list[torch.Tensor] = field(default_factory=list)
+    terms_hist: dict[str, list[torch.Tensor]] = field(default_factory=lambda: {"rgb": [], "colour": [], "perceptual": [],
+                                                                                  "embed": []})
+    occluded: dict[int, str] = field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        return len(self.keep)
+
+    @property
+    def timings(self) -> FitTimings:
+        return self.results.timings
+
+    @property
+    def primary_views(self) -> torch.Tensor:
+        return torch.tensor([self.primary[j] for j in range(self.n)], dtype=torch.long)
+
+    def losses(self, step):
+        """Per-object total loss (n,), the per-object terms, the render and the mesh at the current parameters."""
+        G, objs, vs, cfg, n, obj_of_view = self.G, self.objs, self.vs, self.cfg, self.n, self.obj_of_view
+        t0 = time.perf_counter()
+        mesh = _generate(G, objs, step, self.cache)
+        t1 = time.perf_counter()
+        R, t, s = objs.pose()
+        bg = {"plate": vs.plate, "photo": vs.photo}.get(cfg.background)
+        out = render_views(mesh, R, t, s, vs, background=bg, shading=cfg.shading, cull_backfaces=cfg.cull_backfaces)
+        t2 = time.perf_counter()
+        perc = self.metric(out.rgb, _metric_target(self.metric, vs.photo, step.layers, self.cache), layers=step.layers,
+                           valid=vs.valid)
+        self.timings.generate += t1 - t0
+        self.timings.render += t2 - t1
+        self.timings.perceptual += time.perf_counter() - t2
+        rgb = masked_rgb_l2(out.rgb, vs.photo, out.alpha, vs.valid) if step.rgb else torch.zeros_like(perc)
+        colour = torch.zeros_like(perc)
+        if cfg.w_colour > 0 and "texture" in step.groups:
+            colour = robust_colour_loss(out.rgb, vs.photo, out.alpha, vs.valid, eps=cfg.colour_eps, space=cfg.colour_space)
+        per_view = cfg.w_rgb * rgb + cfg.w_perc * perc + cfg.w_colour * colour
+        nviews = torch.bincount(obj_of_view, minlength=n).clamp_min(1).float()
+        data = torch.zeros(n).index_add(0, obj_of_view, per_view) / nviews
+        emb_s = embedding_regulariser(objs.params["shape"], torch.as_tensor(G.w_avg_shape).float().reshape(-1), cfg.alpha)
+        emb_t = embedding_regulariser(objs.params["texture"], torch.as_tensor(G.w_avg_texture).float().reshape(-1), cfg.alpha)
+        emb = cfg.w_embed_shape * emb_s + cfg.w_embed_texture * emb_t
+        anchor = torch.zeros(n)
+        if cfg.w_anchor > 0:
+            # detector-uncertainty prior: the image pins the apparent size (scale / depth); how a change of it is
+            # shared between depth and scale follows the detector's relative errors of the two
+            anchor = (objs.params["scale"] / cfg.scale_sigma) ** 2
+            if "depth" in objs.params:
+                anchor = anchor + (objs.params["depth"] / objs.sigma_depth) ** 2
+            anchor = 0.5 * cfg.w_anchor * anchor
+        emb = emb + anchor
+        terms = {
+            "rgb": torch.zeros(n).index_add(0, obj_of_view, rgb.detach()) / nviews,
+            "colour": torch.zeros(n).index_add(0, obj_of_view, colour.detach()) / nviews,
+            "perceptual": torch.zeros(n).index_add(0, obj_of_view, perc.detach()) / nviews,
+            "embed": emb.detach(),
+        }
+        return data + emb, terms, out, mesh
+
+    @torch.no_grad()
+    def prefit_colours(self) -> torch.Tensor:
+        """Move w_T to the photographed colours (:func:`blinr.fit.appearance.prefit_texture`) on the raster of
+        the initial pose and shape; the extracted geometry goes into the cache (reused by a schedule whose first
+        steps leave w_S alone). Returns the initial render of every view (V, 3, S, S), before the pre-fit."""
+        G, objs, vs, cfg = self.G, self.objs, self.vs, self.cfg
+        ws, wt = objs.params["shape"], objs.params["texture"]
+        geo = G.geometry(ws)
+        self.cache["geometry"], self.cache["geometry_ws"] = geo, ws.detach().clone()
+        mesh = copy.copy(geo)
+        mesh.colors = G.colors_at(geo.verts, geo.vert_object, ws, wt)
+        R, t, s = objs.pose()
+        out = render_views(mesh, R, t, s, vs, shading=cfg.shading, cull_backfaces=cfg.cull_backfaces, keep_raster=True)
+        w_avg = torch.as_tensor(G.w_avg_texture).float().reshape(-1)
+        with torch.enable_grad():
+            new = prefit_texture(G, geo, ws, wt, w_avg, out, vs.photo, vs.valid, self.obj_of_view, **prefit_options(cfg))
+        wt.copy_(new)
+        return out.rgb.detach()
+
+    @torch.no_grad()
+    def flip_test(self) -> None:
+        """Evaluate yaw and yaw + pi; keep the better per object."""
+        if not self.sched.steps:
+            return
+        from blinr.fit.schedule import Step
+
+        probe = Step(frozenset(), layers=(0, 1, 2, 3, 4), rgb=True)
+        rot = self.objs.params["rotation"]
+        base, _, _, _ = self.losses(probe)
+        orig = rot.clone()
+        if self.cfg.rotation == "yaw":
+            rot.add_(math.pi)
+        else:
+            rot[:, 2].add_(math.pi)
+        flipped, _, _, _ = self.losses(probe)
+        better = flipped < base
+        rot.copy_(torch.where(better.view(-1, *([1] * (rot.dim() - 1))), rot, orig))
+        if better.any():
+            log.info("flip test: %d of %d objects turned by pi", int(better.sum()), self.n)
+
+
 @deterministic_torch()
 def fit_frame(
     frame: Frame,
@@ -525,21 +611,32 @@ def fit_frame(
     images: dict[str, np.ndarray] | None = None,
     config: FitConfig | None = None,
     prior=None,
-) -> list[FitResult]:
+) -> FrameFits:
     """Fit every detection of ``frame`` by inverse rendering; one :class:`FitResult` per detection,
     in order (``fitted`` False with a ``skip_reason`` for those not optimised: other labels, bad
-    boxes, outside every camera).
+    boxes, outside every camera), with the call's :class:`FitTimings` as ``.timings``.
 
     ``images``: camera name -> RGB (H, W, 3) float in [0, 1] (or uint8); cameras missing from it are
     loaded from their ``image_path`` (FitInputError naming the file if missing or corrupt).
     ``prior``: the generator (default ``blinr.prior.load_prior()``). Seeded and deterministic, also with several
-    torch threads (:func:`deterministic_torch`)."""
+    torch threads (:func:`deterministic_torch`). The phases: :func:`prepare_fit`, :func:`optimise`,
+    :func:`collect`."""
+    problem = prepare_fit(frame, detections, images, config, prior)
+    if isinstance(problem, FrameFits):  # nothing to optimise
+        return problem
+    optimise(problem)
+    collect(problem)
+    return problem.results
+
+
+def prepare_fit(frame: Frame, detections: list[Detection], images: dict[str, np.ndarray] | None = None,
+                config: FitConfig | None = None, prior=None) -> FitProblem | FrameFits:
+    """Check the detections, load the images that are needed, cut the views, start the latents and the pose
+    parameters. Returns the :class:`FitProblem`, or the finished :class:`FrameFits` when nothing is left to fit."""
     cfg = config or FitConfig()
     torch.manual_seed(cfg.seed)
     t_start = time.perf_counter()
-    LAST_TIMINGS.clear()
-    LAST_TIMINGS.update(setup=0.0, steps=[], final=0.0, views=0, objects=0, generate=0.0, render=0.0, perceptual=0.0, faces=0)
-    results: list[FitResult] = []
+    results = FrameFits()
     todo: list[int] = []
     for i, d in enumerate(detections):
         why = _check_detection(i, d)
@@ -557,26 +654,8 @@ def fit_frame(
         return results
 
     cams = list(frame.cameras)
-    imgs: dict[str, torch.Tensor] = {}
-    for cam in cams:
-        if images is not None and cam.name in images:
-            imgs[cam.name] = _check_image(cam.name, images[cam.name], cam)
     boxes = [np.asarray(detections[i].box, dtype=float) for i in todo]
-    # only cameras that could see something need their image
-    need = set()
-    from blinr.fit.render import visibility
-
-    for c, cam in enumerate(cams):
-        if cam.name in imgs:
-            continue
-        if any(visibility(cam, b, cfg.min_px)[0] is not None for b in boxes):
-            need.add(c)
-    for c in sorted(need):
-        cam = cams[c]
-        if cam.image_path is None:
-            raise FitInputError(f"frame {frame.index}: camera {cam.name!r} has no image_path and no image was given")
-        imgs[cam.name] = _check_image(cam.name, load_image(cam.image_path), cam)
-
+    imgs = _images_needed(frame, cams, boxes, images, cfg)
     vs, no_view = build_views(cams, boxes, imgs, cfg.patch_size, cfg.pad_frac, cfg.pad_image_frac, cfg.min_px)
     keep = [k for k in range(len(todo)) if k not in no_view]
     for k, why in no_view.items():
@@ -600,28 +679,52 @@ def fit_frame(
     objs = _Objects(kept_boxes, primary_T, ws, wt, cfg)
     sched = make_schedule(cfg.preset, repeat=cfg.repeat, steps=cfg.steps, lr=cfg.lr)
     metric = make_perceptual(cfg.perceptual, cfg.vgg_weights, seed=cfg.seed)
-    cache: dict = {}
+    problem = FitProblem(frame=frame, cfg=cfg, results=results, todo=todo, keep=keep, cams=cams, vs=vs,
+                         obj_of_view=obj_of_view, primary=primary, G=G, objs=objs, sched=sched, metric=metric,
+                         kept_boxes=kept_boxes)
+    results.timings.setup = time.perf_counter() - t_start
+    results.timings.views, results.timings.objects = len(vs.views), n
+    return problem
+
+
+def _images_needed(frame: Frame, cams: list[Camera], boxes: list[np.ndarray], images: dict[str, np.ndarray] | None,
+                   cfg: FitConfig) -> dict[str, torch.Tensor]:
+    """The given images, checked, and from disk those of the other cameras that could see some box."""
+    from blinr.fit.render import visibility
+
+    imgs: dict[str, torch.Tensor] = {}
+    for cam in cams:
+        if images is not None and cam.name in images:
+            imgs[cam.name] = _check_image(cam.name, images[cam.name], cam)
+    need = {c for c, cam in enumerate(cams)
+            if cam.name not in imgs and any(visibility(cam, b, cfg.min_px)[0] is not None for b in boxes)}
+    for c in sorted(need):
+        cam = cams[c]
+        if cam.image_path is None:
+            raise FitInputError(f"frame {frame.index}: camera {cam.name!r} has no image_path and no image was given")
+        imgs[cam.name] = _check_image(cam.name, load_image(cam.image_path), cam)
+    return imgs
+
+
+def optimise(problem: FitProblem) -> None:
+    """The colour pre-fit, the flip test (``FitConfig.flip_test``) and the schedule's Adam steps. Objects hidden
+    in all their views get no updates (``occluded``); the heading stays where the image cannot tell it."""
+    p, cfg, sched, objs, n = problem, problem.cfg, problem.sched, problem.objs, problem.n
+    t_start = time.perf_counter()
     groups = [g for g in GROUPS if g in objs.params]
     opt = torch.optim.Adam([{"params": [objs.params[g]], "lr": sched.lr.get(g, 0.0), "name": g} for g in groups])
-
-    # the primary view's render after each optimisation stage, for the explanation's optimisation strip
-    stages: list[tuple[str, torch.Tensor]] = []
-    primary_views = torch.tensor([primary[j] for j in range(n)], dtype=torch.long)
-    prefit = cfg.prefit_iters > 0 and hasattr(G, "colors_at")
+    primary_views = p.primary_views
+    prefit = cfg.prefit_iters > 0 and hasattr(p.G, "colors_at")
     if prefit:
-        stages.append(("init", _prefit_colours(G, objs, vs, cfg, cache, obj_of_view)[primary_views]))
+        p.stages.append(("init", p.prefit_colours()[primary_views]))
     if cfg.flip_test:
-        _flip_test(G, objs, vs, metric, sched.steps[0] if sched.steps else None, cfg, cache, obj_of_view, n)
-
-    occluded: dict[int, str] = {}
-    hist: list[torch.Tensor] = []
-    terms_hist: dict[str, list[torch.Tensor]] = {"rgb": [], "colour": [], "perceptual": [], "embed": []}
+        p.flip_test()
     frozen: torch.Tensor | None = None
     extent = torch.zeros(n)
-    for v in vs.views:
+    for v in p.vs.views:
         extent[v.obj] = max(float(extent[v.obj]), v.extent_px)
-    small_rot = ~heading_observable(extent, [vs.views[primary[j]] for j in range(n)], cams, kept_boxes, cfg)
-    LAST_TIMINGS.update(setup=time.perf_counter() - t_start, views=len(vs.views), objects=n)
+    small_rot = ~heading_observable(extent, [p.vs.views[p.primary[j]] for j in range(n)], p.cams, p.kept_boxes, cfg)
+    p.timings.setup += time.perf_counter() - t_start
     for k_step, step in enumerate(sched.steps):
         t_step = time.perf_counter()
         for pg in opt.param_groups:
@@ -629,21 +732,22 @@ def fit_frame(
         for g in groups:
             objs.params[g].requires_grad_(g in step.groups)
             objs.params[g].grad = None
-        loss, terms, out, _ = _losses(G, objs, vs, metric, step, cfg, cache, obj_of_view, n)
+        loss, terms, out, _ = p.losses(step)
         if k_step == 0:
-            stages.append(("colour pre-fit" if prefit else "init", out.rgb.detach()[primary_views]))
+            p.stages.append(("colour pre-fit" if prefit else "init", out.rgb.detach()[primary_views]))
         elif step.groups != sched.steps[k_step - 1].groups:
-            stages.append((stage_label(sched.steps[k_step - 1].groups), out.rgb.detach()[primary_views]))
+            p.stages.append((stage_label(sched.steps[k_step - 1].groups), out.rgb.detach()[primary_views]))
         if frozen is None:
             # objects (almost) hidden behind others in all their views get no updates: Adam would turn their
             # vanishing gradients into full-size random steps
-            own_px = torch.zeros(n).index_add(0, obj_of_view, out.own.flatten(1).sum(1).float())
+            own_px = torch.zeros(n).index_add(0, p.obj_of_view, out.own.flatten(1).sum(1).float())
             frozen = own_px < cfg.min_visible_px
             for j in torch.nonzero(frozen).flatten().tolist():
-                occluded[j] = f"occluded: {int(own_px[j])} own pixels visible at the working resolution (< {cfg.min_visible_px})"
-        hist.append(loss.detach())
+                p.occluded[j] = (f"occluded: {int(own_px[j])} own pixels visible at the working resolution "
+                                 f"(< {cfg.min_visible_px})")
+        p.hist.append(loss.detach())
         for k, v in terms.items():
-            terms_hist[k].append(v)
+            p.terms_hist[k].append(v)
         opt.zero_grad(set_to_none=True)
         loss.sum().backward()
         if frozen.any():
@@ -653,30 +757,32 @@ def fit_frame(
         if small_rot.any() and objs.params["rotation"].grad is not None:
             objs.params["rotation"].grad[small_rot] = 0.0
         opt.step()
-        LAST_TIMINGS["steps"].append(time.perf_counter() - t_step)
-    t_final = time.perf_counter()
+        p.timings.steps.append(time.perf_counter() - t_step)
     for g in groups:
         objs.params[g].requires_grad_(False)
 
-    # final evaluation: losses after the last step, and the patches (render over black)
+
+def collect(problem: FitProblem) -> None:
+    """The losses after the last step, the final render and patches; every fitted object's box, scale, latents,
+    losses, cameras and optimisation strip go into its :class:`FitResult` (patches written with ``patch_dir``)."""
+    p, cfg, objs, n, vs, cams = problem, problem.cfg, problem.objs, problem.n, problem.vs, problem.cams
+    t_final = time.perf_counter()
     with torch.no_grad():
-        last = sched.steps[-1] if sched.steps else make_schedule("none", steps=1).steps[0]
-        loss, terms, _, mesh = _losses(G, objs, vs, metric, last, cfg, cache, obj_of_view, n)
-        hist.append(loss)
+        last = p.sched.steps[-1] if p.sched.steps else make_schedule("none", steps=1).steps[0]
+        loss, terms, _, mesh = p.losses(last)
+        p.hist.append(loss)
         for k, v in terms.items():
-            terms_hist[k].append(v)
+            p.terms_hist[k].append(v)
         R, t, s = objs.pose()
         out = render_views(mesh, R, t, s, vs, background=None, shading=cfg.shading, cull_backfaces=cfg.cull_backfaces)
-        if sched.steps:
-            stages.append((stage_label(sched.steps[-1].groups), out.rgb[primary_views]))
+        if p.sched.steps:
+            p.stages.append((stage_label(p.sched.steps[-1].groups), out.rgb[p.primary_views]))
         yaw = objs.yaw()
         extent = _mesh_extent(mesh, n) if cfg.size_from == "mesh" else None
-
-    LAST_TIMINGS["final"] = time.perf_counter() - t_final
-    H = torch.stack(hist, 1).numpy()
-    TH = {k: torch.stack(v, 1).numpy() for k, v in terms_hist.items()}
-    for j, k in enumerate(keep):
-        r = results[todo[k]]
+    H = torch.stack(p.hist, 1).numpy()
+    TH = {k: torch.stack(v, 1).numpy() for k, v in p.terms_hist.items()}
+    for j, k in enumerate(p.keep):
+        r = p.results[p.todo[k]]
         b = r.box_init.copy()
         b[:3] = t[j].numpy()
         b[6] = wrap_angle(float(yaw[j]))
@@ -691,7 +797,7 @@ def fit_frame(
         r.embedding = np.concatenate([r.w_shape, r.w_texture]).astype(np.float32)
         r.losses = [float(x) for x in H[j]]
         r.loss_terms = {key: [float(x) for x in TH[key][j]] for key in TH}
-        vi = primary[j]
+        vi = p.primary[j]
         v = vs.views[vi]
         r.camera = cams[v.cam].name
         r.cameras = sorted({cams[w.cam].name for w in vs.views if w.obj == j})
@@ -699,15 +805,15 @@ def fit_frame(
         r.patch_render = out.rgb[vi].permute(1, 2, 0).numpy().copy()
         r.patch_mask = out.own[vi].numpy().copy()
         r.patch_photo = vs.photo[vi].permute(1, 2, 0).numpy().copy()
-        r.stage_labels = [label for label, _ in stages]
-        r.stage_renders = [img[j].permute(1, 2, 0).numpy().copy() for _, img in stages]
-        if j in occluded:
-            r.fitted, r.skip_reason = False, occluded[j]
+        r.stage_labels = [label for label, _ in p.stages]
+        r.stage_renders = [img[j].permute(1, 2, 0).numpy().copy() for _, img in p.stages]
+        if j in p.occluded:
+            r.fitted, r.skip_reason = False, p.occluded[j]
             r.box = r.box_init.copy()
-            log.info("frame %d: detection %d not refined: %s", frame.index, r.detection_index, r.skip_reason)
+            log.info("frame %d: detection %d not refined: %s", p.frame.index, r.detection_index, r.skip_reason)
         if cfg.patch_dir:
-            r.patch_paths = _write_patches(Path(cfg.patch_dir), frame.index, r)
-    return results
+            r.patch_paths = _write_patches(Path(cfg.patch_dir), p.frame.index, r)
+    p.timings.final = time.perf_counter() - t_final
 
 
 def _mesh_extent(mesh, n: int) -> np.ndarray:
@@ -720,28 +826,6 @@ def _mesh_extent(mesh, n: int) -> np.ndarray:
         if len(pts):
             out[j] = (pts.amax(0) - pts.amin(0)).numpy()
     return out
-
-
-@torch.no_grad()
-def _flip_test(G, objs: _Objects, vs, metric, step, cfg, cache, obj_of_view, n) -> None:
-    """Evaluate yaw and yaw + pi; keep the better per object."""
-    if step is None:
-        return
-    from blinr.fit.schedule import Step
-
-    probe = Step(frozenset(), layers=(0, 1, 2, 3, 4), rgb=True)
-    rot = objs.params["rotation"]
-    base, _, _, _ = _losses(G, objs, vs, metric, probe, cfg, cache, obj_of_view, n)
-    orig = rot.clone()
-    if cfg.rotation == "yaw":
-        rot.add_(math.pi)
-    else:
-        rot[:, 2].add_(math.pi)
-    flipped, _, _, _ = _losses(G, objs, vs, metric, probe, cfg, cache, obj_of_view, n)
-    better = flipped < base
-    rot.copy_(torch.where(better.view(-1, *([1] * (rot.dim() - 1))), rot, orig))
-    if better.any():
-        log.info("flip test: %d of %d objects turned by pi", int(better.sum()), n)
 
 
 def _write_patches(folder: Path, frame_index: int, r: FitResult) -> dict[str, str]:

@@ -285,6 +285,7 @@ class Rendered:
     faces: torch.Tensor | None = None  # the mesh vertex it is (``vert_index``): colour = interpolate(colors[vert_index])
     vert_index: torch.Tensor | None = None
     shade: torch.Tensor | None = None  # (B, S, S, 1) the Lambert factor the albedo was multiplied by (shading > 0)
+    n_faces: int = 0  # faces rasterized (after culling)
 
 
 def _object_ranges(index: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -373,7 +374,6 @@ def render_views(
         keep = ~_outside_window(verts_cam.detach(), faces, face_image, vs.K.to(dev, dtype), Hs, Ws)
         faces, face_image, face_object = faces[keep], face_image[keep], face_object[keep]
 
-    render_views.last_faces = int(faces.shape[0])
     rast = dr.rasterize(verts_cam, faces, face_image, face_object, vs.K.to(dev, dtype), size=(Hs, Ws), num_images=B)
     attr = colors
     if shading > 0:
@@ -396,7 +396,8 @@ def render_views(
     img = img.permute(0, 3, 1, 2)
     own = rast.object == torch.tensor([v.obj for v in vs.views], device=dev)[:, None, None]
     kept = dict(raster=rast, faces=faces, vert_index=v_order[src_v], shade=shade) if keep_raster else {}
-    return Rendered(rgb=img[:, :3], alpha=img[:, 3:4], instance=rast.object, own=own & rast.mask, depth=rast.depth, **kept)
+    return Rendered(rgb=img[:, :3], alpha=img[:, 3:4], instance=rast.object, own=own & rast.mask, depth=rast.depth,
+                    n_faces=int(faces.shape[0]), **kept)
 
 
 @torch.no_grad()
