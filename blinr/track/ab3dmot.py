@@ -22,8 +22,7 @@ import numpy as np
 from blinr.scene import Camera
 from blinr.track.iou import giou_3d, iou_3d
 from blinr.track.kalman import BoxKalman
-from blinr.track.tracker import StepResult, TrackOutput, filter_observations
-from blinr.track.types import Observation
+from blinr.track.types import Observation, StepResult, TrackOutput, filter_observations
 
 
 @dataclass(frozen=True)

@@ -36,9 +36,10 @@ from typing import Any
 import numpy as np
 
 from blinr.scene import Camera
+from blinr.track.ab3dmot import AB3DMOT_PRESETS
 from blinr.track.affinity import Affinity, AffinityWeights, RunningMean, affinity, best_camera
 from blinr.track.kalman import MODELS, BoxKalman
-from blinr.track.types import Observation
+from blinr.track.types import Observation, StepResult, TrackOutput, filter_observations
 
 log = logging.getLogger(__name__)
 
@@ -80,8 +81,8 @@ class TrackerConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < lo:
                 raise ValueError(f"TrackerConfig.{name} must be an integer >= {lo}, got {v!r}")
-        if not isinstance(self.accept, (int, float)) or isinstance(self.accept, bool):
-            raise ValueError(f"TrackerConfig.accept must be a number, got {self.accept!r}")
+        if not isinstance(self.accept, (int, float)) or isinstance(self.accept, bool) or not np.isfinite(self.accept):
+            raise ValueError(f"TrackerConfig.accept must be a finite number, got {self.accept!r}")
 
     def with_(self, **kw: Any) -> TrackerConfig:
         if "weights" in kw and isinstance(kw["weights"], dict):
@@ -90,18 +91,20 @@ class TrackerConfig:
 
 
 _PAPER = TrackerConfig()
+_AB3DMOT = AB3DMOT_PRESETS["nuscenes"]
 PRESETS: dict[str, TrackerConfig] = {
     # REFERENCE 1: the paper as printed (its state/observation; EMA weight 2/(T+1), see module doc)
     "paper": _PAPER,
     # REFERENCE 2: the public code's tracker
     "reference": TrackerConfig(name="reference", kalman="reference", ema="fixed", output_box="observation"),
     # the paper's tracker for LiDAR boxes, with AB3DMOT's published nuScenes CenterPoint car rules where
-    # they apply (REFERENCE 4; the values of blinr.track.ab3dmot's "nuscenes" preset, which cannot be
-    # imported here: that module imports this one): every detection is tracked (min_score 0), pairs are
-    # gated at 3D GIoU -0.4 and otherwise acceptable, max_age 2 (lost once: reported as its prediction;
-    # twice: removed). Only detections >= 0.4 (fit_min_score, the reference code's threshold) are fitted.
+    # they apply (REFERENCE 4, blinr.track.ab3dmot's "nuscenes" preset): every detection is tracked (its
+    # min_score 0), pairs are gated at its 3D GIoU threshold -0.4 and otherwise acceptable, its max_age 2
+    # (lost once: reported as its prediction; twice: removed). Only detections >= 0.4 (fit_min_score, the
+    # reference code's threshold) are fitted.
     "lidar": replace(
-        _PAPER, name="lidar", min_score=0.0, accept=0.0, n_life=1, report_lost=1, weights=AffinityWeights(giou_gate=-0.4)
+        _PAPER, name="lidar", min_score=_AB3DMOT.min_score, accept=0.0, n_life=_AB3DMOT.max_age - 1,
+        report_lost=_AB3DMOT.max_age - 1, weights=AffinityWeights(giou_gate=_AB3DMOT.threshold)
     ),
 }
 # the preset a user gets: measured against ``reference`` on scene-0916 (docs/benchmarks.md, session 4)
@@ -137,53 +140,6 @@ class Track:
         return self.kf.box if self.last_box is None else self.last_box
 
 
-@dataclass
-class TrackOutput:
-    """A track's status after a frame (what the run folder's ``tracks`` records hold)."""
-
-    track_id: int
-    box: np.ndarray
-    score: float
-    label: str
-    state: str
-    age: int
-    hits: int
-    lost_count: int
-    reported: bool
-    detection_index: int | None
-    affinity: dict[str, float | None] | None
-    velocity: np.ndarray | None = None
-    removed_reason: str | None = None
-
-    def to_record(self) -> dict[str, Any]:
-        rec = {
-            "track_id": self.track_id,
-            "box": [float(v) for v in self.box],
-            "score": float(self.score),
-            "label": self.label,
-            "state": self.state,
-            "age": self.age,
-            "hits": self.hits,
-            "lost_count": self.lost_count,
-            "reported": bool(self.reported),
-            "detection_index": self.detection_index,
-            "affinity": self.affinity,
-        }
-        if self.removed_reason:
-            rec["removed_reason"] = self.removed_reason
-        return rec
-
-
-@dataclass
-class StepResult:
-    tracks: list[TrackOutput]
-    skipped: list[dict[str, Any]]
-
-    @property
-    def reported(self) -> list[TrackOutput]:
-        return [t for t in self.tracks if t.reported]
-
-
 def _match(total: np.ndarray, valid: np.ndarray, accept: float) -> list[tuple[int, int]]:
     from scipy.optimize import linear_sum_assignment
 
@@ -199,38 +155,11 @@ def _match(total: np.ndarray, valid: np.ndarray, accept: float) -> list[tuple[in
     return [(int(r), int(c)) for r, c in zip(rows, cols, strict=True) if ok[r, c]]
 
 
-def filter_observations(
-    observations: Sequence[Observation], labels: tuple[str, ...] | None, min_score: float
-) -> tuple[list[int], list[dict[str, Any]]]:
-    keep, skipped = [], []
-    for i, o in enumerate(observations):
-        if labels is not None and o.label not in labels:
-            continue  # other classes are simply not this tracker's business
-        if o.score < min_score:
-            skipped.append({"detection_index": o.detection_index, "reason": f"score {o.score:.3f} < {min_score}"})
-            continue
-        keep.append(i)
-    return keep, skipped
-
-
 class InrTracker:
     """The paper's tracker. ``step`` once per frame, in time order."""
 
     def __init__(self, config: TrackerConfig | str = DEFAULT_PRESET):
-        self.config = preset(config) if isinstance(config, str) else config
-        if self.config.ema not in ("fixed", "running"):
-            raise ValueError(f"tracker config: ema must be 'fixed' or 'running', got {self.config.ema!r}")
-        if self.config.output_box not in ("state", "observation"):
-            raise ValueError(f"tracker config: output_box must be 'state' or 'observation', got {self.config.output_box!r}")
-        rl = self.config.report_lost
-        if not isinstance(rl, int) or isinstance(rl, bool) or rl < 0:
-            raise ValueError(f"tracker config: report_lost must be an integer >= 0, got {rl!r}")
-        for name in ("min_score", "fit_min_score", "accept"):
-            v = getattr(self.config, name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v):
-                raise ValueError(f"tracker config: {name} must be a finite number, got {v!r}")
-        if self.config.latent_norm not in ("running", "none"):
-            raise ValueError(f"tracker config: latent_norm must be 'running' or 'none', got {self.config.latent_norm!r}")
+        self.config = preset(config) if isinstance(config, str) else config  # TrackerConfig checks itself
         self.latent_mean = RunningMean()
         self.tracks: list[Track] = []
         self.next_id = 1

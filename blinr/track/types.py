@@ -1,4 +1,5 @@
-"""Tracker input: one :class:`Observation` per detection (or per fitted object) of a frame.
+"""Tracker input and output: one :class:`Observation` per detection (or per fitted object) of a frame;
+per frame a :class:`StepResult` of :class:`TrackOutput` (what both trackers report).
 
 The INR pipeline turns fit results into observations (refined box + ``[w_S, w_T]`` embedding);
 AB3DMOT takes raw detections (no embedding). Boxes are BOX7 in the world frame
@@ -7,7 +8,9 @@ AB3DMOT takes raw detections (no embedding). Boxes are BOX7 in the world frame
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -45,3 +48,64 @@ class Observation:
             if self.embedding.size == 0 or not np.isfinite(self.embedding).all():
                 raise ValueError(f"{where}: embedding must be a non-empty finite 1-D vector")
         self.detection_index = int(self.detection_index)
+
+
+@dataclass
+class TrackOutput:
+    """A track's status after a frame (what the run folder's ``tracks`` records hold)."""
+
+    track_id: int
+    box: np.ndarray
+    score: float
+    label: str
+    state: str
+    age: int
+    hits: int
+    lost_count: int
+    reported: bool
+    detection_index: int | None
+    affinity: dict[str, float | None] | None
+    velocity: np.ndarray | None = None
+    removed_reason: str | None = None
+
+    def to_record(self) -> dict[str, Any]:
+        rec = {
+            "track_id": self.track_id,
+            "box": [float(v) for v in self.box],
+            "score": float(self.score),
+            "label": self.label,
+            "state": self.state,
+            "age": self.age,
+            "hits": self.hits,
+            "lost_count": self.lost_count,
+            "reported": bool(self.reported),
+            "detection_index": self.detection_index,
+            "affinity": self.affinity,
+        }
+        if self.removed_reason:
+            rec["removed_reason"] = self.removed_reason
+        return rec
+
+
+@dataclass
+class StepResult:
+    tracks: list[TrackOutput]
+    skipped: list[dict[str, Any]]
+
+    @property
+    def reported(self) -> list[TrackOutput]:
+        return [t for t in self.tracks if t.reported]
+
+
+def filter_observations(
+    observations: Sequence[Observation], labels: tuple[str, ...] | None, min_score: float
+) -> tuple[list[int], list[dict[str, Any]]]:
+    keep, skipped = [], []
+    for i, o in enumerate(observations):
+        if labels is not None and o.label not in labels:
+            continue  # other classes are simply not this tracker's business
+        if o.score < min_score:
+            skipped.append({"detection_index": o.detection_index, "reason": f"score {o.score:.3f} < {min_score}"})
+            continue
+        keep.append(i)
+    return keep, skipped
