@@ -328,3 +328,38 @@ def test_tracker_config_checks_itself(field, value):
 
     with pytest.raises(ValueError, match=f"TrackerConfig.{field}"):
         preset("paper", **{field: value})
+
+
+@pytest.mark.parametrize("model", ["ab3dmot", "reference", "paper"])
+def test_box_kalman_equals_a_hand_built_filterpy_filter(model):
+    """BoxKalman is filterpy's KalmanFilter with the model's matrices and layout, exactly (1e-12), while no heading
+    fix is needed (the fix itself: test_kalman_constant_velocity_and_orientation_correction)."""
+    from filterpy.kalman import KalmanFilter
+
+    from blinr.track.kalman import MODELS
+
+    m = MODELS[model]
+    box = np.array([10.0, 2.0, 0.5, 4.5, 1.9, 1.6, 0.3])
+    ours = BoxKalman(box, model)
+    paper = model == "paper"
+    nx, nz = (11, 5) if paper else (10, 7)
+    ref = KalmanFilter(dim_x=nx, dim_z=nz)
+    ref.F = np.eye(nx)
+    ref.F[0, nx - 3] = ref.F[1, nx - 2] = ref.F[2, nx - 1] = 1.0
+    ref.H = np.eye(nz, nx)
+    ref.P, ref.Q, ref.R = np.diag(m.p0), np.diag(m.q), np.diag(m.r)
+
+    def state(b):  # the layouts as printed: AB3DMOT [x y z theta l w h], the paper [x y z s psi w h l]
+        return np.array([*b[:3], max(b[3:6]), b[6], b[4], b[5], b[3]]) if paper else np.array([*b[:3], b[6], *b[3:6]])
+
+    ref.x = np.zeros((nx, 1))
+    ref.x[: nx - 3, 0] = state(box)
+    rng = np.random.default_rng(1)
+    for k in range(25):
+        ours.predict()
+        ref.predict()
+        b = box + np.array([0.8 * k, 0.1 * k, 0, 0, 0, 0, 0]) + rng.normal(0, 0.05, 7)  # heading moves < 0.3 rad: no flip
+        ours.update(b)
+        ref.update(state(b)[:nz])
+        np.testing.assert_allclose(ours.kf.x, ref.x, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(ours.kf.P, ref.P, rtol=0, atol=1e-12)

@@ -18,11 +18,56 @@ unwrapped next to the prediction so that the innovation is the small angle betwe
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from blinr.frames import wrap_angle
+
+
+def _box7_state(b: np.ndarray) -> np.ndarray:
+    return np.array([b[0], b[1], b[2], b[6], b[3], b[4], b[5]])
+
+
+def _box7_box(x: np.ndarray, size: np.ndarray) -> np.ndarray:
+    return np.array([x[0], x[1], x[2], max(x[4], 1e-3), max(x[5], 1e-3), max(x[6], 1e-3), wrap_angle(x[3])])
+
+
+def _paper_state(b: np.ndarray) -> np.ndarray:
+    return np.array([b[0], b[1], b[2], max(b[3], b[4], b[5]), b[6], b[4], b[5], b[3]])
+
+
+def _paper_obs(b: np.ndarray) -> np.ndarray:
+    return np.array([b[0], b[1], b[2], max(b[3], b[4], b[5]), b[6]])
+
+
+def _paper_box(x: np.ndarray, size: np.ndarray) -> np.ndarray:
+    l, w, h = size * (max(x[3], 1e-3) / max(size.max(), 1e-6))
+    return np.array([x[0], x[1], x[2], l, w, h, wrap_angle(x[4])])
+
+
+@dataclass(frozen=True)
+class StateLayout:
+    """How a model's state and observation vectors hold a BOX7: their sizes, where the heading is (the same index
+    in both), and the maps box -> state (without the 3 velocities), box -> observation and (state, last observed
+    size l, w, h) -> box. ``size_from_observation``: the size is copied from each matched box (the paper's state
+    holds only s = max(w, h, l))."""
+
+    name: str
+    dim_x: int
+    dim_z: int
+    yaw: int
+    state_from_box: Callable[[np.ndarray], np.ndarray]
+    obs_from_box: Callable[[np.ndarray], np.ndarray]
+    box_from_state: Callable[[np.ndarray, np.ndarray], np.ndarray]
+    size_from_observation: bool = False
+
+
+BOX7_LAYOUT = StateLayout("box7", dim_x=10, dim_z=7, yaw=3, state_from_box=_box7_state, obs_from_box=_box7_state,
+                          box_from_state=_box7_box)
+PAPER_LAYOUT = StateLayout("paper", dim_x=11, dim_z=5, yaw=4, state_from_box=_paper_state, obs_from_box=_paper_obs,
+                           box_from_state=_paper_box, size_from_observation=True)
 
 
 @dataclass(frozen=True)
@@ -31,6 +76,7 @@ class KalmanModel:
     p0: tuple[float, ...]  # initial state covariance diagonal
     q: tuple[float, ...]  # process noise diagonal
     r: tuple[float, ...]  # measurement noise diagonal
+    layout: StateLayout = BOX7_LAYOUT
 
 
 AB3DMOT = KalmanModel("ab3dmot", p0=(10.0,) * 7 + (1e4,) * 3, q=(1.0,) * 7 + (0.01,) * 3, r=(1.0,) * 7)
@@ -39,72 +85,52 @@ REFERENCE = KalmanModel(
     "reference", p0=(10.0,) * 7 + (1e6,) * 3, q=(1.0,) * 7 + (0.5,) * 3, r=(1e5, 1e5, 1e5, 1e3, 10.0, 10.0, 10.0)
 )
 # the paper gives no noise values: AB3DMOT's, arranged for its 11-d state / 5-d observation
-PAPER = KalmanModel("paper", p0=(10.0,) * 8 + (1e4,) * 3, q=(1.0,) * 8 + (0.01,) * 3, r=(1.0,) * 5)
+PAPER = KalmanModel("paper", p0=(10.0,) * 8 + (1e4,) * 3, q=(1.0,) * 8 + (0.01,) * 3, r=(1.0,) * 5, layout=PAPER_LAYOUT)
 MODELS = {m.name: m for m in (AB3DMOT, REFERENCE, PAPER)}
 
 
 class BoxKalman:
-    """A Kalman track filter over one of the models above; ``box`` is always a BOX7."""
+    """A constant-velocity Kalman track filter (filterpy) over one of the models above; ``box`` is always a
+    BOX7. The model's :class:`StateLayout` says how its vectors hold the box: this class does not branch on it."""
 
     def __init__(self, box: np.ndarray, model: KalmanModel | str = "ab3dmot"):
         from filterpy.kalman import KalmanFilter
 
         self.model = MODELS[model] if isinstance(model, str) else model
-        self.paper = self.model.name == "paper"
-        dim_x = 11 if self.paper else 10
-        dim_z = 5 if self.paper else 7
-        kf = KalmanFilter(dim_x=dim_x, dim_z=dim_z)
-        f = np.eye(dim_x)
-        f[0, dim_x - 3] = f[1, dim_x - 2] = f[2, dim_x - 1] = 1.0
+        lay = self.layout = self.model.layout
+        kf = KalmanFilter(dim_x=lay.dim_x, dim_z=lay.dim_z)
+        f = np.eye(lay.dim_x)
+        f[0, lay.dim_x - 3] = f[1, lay.dim_x - 2] = f[2, lay.dim_x - 1] = 1.0  # position += velocity (per frame)
         kf.F = f
-        kf.H = np.eye(dim_z, dim_x)
+        kf.H = np.eye(lay.dim_z, lay.dim_x)
         kf.P = np.diag(self.model.p0).astype(float)
         kf.Q = np.diag(self.model.q).astype(float)
         kf.R = np.diag(self.model.r).astype(float)
         self.kf = kf
-        self._size = np.asarray(box[3:6], dtype=float).copy()  # l, w, h (paper model)
+        box = np.asarray(box, dtype=float)
+        self._size = box[3:6].copy()  # l, w, h of the last matched box (used by size_from_observation layouts)
         kf.x[:, 0] = 0.0
-        kf.x[: dim_x - 3, 0] = self._state_from_box(np.asarray(box, dtype=float))
-
-    # layout helpers ---------------------------------------------------------------
-    @property
-    def _yaw_index(self) -> int:
-        return 4 if self.paper else 3
-
-    def _state_from_box(self, b: np.ndarray) -> np.ndarray:
-        if self.paper:
-            return np.array([b[0], b[1], b[2], max(b[3], b[4], b[5]), b[6], b[4], b[5], b[3]])
-        return np.array([b[0], b[1], b[2], b[6], b[3], b[4], b[5]])
-
-    def _obs_from_box(self, b: np.ndarray) -> np.ndarray:
-        if self.paper:
-            return np.array([b[0], b[1], b[2], max(b[3], b[4], b[5]), b[6]])
-        return np.array([b[0], b[1], b[2], b[6], b[3], b[4], b[5]])
+        kf.x[: lay.dim_x - 3, 0] = lay.state_from_box(box)
 
     @property
     def box(self) -> np.ndarray:
-        x = self.kf.x[:, 0]
-        if self.paper:
-            l, w, h = self._size * (max(x[3], 1e-3) / max(self._size.max(), 1e-6))
-            return np.array([x[0], x[1], x[2], l, w, h, wrap_angle(x[4])])
-        return np.array([x[0], x[1], x[2], max(x[4], 1e-3), max(x[5], 1e-3), max(x[6], 1e-3), wrap_angle(x[3])])
+        return self.layout.box_from_state(self.kf.x[:, 0], self._size)
 
     @property
     def velocity(self) -> np.ndarray:
         """(vx, vy, vz) in metres per frame."""
         return self.kf.x[-3:, 0].copy()
 
-    # filtering --------------------------------------------------------------------
     def predict(self) -> np.ndarray:
         self.kf.predict()
-        k = self._yaw_index
+        k = self.layout.yaw
         self.kf.x[k, 0] = wrap_angle(self.kf.x[k, 0])
         return self.box
 
     def update(self, box: np.ndarray) -> np.ndarray:
         box = np.asarray(box, dtype=float)
-        z = self._obs_from_box(box)
-        k = self._yaw_index  # the observation holds yaw at the state's index (both layouts start alike)
+        z = self.layout.obs_from_box(box)
+        k = self.layout.yaw
         pred = wrap_angle(self.kf.x[k, 0])
         diff = wrap_angle(z[k] - pred)
         if abs(diff) > math.pi / 2:  # orientation correction: turn the prediction around
@@ -114,6 +140,6 @@ class BoxKalman:
         z[k] = pred + diff
         self.kf.update(z)
         self.kf.x[k, 0] = wrap_angle(self.kf.x[k, 0])
-        if self.paper:
+        if self.layout.size_from_observation:
             self._size = box[3:6].copy()
         return self.box
