@@ -175,24 +175,49 @@ class InrTracker:
         track.embedding = (1.0 - beta) * track.embedding + beta * emb
 
     def step(self, observations: Sequence[Observation], cameras: Sequence[Camera] | None = None) -> StepResult:
-        cfg = self.config
+        """One frame: keep the observations to track, predict every track, associate (affinity + Hungarian),
+        update the matched tracks, age the others, start tracks from the rest, drop those no camera sees,
+        report."""
         self.frame_count += 1
+        obs, skipped = self._observations_to_track(observations, cameras)
+        self._predict()
+        aff, matches = self._associate(obs)
+        self._update_matched(obs, aff, matches)
+        matched_obs = {c for _, c in matches}
+        self._age_unmatched({r for r, _ in matches})
+        self._start_tracks([o for c, o in enumerate(obs) if c not in matched_obs])
+        if cameras:
+            self._remove_unseen(cameras)
+        outputs = [self._output(t) for t in self.tracks]
+        self.tracks = [t for t in self.tracks if t.state != "removed"]
+        return StepResult(tracks=outputs, skipped=skipped)
+
+    def _observations_to_track(self, observations: Sequence[Observation], cameras: Sequence[Camera] | None
+                               ) -> tuple[list[Observation], list[dict[str, Any]]]:
+        """The observations of the tracker's classes and scores that some camera sees, and why the others are not."""
+        cfg = self.config
         keep, skipped = filter_observations(observations, cfg.labels, cfg.min_score)
         obs = [observations[i] for i in keep]
-        if cameras:
-            inside = []
-            for o in obs:
-                _, margin = best_camera(o.box[:3], cameras, cfg.fov_tolerance_deg)
-                if margin < 0:
-                    skipped.append({"detection_index": o.detection_index, "reason": OUTSIDE_VIEW})
-                else:
-                    inside.append(o)
-            obs = inside
+        if not cameras:
+            return obs, skipped
+        inside = []
+        for o in obs:
+            _, margin = best_camera(o.box[:3], cameras, cfg.fov_tolerance_deg)
+            if margin < 0:
+                skipped.append({"detection_index": o.detection_index, "reason": OUTSIDE_VIEW})
+            else:
+                inside.append(o)
+        return inside, skipped
 
+    def _predict(self) -> None:
         for t in self.tracks:
             t.kf.predict()
             t.last_box = None
             t.age += 1
+
+    def _associate(self, obs: Sequence[Observation]) -> tuple[Affinity, list[tuple[int, int]]]:
+        """Affinity of every (track, observation) pair (latents centred on their running mean) and the matches."""
+        cfg = self.config
         pred = np.array([t.kf.box for t in self.tracks]).reshape(-1, 7)
         ob = np.array([o.box for o in obs]).reshape(-1, 7)
         track_emb = [t.embedding for t in self.tracks]
@@ -201,14 +226,13 @@ class InrTracker:
             self.latent_mean.add(obs_emb)
             track_emb, obs_emb = self.latent_mean.centre(track_emb), self.latent_mean.centre(obs_emb)
         aff: Affinity = affinity(pred, track_emb, ob, obs_emb, cfg.weights)
-        matches = _match(aff.total, aff.valid, cfg.accept)
-        matched_t = {r for r, _ in matches}
-        matched_o = {c for _, c in matches}
+        return aff, _match(aff.total, aff.valid, cfg.accept)
 
+    def _update_matched(self, obs: Sequence[Observation], aff: Affinity, matches: list[tuple[int, int]]) -> None:
         for r, c in matches:
             t, o = self.tracks[r], obs[c]
             t.kf.update(o.box)
-            if cfg.output_box == "observation":
+            if self.config.output_box == "observation":
                 t.last_box = o.box.copy()
             t.hits += 1
             t.n_obs += 1
@@ -226,18 +250,20 @@ class InrTracker:
             }
             self._ema(t, o.embedding)
 
+    def _age_unmatched(self, matched: set[int]) -> None:
+        """Unmatched tracks are lost; one lost for more than ``n_life`` frames is removed."""
         for r, t in enumerate(self.tracks):
-            if r not in matched_t:
+            if r not in matched:
                 t.lost_count += 1
                 t.state = "lost"
                 t.detection_index = None
                 t.affinity = None
-                if t.lost_count > cfg.n_life:
+                if t.lost_count > self.config.n_life:
                     t.state, t.removed_reason = "removed", "lost_too_long"
 
-        for c, o in enumerate(obs):
-            if c in matched_o:
-                continue
+    def _start_tracks(self, unmatched: Sequence[Observation]) -> None:
+        cfg = self.config
+        for o in unmatched:
             t = Track(
                 track_id=self.next_id,
                 kf=BoxKalman(o.box, cfg.kalman),
@@ -252,33 +278,20 @@ class InrTracker:
             self.next_id += 1
             self.tracks.append(t)
 
-        if cameras:
-            for t in self.tracks:
-                if t.state == "removed":
-                    continue
-                cam, margin = best_camera(t.box[:3], cameras, cfg.fov_tolerance_deg)
-                if margin < 0:
-                    t.state, t.removed_reason = "removed", "outside_cameras"
-                elif t.state == "lost":
-                    t.camera = cam
+    def _remove_unseen(self, cameras: Sequence[Camera]) -> None:
+        """A track whose centre no camera sees (widened field of view) is removed; a lost one takes the camera
+        with the largest margin."""
+        for t in self.tracks:
+            if t.state == "removed":
+                continue
+            cam, margin = best_camera(t.box[:3], cameras, self.config.fov_tolerance_deg)
+            if margin < 0:
+                t.state, t.removed_reason = "removed", "outside_cameras"
+            elif t.state == "lost":
+                t.camera = cam
 
-        outputs = [
-            TrackOutput(
-                track_id=t.track_id,
-                box=t.box.copy(),
-                score=t.score,
-                label=t.label,
-                state=t.state,
-                age=t.age,
-                hits=t.hits,
-                lost_count=t.lost_count,
-                reported=t.state in ("tracked", "new") or (t.state == "lost" and t.lost_count <= cfg.report_lost),
-                detection_index=t.detection_index,
-                affinity=t.affinity,
-                velocity=t.kf.velocity,
-                removed_reason=t.removed_reason,
-            )
-            for t in self.tracks
-        ]
-        self.tracks = [t for t in self.tracks if t.state != "removed"]
-        return StepResult(tracks=outputs, skipped=skipped)
+    def _output(self, t: Track) -> TrackOutput:
+        reported = t.state in ("tracked", "new") or (t.state == "lost" and t.lost_count <= self.config.report_lost)
+        return TrackOutput(track_id=t.track_id, box=t.box.copy(), score=t.score, label=t.label, state=t.state, age=t.age,
+                           hits=t.hits, lost_count=t.lost_count, reported=reported, detection_index=t.detection_index,
+                           affinity=t.affinity, velocity=t.kf.velocity, removed_reason=t.removed_reason)
