@@ -10,7 +10,6 @@ the same. The fields that are wall-clock times: ``run.json``'s ``created`` and `
 
 from __future__ import annotations
 
-import fnmatch
 import json
 import os
 import subprocess
@@ -19,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from runfolder_files import run_folder_files
 
 N_FRAMES = 6
-TIME_FIELDS = {"run.json": ("created",), "timing/*.json": ("fit_s", "track_s")}  # file pattern -> wall-clock time keys
 # 1 vs 2 threads: float32 reductions split differently; the fits amplify last-bit differences over their steps
 # (measured on 2 Xeon cores: fitted boxes 0.043, latents 0.90, tracked boxes 0.040 apart at most; ids the same)
 BOX_TOL = 0.1  # metres (and radians for yaw)
@@ -54,24 +53,8 @@ def track(sequence_dir, tmp_path_factory):
     return run
 
 
-def _files(folder: Path) -> dict[str, bytes]:
-    """relative path -> bytes of every file of a run folder; the TIME_FIELDS of JSON files dropped."""
-    out = {}
-    for p in sorted(folder.rglob("*")):
-        if not p.is_file():
-            continue
-        rel = p.relative_to(folder).as_posix()
-        drop = [k for pattern, keys in TIME_FIELDS.items() if fnmatch.fnmatch(rel, pattern) for k in keys]
-        if drop:
-            doc = json.loads(p.read_text())
-            out[rel] = json.dumps({k: v for k, v in doc.items() if k not in drop}, sort_keys=True).encode()
-        else:
-            out[rel] = p.read_bytes()
-    return out
-
-
 def test_the_same_command_twice_gives_byte_identical_run_folders(track):
-    a, b = _files(track("a", 2)), _files(track("b", 2))
+    a, b = run_folder_files(track("a", 2)), run_folder_files(track("b", 2))
     assert {"run.json", "tracking_results.json", *(f"frames/{i:06d}.json" for i in range(N_FRAMES))} <= set(a)
     assert any(k.startswith("patches/") for k in a)
     assert sorted(a) == sorted(b)

@@ -12,7 +12,6 @@ Every command runs in its own working directory with the same relative ``--out``
 
 from __future__ import annotations
 
-import fnmatch
 import json
 import random
 import shutil
@@ -26,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from runfolder_files import run_folder_files
 
 pytestmark = pytest.mark.slow
 
@@ -96,24 +96,6 @@ def _kill_times(window: tuple[float, float], seed: int, n: int = KILLS) -> list[
 
 
 # fields of a run folder that are wall-clock times (file pattern -> top-level keys), the only ones not compared
-TIME_FIELDS = {"run.json": ("created",), "timing/*.json": ("fit_s", "track_s")}
-
-
-def _files(folder: Path) -> dict[str, bytes]:
-    """Every file under ``folder`` (relative path -> bytes) except hidden temp files of interrupted atomic writes;
-    JSON files matching a TIME_FIELDS pattern lose those keys and are compared parsed."""
-    out = {}
-    for p in sorted(folder.rglob("*")):
-        rel = p.relative_to(folder).as_posix()
-        if not p.is_file() or p.name.startswith("."):
-            continue
-        drop = [k for pattern, keys in TIME_FIELDS.items() if fnmatch.fnmatch(rel, pattern) for k in keys]
-        if drop:
-            doc = json.loads(p.read_text())
-            out[rel] = json.dumps({k: v for k, v in doc.items() if k not in drop}, sort_keys=True).encode()
-        else:
-            out[rel] = p.read_bytes()
-    return out
 
 
 def _assert_same(ref: dict[str, bytes], got: dict[str, bytes], what: str) -> None:
@@ -154,7 +136,7 @@ def test_track_sequence_inr_resumes_byte_identical(sequence_dir, tmp_path):
     cmd = [*BLINR, "track", "sequence", "--path", str(sequence_dir), "--method", "inr", "--out", "run"]
     records = lambda cwd: _frame_records(cwd / "run")  # noqa: E731
     ref = _run(cmd, tmp_path / "ref", records)
-    want = _files(tmp_path / "ref" / "run")
+    want = run_folder_files(tmp_path / "ref" / "run")
     assert "tracking_results.json" in want and sum(k.startswith("frames/") for k in want) == N_FRAMES
     window = _window(ref, lambda n: n >= 1, lambda n: n >= N_FRAMES)
     kills = []
@@ -167,7 +149,7 @@ def test_track_sequence_inr_resumes_byte_identical(sequence_dir, tmp_path):
         kills.append({"at": at, "after": after, "state": "finished" if got.rc == 0 else f"{n} of {N_FRAMES} frame records",
                       "mid_run": got.rc is None and 1 <= n < N_FRAMES})
         _run(cmd, cwd, records)  # resume (a finished run: recomputes nothing, rewrites the same results)
-        _assert_same(want, _files(cwd / "run"), f"kill {k} at {at:.2f} s ({n} records, results {done})")
+        _assert_same(want, run_folder_files(cwd / "run"), f"kill {k} at {at:.2f} s ({n} records, results {done})")
         shutil.rmtree(cwd)
     _report("track sequence --method inr", ref, window, kills, t0)
 
@@ -259,7 +241,7 @@ def test_demo_resumes_to_the_same_metrics_and_run_folders(tmp_path):
         d = cwd / "D"
         files = {}
         for sub in ("ab3dmot", "inr", "images"):
-            files.update({f"{sub}/{k}": v for k, v in _files(d / sub).items()})
+            files.update({f"{sub}/{k}": v for k, v in run_folder_files(d / sub).items()})
         for name in ("metrics.json", "detections.json", "demo.json"):
             files[name] = (d / name).read_bytes()
         summary = json.loads((d / "summary.json").read_text())
