@@ -46,6 +46,19 @@ class Camera:
         return np.linalg.inv(self.T_world_to_cam)
 
 
+_AS_GIVEN = object()
+
+
+def camera_record(cam: Camera, image_path: str | None | object = _AS_GIVEN) -> dict:
+    """The JSON record of a camera, the one layout of run folders, sequence folders and ``blinr synth``: ``name``,
+    ``K`` (OpenCV, 3x3), ``T_world_to_cam`` (4x4), ``width``, ``height``, ``image_path`` (the camera's own, as a
+    string, unless one is given: e.g. relative to the folder that holds the record)."""
+    if image_path is _AS_GIVEN:
+        image_path = None if cam.image_path is None else str(cam.image_path)
+    return {"name": cam.name, "K": np.asarray(cam.K).tolist(), "T_world_to_cam": np.asarray(cam.T_world_to_cam).tolist(),
+            "width": int(cam.width), "height": int(cam.height), "image_path": image_path}
+
+
 @dataclass
 class SceneObject:
     """One object: its BOX7 box in the world (centre, l, w, h, yaw), the scale ``scale`` that

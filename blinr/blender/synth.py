@@ -299,7 +299,7 @@ def render_sequence(
     from blinr.blender.scene import build_scene
     from blinr.blender.util import reset_blender
     from blinr.io import atomic_write_json, check_new_output
-    from blinr.scene import Camera, Scene, SceneObject
+    from blinr.scene import Camera, Scene, SceneObject, camera_record
 
     if frames < 1:
         raise BlenderInputError(f"--frames must be >= 1, got {frames}")
@@ -343,15 +343,7 @@ def render_sequence(
         (out / mask_rel).parent.mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(out / img_rel), r.srgb8()[:, :, ::-1])
         cv2.imwrite(str(out / mask_rel), rm.object_index.astype(np.uint16))
-        cam_rec = {
-            "name": cam.name,
-            "K": cam.K.tolist(),
-            "T_world_to_cam": cam.T_world_to_cam.tolist(),
-            "width": width,
-            "height": height,
-            "image_path": img_rel,
-            "mask_path": mask_rel,
-        }
+        cam_rec = {**camera_record(cam, img_rel), "width": width, "height": height, "mask_path": mask_rel}
         if depth:
             dep_rel = f"depth/{cam.name}/{s.frame_index:06d}.npy"
             (out / dep_rel).parent.mkdir(parents=True, exist_ok=True)
@@ -422,18 +414,16 @@ def render_sequence(
         "frames": doc_frames,
         "seconds": time.perf_counter() - t_start,
     }
-    path = atomic_write_json(out / "sequence.json", doc, indent=1)
     if detections:  # simulated monocular detections, seeded by the sequence seed, so `blinr track sequence` runs as is
-        from blinr.blender.synth_format import read_sequence
+        from blinr.datasets.sequence import sequence_from_doc
+        from blinr.datasets.types import detection_record
         from blinr.detections.simulate import simulate_detections
 
-        dets = simulate_detections(read_sequence(out), seed=seed)
+        dets = simulate_detections(sequence_from_doc(doc, out / "sequence.json")[0], seed=seed)
         for f, ds in zip(doc_frames, dets, strict=True):
-            f["detections"] = [{"box": [float(v) for v in d.box], "score": float(d.score), "label": d.label,
-                                **({"camera": d.camera} if getattr(d, "camera", None) else {})} for d in ds]
+            f["detections"] = [detection_record(d) for d in ds]
         doc["detections"] = "blinr.detections.simulate (default config), seed = sequence seed"
-        path = atomic_write_json(out / "sequence.json", doc, indent=1)
-    return path
+    return atomic_write_json(out / "sequence.json", doc, indent=1)  # written once, when complete
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:

@@ -23,9 +23,9 @@ from typing import Any
 import numpy as np
 
 from blinr.datasets.jsonfile import read_json
-from blinr.datasets.types import Annotation, Detection, Frame, Sequence
+from blinr.datasets.types import Annotation, Detection, Frame, Sequence, detection_record
 from blinr.io import atomic_write_json, check_new_output
-from blinr.scene import Camera
+from blinr.scene import Camera, camera_record
 
 FORMAT = "blinr-sequence"
 FORMAT_VERSION = 1
@@ -89,8 +89,15 @@ def read_sequence(folder: str | os.PathLike) -> tuple[Sequence, list[list[Detect
     """Read a sequence folder; returns the sequence and its detections (None if it has none)."""
     folder = Path(folder)
     path = folder / "sequence.json" if folder.is_dir() or not folder.suffix else folder
-    folder = path.parent
     doc = read_json(path, "sequence file (sequence.json of a blinr sequence folder)", SequenceFormatError)
+    return sequence_from_doc(doc, path)
+
+
+def sequence_from_doc(doc: Any, path: Path) -> tuple[Sequence, list[list[Detection]] | None]:
+    """The sequence (and detections) of a parsed ``sequence.json`` document; ``path`` is where it is (or will be)
+    written: image paths are relative to its folder, and errors name it."""
+    path = Path(path)
+    folder = path.parent
     if not isinstance(doc, dict) or doc.get("format") not in ACCEPTED_FORMATS:
         got = doc.get("format") if isinstance(doc, dict) else None
         raise SequenceFormatError(f"{path}: field 'format' must be one of {ACCEPTED_FORMATS}, got {got!r}")
@@ -205,17 +212,7 @@ def write_sequence(
             "timestamp": f.timestamp,
             "token": f.token,
             "T_ego_to_world": np.asarray(f.T_ego_to_world).tolist(),
-            "cameras": [
-                {
-                    "name": c.name,
-                    "K": c.K.tolist(),
-                    "T_world_to_cam": c.T_world_to_cam.tolist(),
-                    "width": c.width,
-                    "height": c.height,
-                    "image_path": _rel(c.image_path, folder),
-                }
-                for c in f.cameras
-            ],
+            "cameras": [camera_record(c, _rel(c.image_path, folder)) for c in f.cameras],
             "annotations": [
                 {
                     "box": [float(v) for v in a.box],
@@ -229,15 +226,7 @@ def write_sequence(
             ],
         }
         if detections is not None:
-            rec["detections"] = [
-                {
-                    "box": [float(v) for v in d.box],
-                    "score": float(d.score),
-                    "label": d.label,
-                    **({"camera": d.camera} if d.camera else {}),
-                }
-                for d in detections[i]
-            ]
+            rec["detections"] = [detection_record(d) for d in detections[i]]
         frames.append(rec)
     doc = {"format": FORMAT, "format_version": FORMAT_VERSION, "name": sequence.name, **(extra or {}), "frames": frames}
     return atomic_write_json(folder / "sequence.json", doc, indent=1)

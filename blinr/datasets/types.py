@@ -4,6 +4,7 @@ detections). Boxes are BOX7 in the world frame (:mod:`blinr.frames`)."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -38,6 +39,15 @@ class Detection:
     label: str
     velocity: np.ndarray | None = None
     camera: str | None = None
+
+
+def detection_record(d: Detection) -> dict[str, Any]:
+    """The JSON record of a detection (run folders, sequence folders): ``box`` (BOX7), ``score``, ``label``,
+    ``camera`` when known."""
+    rec = {"box": [float(v) for v in d.box], "score": float(d.score), "label": d.label}
+    if d.camera:
+        rec["camera"] = d.camera
+    return rec
 
 
 @dataclass

@@ -21,11 +21,11 @@ from typing import Any
 
 import numpy as np
 
-from blinr.datasets.types import Detection, Frame
+from blinr.datasets.types import Detection, Frame, detection_record
 from blinr.datasets.types import Sequence as Seq
 from blinr.memory import release_freed_memory
 from blinr.run import CorruptFrameRecord, RunFolder
-from blinr.scene import Camera
+from blinr.scene import Camera, camera_record
 from blinr.track.ab3dmot import AB3DMOT_PRESETS, Ab3dmot
 from blinr.track.affinity import AffinityWeights, best_camera
 from blinr.track.tracker import DEFAULT_PRESET, OUTSIDE_VIEW, PRESETS, InrTracker, TrackOutput
@@ -78,24 +78,6 @@ def default_preset(method: str, dataset: str) -> str:
     if method == "inr":
         return DEFAULT_PRESET
     return "kitti" if dataset == "kitti" else "nuscenes"
-
-
-def camera_record(cam: Camera) -> dict[str, Any]:
-    return {
-        "name": cam.name,
-        "K": cam.K.tolist(),
-        "T_world_to_cam": cam.T_world_to_cam.tolist(),
-        "width": cam.width,
-        "height": cam.height,
-        "image_path": None if cam.image_path is None else str(cam.image_path),
-    }
-
-
-def detection_record(d: Detection) -> dict[str, Any]:
-    rec = {"box": [float(v) for v in d.box], "score": float(d.score), "label": d.label}
-    if d.camera is not None:
-        rec["camera"] = d.camera
-    return rec
 
 
 def observations_from_detections(dets: Sequence[Detection]) -> list[Observation]:
