@@ -6,6 +6,7 @@ without bpy for the bpy-free ones):
 - :mod:`blinr.blender.camera`     OpenCV K + T_world_to_cam -> Blender camera (the one conversion)
 - :mod:`blinr.blender.mesh`       TexturedMesh -> Blender mesh (numpy, UVs, packed texture)
 - :mod:`blinr.blender.scene`      the object-centric scene graph of a frame or a run
+- :mod:`blinr.blender.timeline`   the replay's decisions over time: poses, yaw unwrap, meshes shown, pass index, fps (bpy-free)
 - :mod:`blinr.blender.render`     Cycles reference renders: colour, object-index masks and depth as arrays
 - :mod:`blinr.blender.exr`        a numpy reader for the multilayer EXRs Blender writes (bpy-free)
 - :mod:`blinr.blender.runs`       run folders -> scenes, explanations, meshes from latents (bpy-free)

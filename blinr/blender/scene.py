@@ -24,7 +24,8 @@ import numpy as np
 
 from blinr.blender.camera import camera_settings, opencv_to_blender_camera
 from blinr.blender.mesh import flat_material, mesh_object_from_numpy, wireframe_box_object
-from blinr.scene import Scene, SceneObject
+from blinr.blender.timeline import object_key, replay_timeline
+from blinr.scene import Scene
 
 TRACK_COLORS = np.array(
     [[0.90, 0.10, 0.10], [0.10, 0.55, 0.95], [0.10, 0.80, 0.25], [0.95, 0.70, 0.05], [0.70, 0.20, 0.90],
@@ -49,10 +50,6 @@ class BuiltScene:
     meshes: dict = field(default_factory=dict)
     boxes: dict = field(default_factory=dict)
     frames: list[int] = field(default_factory=list)
-
-
-def _key(frame: Scene, obj: SceneObject):
-    return int(obj.track_id) if obj.track_id is not None else ("object", frame.frame_index, obj.object_id)
 
 
 def _child_collection(parent, name: str):
@@ -114,19 +111,18 @@ def set_active_camera(built: BuiltScene, frames, name: str):
 
 
 def _build(frames, scene, meshes, boxes, track_colors, camera, index_by, root_name) -> BuiltScene:
-    import bpy
 
-    animated = len(frames) > 1
+    tl = replay_timeline(frames, index_by)  # every decision over time, made bpy-free (blinr.blender.timeline)
+    animated = tl.animated
     clear_built(root_name)
     root = _child_collection(scene.collection, root_name)
     sub = (lambda n: n) if root_name == "blinr" else (lambda n: f"{root_name}.{n}")  # names are global in bpy.data
     cam_col = _child_collection(root, sub("cameras"))
-    out = BuiltScene(scene=scene, frames=[f.frame_index for f in frames])
+    out = BuiltScene(scene=scene, frames=tl.frames)
     scene.frame_start = frames[0].frame_index
     scene.frame_end = frames[-1].frame_index
     if animated:
-        fps = _fps([f.timestamp for f in frames], [f.frame_index for f in frames])
-        scene.render.fps = max(1, int(round(fps)))
+        scene.render.fps = tl.fps
     # cameras
     for f in frames:
         for cam in f.cameras:
@@ -142,71 +138,59 @@ def _build(frames, scene, meshes, boxes, track_colors, camera, index_by, root_na
                                          frame=f.frame_index if animated else None)
     if out.cameras:
         set_active_camera(out, frames, camera or next(iter(out.cameras)))
-    # objects: collect each key's observations over time
-    obs: dict = {}
-    for f in frames:
-        for o in f.objects:
-            obs.setdefault(_key(f, o), []).append((f.frame_index, o))
-    all_frames = [f.frame_index for f in frames]
-    for key, seq in obs.items():
-        tracked = not isinstance(key, tuple)
-        name = f"track_{key:04d}" if tracked else f"object_f{key[1]:06d}_{key[2]:03d}"
-        col = _child_collection(root, sub(name) if tracked else sub("objects"))
-        empty = bpy.data.objects.new(name, None)
-        empty.empty_display_type = "CUBE"
-        empty.empty_display_size = 0.5
-        col.objects.link(empty)
-        first = seq[0][1]
-        empty["blinr_track_id"] = int(key) if tracked else -1
-        empty["blinr_object_id"] = int(first.object_id)
-        empty["blinr_label"] = first.label
-        out.empties[key] = empty
-        yaws = np.unwrap([float(o.box[6]) for _, o in seq])
-        for (fi, o), yaw in zip(seq, yaws, strict=True):
-            empty.location = [float(v) for v in o.box[:3]]
-            empty.rotation_euler = (0.0, 0.0, float(yaw))
-            empty.scale = (float(o.scale),) * 3
-            if animated:
-                empty.keyframe_insert("location", frame=fi)
-                empty.keyframe_insert("rotation_euler", frame=fi)
-                empty.keyframe_insert("scale", frame=fi)
-        present = {fi for fi, _ in seq}
-        if index_by == "object" or (index_by == "auto" and not tracked):
-            pass_index = 1 + int(first.object_id)
-        else:
-            pass_index = 1 + int(key) if tracked else 1 + int(first.object_id)
-        color = track_color(key if tracked else first.object_id)
-        mat = flat_material(f"{name}_color", color, roughness=0.5) if (track_colors or boxes) else None
-        children = []
-        if meshes:
-            current = None
-            shown: dict[int, object] = {}
-            for fi, o in seq:
-                if o.mesh is not None:
-                    current = mesh_object_from_numpy(o.mesh, f"{name}_mesh_f{fi:06d}", collection=col, parent=empty,
-                                                     pass_index=pass_index)
-                    if track_colors:
-                        current.data.materials.clear()
-                        current.data.materials.append(mat)
-                    children.append(current)
-                    out.meshes.setdefault(key, []).append(current)
-                if current is not None:
-                    shown[fi] = current
-            if animated:
-                for ch in children:
-                    for fi in all_frames:
-                        _set_visible(ch, shown.get(fi) is ch, fi)
-        if boxes:
-            s = float(first.scale)
-            box = wireframe_box_object(f"{name}_box", collection=col, parent=empty, thickness=0.06 / s, material=mat)
-            box.scale = tuple(float(v) / s for v in first.box[3:6])
-            box.pass_index = pass_index
-            out.boxes[key] = box
-            if animated:
-                for fi in all_frames:
-                    _set_visible(box, fi in present, fi)
+    objects_at = {(f.frame_index, object_key(f, o)): o for f in frames for o in f.objects}
+    for k in tl.keys:
+        _build_key(k, tl, root, sub, out, objects_at, meshes, boxes, track_colors)
     scene.frame_set(scene.frame_start)
     return out
+
+
+def _build_key(k, tl, root, sub, out: BuiltScene, objects_at: dict, meshes: bool, boxes: bool, track_colors: bool) -> None:
+    """One object key's empty (keyed poses), its meshes (each visible while the timeline shows it) and box."""
+    import bpy
+
+    animated = tl.animated
+    col = _child_collection(root, sub(k.name) if k.tracked else sub("objects"))
+    empty = bpy.data.objects.new(k.name, None)
+    empty.empty_display_type = "CUBE"
+    empty.empty_display_size = 0.5
+    col.objects.link(empty)
+    empty["blinr_track_id"] = int(k.key) if k.tracked else -1
+    empty["blinr_object_id"] = int(k.first.object_id)
+    empty["blinr_label"] = k.first.label
+    out.empties[k.key] = empty
+    for fi, centre, yaw, scale in k.poses:
+        empty.location = [float(v) for v in centre]
+        empty.rotation_euler = (0.0, 0.0, yaw)
+        empty.scale = (scale,) * 3
+        if animated:
+            empty.keyframe_insert("location", frame=fi)
+            empty.keyframe_insert("rotation_euler", frame=fi)
+            empty.keyframe_insert("scale", frame=fi)
+    mat = flat_material(f"{k.name}_color", track_color(k.color_id), roughness=0.5) if (track_colors or boxes) else None
+    if meshes:
+        made = {}
+        for fi in k.mesh_frames:
+            ob = mesh_object_from_numpy(objects_at[(fi, k.key)].mesh, f"{k.name}_mesh_f{fi:06d}", collection=col, parent=empty,
+                                        pass_index=k.pass_index)
+            if track_colors:
+                ob.data.materials.clear()
+                ob.data.materials.append(mat)
+            made[fi] = ob
+            out.meshes.setdefault(k.key, []).append(ob)
+        if animated:
+            for mesh_frame, ob in made.items():
+                for fi in tl.frames:
+                    _set_visible(ob, k.shown.get(fi) == mesh_frame, fi)
+    if boxes:
+        s = float(k.first.scale)
+        box = wireframe_box_object(f"{k.name}_box", collection=col, parent=empty, thickness=0.06 / s, material=mat)
+        box.scale = tuple(float(v) / s for v in k.first.box[3:6])
+        box.pass_index = k.pass_index
+        out.boxes[k.key] = box
+        if animated:
+            for fi in tl.frames:
+                _set_visible(box, fi in k.present, fi)
 
 
 def clear_built(root_name: str = "blinr") -> None:
@@ -221,13 +205,6 @@ def clear_built(root_name: str = "blinr") -> None:
     for col in list(root.children_recursive):
         bpy.data.collections.remove(col)
     bpy.data.collections.remove(root)
-
-
-def _fps(timestamps, indices) -> float:
-    if len(timestamps) < 2:
-        return 10.0
-    dt = (timestamps[-1] - timestamps[0]) / max(1, indices[-1] - indices[0])
-    return 1.0 / dt if dt > 0 else 10.0
 
 
 def add_ground_plane(scene=None, size: float = 200.0, z: float = 0.0, color=(0.35, 0.35, 0.35, 1.0), name: str = "ground"):
