@@ -146,6 +146,7 @@ def _write_pages(root: Path, run_path: Path, records: Mapping[int, Mapping], tl,
     assets.mkdir(parents=True)
     (root / "frames").mkdir()
     last_fit: dict[int, tuple[int, Mapping]] = {}  # track id -> (frame, fit) of its last match
+    written: dict[tuple[int, int], dict[str, str | None]] = {}  # (frame, detection) -> asset names of its patches
     frames = tl.frames
     it = frames
     if progress:
@@ -169,8 +170,8 @@ def _write_pages(root: Path, run_path: Path, records: Mapping[int, Mapping], tl,
             stem = f"{f:06d}_d{int(det):03d}"
             strip = images.object_strip(fit, run_path)
             losses = [x.get("total") if isinstance(x, dict) else x for x in fit.get("losses") or []]
-            _patch(images._asset(run_path, fit.get("patch_render")), assets / f"render_{stem}.jpg")
-            _patch(images._asset(run_path, fit.get("patch_photo")), assets / f"photo_{stem}.jpg")
+            written[(f, det)] = {kind: _patch(images.asset_path(run_path, fit.get(f"patch_{kind}")),
+                                              assets / f"{kind}_{stem}.jpg") for kind in ("render", "photo")}
             caption = (f"{len(losses) - 1} steps, loss {losses[0]:.3f} -> {losses[-1]:.3f}" if len(losses) > 1 and
                        None not in (losses[0], losses[-1]) else "")
             objects.append({"detection": det, "track": track_of.get(det), "caption": caption, "loss_svg": images.loss_svg(losses),
@@ -183,10 +184,9 @@ def _write_pages(root: Path, run_path: Path, records: Mapping[int, Mapping], tl,
             row = {"track_id": tid, "state": t.get("state", "-"), "detection": det, "affinity": t.get("affinity"),
                    "reason": _track_reason(t, fit is not None),
                    "latent_distance": latent_distance(fit, prev[1]) if fit and prev else None}
-            if prev is not None and (assets / f"render_{prev[0]:06d}_d{int(prev[1]['detection_index']):03d}.jpg").is_file():
-                row["prev_render"] = f"../assets/render_{prev[0]:06d}_d{int(prev[1]['detection_index']):03d}.jpg"
-            if fit is not None and (assets / f"photo_{f:06d}_d{int(det):03d}.jpg").is_file():
-                row["photo"] = f"../assets/photo_{f:06d}_d{int(det):03d}.jpg"
+            prev_render = written[(prev[0], prev[1]["detection_index"])]["render"] if prev is not None else None
+            photo = written[(f, det)]["photo"] if fit is not None else None
+            row.update({k: f"../assets/{v}" for k, v in (("prev_render", prev_render), ("photo", photo)) if v})
             rows.append(row)
             if fit is not None and t.get("state") in ("tracked", "new"):
                 last_fit[tid] = (f, fit)

@@ -30,7 +30,8 @@ def _read_rgb(path: Path) -> np.ndarray | None:
     return None if img is None else np.ascontiguousarray(img[:, :, ::-1])
 
 
-def _asset(run_path: Path, rel: str | None) -> Path | None:
+def asset_path(run_path: Path, rel: str | None) -> Path | None:
+    """A path stored in a frame record: absolute as it is, else relative to the run folder."""
     if not rel:
         return None
     p = Path(rel)
@@ -49,7 +50,8 @@ def composite_fits(photo: np.ndarray, fits: Sequence[Mapping], run_path: Path) -
     out = photo.copy()
     h, w = out.shape[:2]
     for fit in fits:
-        render, mask, box = _asset(run_path, fit.get("patch_render")), _asset(run_path, fit.get("mask")), fit.get("patch_box")
+        render, mask, box = asset_path(run_path, fit.get("patch_render")), asset_path(run_path, fit.get("mask")), \
+            fit.get("patch_box")
         if render is None or mask is None or box is None:
             continue
         rgb, m = _read_rgb(render), cv2.imread(str(mask), cv2.IMREAD_GRAYSCALE) if mask.is_file() else None
@@ -156,19 +158,19 @@ def object_strip(fit: Mapping, run_path: Path, size: int = 96) -> np.ndarray | N
     """The photo patch, then the render at each recorded optimisation stage (``patch_stages`` with
     ``stage_labels``; runs without them: the final render), each ``size`` pixels, labelled below."""
     tiles: list[tuple[str, np.ndarray]] = []
-    photo = _asset(run_path, fit.get("patch_photo"))
+    photo = asset_path(run_path, fit.get("patch_photo"))
     img = _read_rgb(photo) if photo else None
     if img is None:
         return None
     tiles.append(("photo", img))
-    stages = _asset(run_path, fit.get("patch_stages"))
+    stages = asset_path(run_path, fit.get("patch_stages"))
     strip = _read_rgb(stages) if stages else None
     labels = list(fit.get("stage_labels") or [])
     if strip is not None and labels:
         w = strip.shape[1] // len(labels)
         tiles += [(lab, strip[:, k * w:(k + 1) * w]) for k, lab in enumerate(labels)]
     else:
-        final = _asset(run_path, fit.get("patch_render"))
+        final = asset_path(run_path, fit.get("patch_render"))
         rgb = _read_rgb(final) if final else None
         if rgb is not None:
             tiles.append(("final", rgb))
