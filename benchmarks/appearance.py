@@ -16,7 +16,9 @@ tied to the ground-truth car nearest its initial box (bird's-eye centre, <= 2.5 
   ``reid_auc_latent`` ([w_S, w_T] cosine after subtracting the mean of all fits, as the tracker
   compares them), ``reid_auc_texture`` (w_T alone), ``reid_auc_hist`` (4x4x4 RGB histogram of the photo
   under the fitted mask, Bhattacharyya coefficient), ``reid_auc_track`` (each car's EMA latent up to
-  keyframe k, weight 2 / (T + 1) as the ``paper`` tracker, against the fit at k + 1).
+  keyframe k, weight 2 / (T + 1) as the ``paper`` tracker, against the fit at k + 1),
+  ``reid_auc_photo_colour`` (minus the CIELAB distance of the photo's mean colours under the fitted
+  masks: what the one colour a fit reproduces could carry at best).
 - ``fit_ms_per_object``: fitting wall time per fitted object.
 - ``latent_calibration``: the latent distance (1 - centred cosine) binned, with the share of same-car
   pairs per bin; ``track_logistic``: (a, b) of p(same car) = sigmoid(a + b cos) fitted by maximum
@@ -48,8 +50,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import torch  # noqa: E402
+
 from blinr.commands.track import parse_settings  # noqa: E402
 from blinr.fit import FitConfig, fit_frame  # noqa: E402
+from blinr.fit.appearance import srgb_to_lab  # noqa: E402
 
 SHARED = Path(os.environ.get("BLINR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 DATA = SHARED / "nuscenes" / "scene-0916"
@@ -145,6 +150,7 @@ def pair_scores(rows: list[dict]) -> dict:
     emb = np.stack([np.concatenate([r["w_s"], r["w_t"]]) for r in tied])
     tex = np.stack([r["w_t"] for r in tied])
     emb_c, tex_c = emb - emb.mean(0), tex - tex.mean(0)
+    photo_lab = srgb_to_lab(torch.as_tensor(np.stack([r["photo"] for r in tied]), dtype=torch.float64)).numpy()
     by_frame: dict[int, list[int]] = {}
     for i, r in enumerate(tied):
         by_frame.setdefault(r["frame"], []).append(i)
@@ -159,7 +165,7 @@ def pair_scores(rows: list[dict]) -> dict:
             beta = 2.0 / (count[g] + 1.0)
             ema[g] = emb_c[i].copy() if g not in ema else (1 - beta) * ema[g] + beta * emb_c[i]
             ema_at[(g, f)] = ema[g].copy()
-    out = {k: ([], []) for k in ("latent", "texture", "hist", "track")}
+    out = {k: ([], []) for k in ("latent", "texture", "hist", "track", "photo_colour")}
     dist = ([], [])
     for f in sorted(by_frame):
         if f + 1 not in by_frame:
@@ -177,6 +183,7 @@ def pair_scores(rows: list[dict]) -> dict:
                 out["texture"][k].append(_cos(tex_c[i], tex_c[j]))
                 out["hist"][k].append(float(np.sqrt(a["hist"] * b["hist"]).sum()))
                 out["track"][k].append(_cos(ema_at[(a["gt"], f)], emb_c[j]))
+                out["photo_colour"][k].append(-float(np.linalg.norm(photo_lab[i] - photo_lab[j])))
     res = {f"reid_auc_{k}": auc(*v) for k, v in out.items()}
     res["pairs_same"], res["pairs_different"] = len(out["latent"][0]), len(out["latent"][1])
     res["latent_calibration"] = calibration(*dist)
