@@ -176,6 +176,135 @@ def _truncate_log(path: Path, step: int) -> None:
     atomic_write_text(path, "".join(ln + "\n" for ln in keep))
 
 
+@dataclass
+class _Batches:
+    """The training set as tensors (CPU), sampled per step by :func:`_step_losses`."""
+
+    sdf: torch.Tensor
+    pts: torch.Tensor
+    labels: torch.Tensor
+    zs: torch.Tensor
+    zt: torch.Tensor
+    palette: torch.Tensor
+
+    @classmethod
+    def from_data(cls, data) -> _Batches:
+        return cls(
+            sdf=torch.as_tensor(data["sdf"]), pts=torch.as_tensor(data["pts"]),
+            labels=torch.as_tensor(data["labels"].astype(np.int64)), zs=torch.as_tensor(data["zs"]),
+            zt=torch.as_tensor(data["zt"]), palette=torch.as_tensor(data["palette"]),
+        )
+
+
+@dataclass
+class _State:
+    """What a checkpoint holds besides the weights: the step, the training seconds before this run, the RNG."""
+
+    step: int
+    elapsed: float
+    rng: np.random.Generator
+
+
+def _start(G: Generator, opt: torch.optim.Optimizer, data, cfg: TrainConfig, ckpt_path: Path, resume: bool,
+           device) -> _State:
+    """Resume from ``ckpt_path`` (same settings only) or initialise the SDF basis from a PCA of the training SDFs."""
+    state = _State(step=0, elapsed=0.0, rng=np.random.default_rng(cfg.seed))
+    if resume and ckpt_path.exists():
+        ck = load_checkpoint(ckpt_path, device)
+        check_same_config(ckpt_path, ck, cfg)
+        G.load_state_dict(ck["G"])
+        opt.load_state_dict(ck["opt"])
+        state.step, state.elapsed = ck["step"], ck.get("elapsed", 0.0)
+        state.rng.bit_generator.state = ck["rng"]
+        torch.set_rng_state(ck["torch_rng"])
+        log.info("resumed from %s at step %d", ckpt_path, state.step)
+    else:
+        pca_init(G, data["sdf"].astype(np.float32), cfg.pca_cars, cfg.seed)
+    return state
+
+
+def _save_checkpoint(path: Path, G: Generator, opt: torch.optim.Optimizer, state: _State, seconds_run: float,
+                     cfg: TrainConfig) -> None:
+    """Weights, optimiser, step, training time so far, RNG states and settings, written atomically."""
+    import io
+
+    from blinr.io import atomic_write_bytes
+
+    buf = io.BytesIO()
+    torch.save(
+        {
+            "G": G.state_dict(),
+            "opt": opt.state_dict(),
+            "step": state.step,
+            "elapsed": state.elapsed + seconds_run,
+            "rng": state.rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "config": asdict(cfg),
+        },
+        buf,
+    )
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _learning_rate(cfg: TrainConfig, step: int) -> float:
+    """Cosine decay from ``cfg.lr`` to 5 % of it."""
+    return cfg.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * step / cfg.steps)))
+
+
+def _step_losses(G: Generator, d: _Batches, cfg: TrainConfig, rng: np.random.Generator, with_chamfer: bool,
+                 device) -> dict[str, torch.Tensor]:
+    """The losses of one random batch (the model card's recipe): grid SDF, part segmentation, palette, colour at
+    surface points, and the DMTet surface's Chamfer distance from step ``chamfer_from`` on; ``loss`` is their sum."""
+    trunc = G.config["trunc"]
+    cell = float(G.grid.cell_size.min())
+    idx = torch.as_tensor(rng.choice(len(d.sdf), cfg.batch, replace=False))
+    B = len(idx)
+    w_s, w_t = G.map_shape(d.zs[idx].to(device)), G.map_texture(d.zt[idx].to(device))
+    coeffs = G.shape_coeffs(w_s)
+    gt = d.sdf[idx].to(device).float()
+    pred = G.sdf_grid(w_s, coeffs).clamp(-trunc, trunc)
+    wgt = 1 + 4 * (gt.abs() < 1.5 * cell).float()
+    l_sdf = ((pred - gt).abs() * wgt).mean() / trunc
+    pi = torch.as_tensor(rng.integers(0, d.pts.shape[1], (B, cfg.n_pts)))
+    pts = torch.gather(d.pts[idx], 1, pi.unsqueeze(-1).expand(-1, -1, 3)).to(device).float().reshape(-1, 3)
+    lab = torch.gather(d.labels[idx], 1, pi).to(device).reshape(-1)
+    obj = torch.arange(B, device=device).repeat_interleave(cfg.n_pts)
+    logits = G.part_logits(pts, obj, w_s)
+    l_seg = nn.functional.cross_entropy(logits, lab)
+    pal = G.palette(w_t)
+    gt_pal = d.palette[idx].to(device)
+    l_pal = (pal - gt_pal).abs().mean()
+    col = (torch.softmax(logits, -1).unsqueeze(-1) * pal[obj]).sum(1)
+    l_col = (col - gt_pal[obj, lab]).abs().mean()
+    loss = l_sdf + 0.5 * l_seg + l_pal + l_col
+    l_ch = torch.zeros(())
+    if with_chamfer:
+        nb = cfg.chamfer_batch
+        m = G.geometry(w_s[:nb])
+        tg = [d.pts[i].float().numpy() for i in idx[:nb].tolist()]
+        l_ch = chamfer_loss(m.verts, m.vert_object, tg)
+        loss = loss + cfg.chamfer_weight * l_ch
+    return dict(loss=loss, sdf=l_sdf, seg=l_seg, pal=l_pal, col=l_col, chamfer=l_ch)
+
+
+def _finish(G: Generator, cfg: TrainConfig, step: int, train_minutes: float, data_minutes: float, weights_out) -> Generator:
+    """Eval mode, ``w_avg`` from 10,000 mapped z, the shipped-format weights with the run's metadata."""
+    G.eval()
+    G.update_w_avg()
+    meta = dict(
+        train_config=asdict(cfg),
+        steps_done=step,
+        train_minutes=round(train_minutes, 2),
+        data_minutes=round(data_minutes, 2),
+        shape_params=list(SHAPE_PARAMS),
+        parts=list(PARTS),
+        heldout_seed=HELDOUT_SEED,
+    )
+    save_weights(G, weights_out, meta)
+    G.meta = meta
+    return G.requires_grad_(False)
+
+
 def train(
     out_dir,
     cfg: TrainConfig | None = None,
@@ -201,135 +330,49 @@ def train(
     params = list(G.parameters())
     opt = torch.optim.Adam(params, lr=cfg.lr)
     ckpt_path = out / "checkpoint.pt"
-    step, elapsed = 0, 0.0
-    rng = np.random.default_rng(cfg.seed)
-    if resume and ckpt_path.exists():
-        ck = load_checkpoint(ckpt_path, device)
-        check_same_config(ckpt_path, ck, cfg)
-        G.load_state_dict(ck["G"])
-        opt.load_state_dict(ck["opt"])
-        step, elapsed = ck["step"], ck.get("elapsed", 0.0)
-        rng.bit_generator.state = ck["rng"]
-        torch.set_rng_state(ck["torch_rng"])
-        log.info("resumed from %s at step %d", ckpt_path, step)
-    else:
-        pca_init(G, data["sdf"].astype(np.float32), cfg.pca_cars, cfg.seed)
-
-    def save_ckpt():
-        import io
-
-        from blinr.io import atomic_write_bytes
-
-        buf = io.BytesIO()
-        torch.save(
-            {
-                "G": G.state_dict(),
-                "opt": opt.state_dict(),
-                "step": step,
-                "elapsed": elapsed + time.time() - t0,
-                "rng": rng.bit_generator.state,
-                "torch_rng": torch.get_rng_state(),
-                "config": asdict(cfg),
-            },
-            buf,
-        )
-        atomic_write_bytes(ckpt_path, buf.getvalue())
-
-    sdf_all = torch.as_tensor(data["sdf"])
-    pts_all = torch.as_tensor(data["pts"])
-    lab_all = torch.as_tensor(data["labels"].astype(np.int64))
-    zs_all = torch.as_tensor(data["zs"])
-    zt_all = torch.as_tensor(data["zt"])
-    pal_all = torch.as_tensor(data["palette"])
-    trunc = G.config["trunc"]
-    cell = float(G.grid.cell_size.min())
+    state = _start(G, opt, data, cfg, ckpt_path, resume, device)
+    batches = _Batches.from_data(data)
     ch_start = int(cfg.chamfer_from * cfg.steps)
-    _truncate_log(out / "train_log.jsonl", step)  # a resume repeats the steps after its checkpoint: drop their lines
+    _truncate_log(out / "train_log.jsonl", state.step)  # a resume repeats the steps after its checkpoint: drop them
     logf = open(out / "train_log.jsonl", "a")
     t0 = time.time()
-    bar = tqdm(total=cfg.steps, initial=step, desc="train prior", disable=not progress, mininterval=2.0)
+
+    def save() -> None:
+        _save_checkpoint(ckpt_path, G, opt, state, time.time() - t0, cfg)
+
+    bar = tqdm(total=cfg.steps, initial=state.step, desc="train prior", disable=not progress, mininterval=2.0)
     G.train()
     try:
-        while step < cfg.steps:
+        while state.step < cfg.steps:
             if max_minutes is not None and (time.time() - t0) / 60 > max_minutes:
                 log.info("stopping at the time limit (%.1f min)", max_minutes)
                 break
-            lr = cfg.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * step / cfg.steps)))
+            lr = _learning_rate(cfg, state.step)
             for gparam in opt.param_groups:
                 gparam["lr"] = lr
-            idx = torch.as_tensor(rng.choice(len(sdf_all), cfg.batch, replace=False))
-            B = len(idx)
-            w_s, w_t = G.map_shape(zs_all[idx].to(device)), G.map_texture(zt_all[idx].to(device))
-            coeffs = G.shape_coeffs(w_s)
-            gt = sdf_all[idx].to(device).float()
-            pred = G.sdf_grid(w_s, coeffs).clamp(-trunc, trunc)
-            wgt = 1 + 4 * (gt.abs() < 1.5 * cell).float()
-            l_sdf = ((pred - gt).abs() * wgt).mean() / trunc
-            pi = torch.as_tensor(rng.integers(0, pts_all.shape[1], (B, cfg.n_pts)))
-            pts = torch.gather(pts_all[idx], 1, pi.unsqueeze(-1).expand(-1, -1, 3)).to(device).float().reshape(-1, 3)
-            lab = torch.gather(lab_all[idx], 1, pi).to(device).reshape(-1)
-            obj = torch.arange(B, device=device).repeat_interleave(cfg.n_pts)
-            logits = G.part_logits(pts, obj, w_s)
-            l_seg = nn.functional.cross_entropy(logits, lab)
-            pal = G.palette(w_t)
-            gt_pal = pal_all[idx].to(device)
-            l_pal = (pal - gt_pal).abs().mean()
-            col = (torch.softmax(logits, -1).unsqueeze(-1) * pal[obj]).sum(1)
-            l_col = (col - gt_pal[obj, lab]).abs().mean()
-            loss = l_sdf + 0.5 * l_seg + l_pal + l_col
-            l_ch = torch.zeros(())
-            if step >= ch_start:
-                nb = cfg.chamfer_batch
-                ws_c = w_s[:nb]
-                m = G.geometry(ws_c)
-                tg = [pts_all[i].float().numpy() for i in idx[:nb].tolist()]
-                l_ch = chamfer_loss(m.verts, m.vert_object, tg)
-                loss = loss + cfg.chamfer_weight * l_ch
+            losses = _step_losses(G, batches, cfg, state.rng, state.step >= ch_start, device)
             opt.zero_grad(set_to_none=True)
-            loss.backward()
+            losses["loss"].backward()
             torch.nn.utils.clip_grad_norm_(params, 5.0)
             opt.step()
-            step += 1
+            state.step += 1
             bar.update(1)
-            if step % cfg.log_every == 0 or step == cfg.steps:
-                rec = dict(
-                    step=step,
-                    loss=loss.item(),
-                    sdf=l_sdf.item(),
-                    seg=l_seg.item(),
-                    pal=l_pal.item(),
-                    col=l_col.item(),
-                    chamfer=l_ch.item(),
-                    lr=lr,
-                    minutes=(elapsed + time.time() - t0) / 60,
-                )
-                bar.set_postfix(
-                    sdf=f"{rec['sdf']:.4f}", seg=f"{rec['seg']:.3f}", col=f"{rec['col']:.3f}", ch=f"{rec['chamfer']:.4f}"
-                )
+            if state.step % cfg.log_every == 0 or state.step == cfg.steps:
+                rec = dict(step=state.step, **{k: v.item() for k, v in losses.items()}, lr=lr,
+                           minutes=(state.elapsed + time.time() - t0) / 60)
+                bar.set_postfix(sdf=f"{rec['sdf']:.4f}", seg=f"{rec['seg']:.3f}", col=f"{rec['col']:.3f}",
+                                ch=f"{rec['chamfer']:.4f}")
                 logf.write(json.dumps(rec) + "\n")
                 logf.flush()
-            if step % cfg.ckpt_every == 0:
-                save_ckpt()
+            if state.step % cfg.ckpt_every == 0:
+                save()
     except KeyboardInterrupt:
-        save_ckpt()
+        save()
         bar.close()
         logf.close()
         raise
     bar.close()
-    save_ckpt()
+    save()
     logf.close()
-    G.eval()
-    G.update_w_avg()
-    train_minutes = (elapsed + time.time() - t0) / 60 + data_minutes
-    meta = dict(
-        train_config=asdict(cfg),
-        steps_done=step,
-        train_minutes=round(train_minutes, 2),
-        data_minutes=round(data_minutes, 2),
-        shape_params=list(SHAPE_PARAMS),
-        parts=list(PARTS),
-        heldout_seed=HELDOUT_SEED,
-    )
-    save_weights(G, weights_out or out / "prior.pt", meta)
-    G.meta = meta
-    return G.requires_grad_(False)
+    train_minutes = (state.elapsed + time.time() - t0) / 60 + data_minutes
+    return _finish(G, cfg, state.step, train_minutes, data_minutes, weights_out or out / "prior.pt")
