@@ -61,6 +61,96 @@ def _scene_samples(nusc, scene_token: str) -> list[dict]:
     return out
 
 
+def _scene_tokens(nusc, preds: Any, source: str) -> list[str]:
+    """The scenes a submission's ``results`` cover; every sample token must be known."""
+    if not isinstance(preds, dict):
+        raise ResultsFileError(f"{source}: field 'results' missing or not an object")
+    sample_tokens = set(nusc._token2ind["sample"].keys())
+    unknown = [t for t in preds if t not in sample_tokens]
+    if unknown:
+        raise ResultsFileError(f"{source}: field 'results': {len(unknown)} unknown sample token(s), e.g. {unknown[0]!r}")
+    scene_tokens = sorted({nusc.get("sample", t)["scene_token"] for t in preds})
+    if not scene_tokens:
+        raise ResultsFileError(f"{source}: field 'results' is empty")
+    return scene_tokens
+
+
+def _gt_boxes(nusc, sample: dict, ego: np.ndarray, tracking_names, in_range) -> list:
+    """The devkit's GT TrackingBoxes of one sample: tracking classes with LiDAR or radar points, within class range."""
+    from nuscenes.eval.detection.utils import category_to_detection_name
+    from nuscenes.eval.tracking.data_classes import TrackingBox
+
+    out = []
+    for atok in sample["anns"]:
+        a = nusc.get("sample_annotation", atok)
+        name = category_to_detection_name(a["category_name"])
+        if name not in tracking_names:
+            continue
+        npts = int(a["num_lidar_pts"] + a["num_radar_pts"])
+        if npts == 0 or not in_range(a["translation"], ego):
+            continue
+        out.append(
+            TrackingBox(
+                sample_token=sample["token"],
+                translation=tuple(a["translation"]),
+                size=tuple(a["size"]),
+                rotation=tuple(a["rotation"]),
+                velocity=tuple(nusc.box_velocity(a["token"])[:2]),
+                ego_translation=tuple(np.asarray(a["translation"]) - ego),
+                num_pts=npts,
+                tracking_id=a["instance_token"],
+                tracking_name=name,
+                tracking_score=-1.0,
+            )
+        )
+    return out
+
+
+def _predicted_boxes(boxes: Any, token: str, ego: np.ndarray, cfg, class_name: str, in_range, source: str) -> list:
+    """One sample's submitted boxes of ``class_name`` within range, as TrackingBoxes; malformed entries are an error
+    naming the entry and field."""
+    from nuscenes.eval.tracking.data_classes import TrackingBox
+
+    if not isinstance(boxes, list):
+        raise ResultsFileError(f"{source}: results[{token!r}] must be a list")
+    if len(boxes) > cfg.max_boxes_per_sample:
+        raise ResultsFileError(f"{source}: results[{token!r}] has {len(boxes)} boxes (> {cfg.max_boxes_per_sample})")
+    out = []
+    for j, b in enumerate(boxes):
+        where = f"{source}: results[{token!r}][{j}]"
+        try:
+            trans = [float(v) for v in b["translation"]]
+            size = [float(v) for v in b["size"]]
+            rot = [float(v) for v in b["rotation"]]
+            vel = [float(v) for v in b.get("velocity", [0.0, 0.0])][:2]
+            score = float(b["tracking_score"])
+            tid = str(b["tracking_id"])
+            name = b["tracking_name"]
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ResultsFileError(f"{where}: malformed or missing field ({exc})") from None
+        vals = trans + size + rot + vel + [score]
+        if len(trans) != 3 or len(size) != 3 or len(rot) != 4 or not all(math.isfinite(v) for v in vals):
+            raise ResultsFileError(f"{where}: translation/size/rotation/velocity/tracking_score must be finite numbers")
+        if name not in cfg.tracking_names:
+            raise ResultsFileError(f"{where}: field 'tracking_name' {name!r} is not a tracking class")
+        if name != class_name or not in_range(trans, ego):
+            continue
+        out.append(
+            TrackingBox(
+                sample_token=token,
+                translation=tuple(trans),
+                size=tuple(size),
+                rotation=tuple(rot),
+                velocity=tuple(vel),
+                ego_translation=tuple(np.asarray(trans) - ego),
+                tracking_id=tid,
+                tracking_name=name,
+                tracking_score=score,
+            )
+        )
+    return out
+
+
 def evaluate_tracking(
     nusc,
     results: dict[str, Any],
@@ -71,25 +161,13 @@ def evaluate_tracking(
     """Evaluate a tracking submission dict for ``class_name``; returns a dict of metrics
     (``amota``, ``amotp``, ``mota``, ``motp``, ``recall``, ``ids``, ``fp``, ``fn``, ...)."""
     from nuscenes.eval.common.config import config_factory
-    from nuscenes.eval.detection.utils import category_to_detection_name
 
     cfg = config_factory("tracking_nips_2019")  # first: sets tracking_names in the devkit
-    from nuscenes.eval.tracking.data_classes import TrackingBox
-
     if class_name not in cfg.tracking_names:
         raise ValueError(f"class {class_name!r} is not a nuScenes tracking class ({', '.join(cfg.tracking_names)})")
     class_range = float(cfg.class_range[class_name])
     preds = results.get("results")
-    if not isinstance(preds, dict):
-        raise ResultsFileError(f"{source}: field 'results' missing or not an object")
-
-    sample_tokens = set(nusc._token2ind["sample"].keys())
-    unknown = [t for t in preds if t not in sample_tokens]
-    if unknown:
-        raise ResultsFileError(f"{source}: field 'results': {len(unknown)} unknown sample token(s), e.g. {unknown[0]!r}")
-    scene_tokens = sorted({nusc.get("sample", t)["scene_token"] for t in preds})
-    if not scene_tokens:
-        raise ResultsFileError(f"{source}: field 'results' is empty")
+    scene_tokens = _scene_tokens(nusc, preds, source)
 
     def in_range(trans, ego) -> bool:
         return math.hypot(trans[0] - ego[0], trans[1] - ego[1]) <= class_range
@@ -102,71 +180,13 @@ def evaluate_tracking(
         pr_sc: dict[int, list] = defaultdict(list)
         for s in _scene_samples(nusc, sc):
             ts = s["timestamp"]
-            gt_sc[ts] = []
-            pr_sc[ts] = []
             ego = _ego_poses(nusc, s["token"])
-            for atok in s["anns"]:
-                a = nusc.get("sample_annotation", atok)
-                name = category_to_detection_name(a["category_name"])
-                if name not in cfg.tracking_names:
-                    continue
-                npts = int(a["num_lidar_pts"] + a["num_radar_pts"])
-                if npts == 0 or not in_range(a["translation"], ego):
-                    continue
-                gt_sc[ts].append(
-                    TrackingBox(
-                        sample_token=s["token"],
-                        translation=tuple(a["translation"]),
-                        size=tuple(a["size"]),
-                        rotation=tuple(a["rotation"]),
-                        velocity=tuple(nusc.box_velocity(a["token"])[:2]),
-                        ego_translation=tuple(np.asarray(a["translation"]) - ego),
-                        num_pts=npts,
-                        tracking_id=a["instance_token"],
-                        tracking_name=name,
-                        tracking_score=-1.0,
-                    )
-                )
+            gt_sc[ts] = _gt_boxes(nusc, s, ego, cfg.tracking_names, in_range)
+            pr_sc[ts] = []
             if s["token"] not in preds:
                 n_missing += 1
                 continue
-            boxes = preds[s["token"]]
-            if not isinstance(boxes, list):
-                raise ResultsFileError(f"{source}: results[{s['token']!r}] must be a list")
-            if len(boxes) > cfg.max_boxes_per_sample:
-                raise ResultsFileError(f"{source}: results[{s['token']!r}] has {len(boxes)} boxes (> {cfg.max_boxes_per_sample})")
-            for j, b in enumerate(boxes):
-                where = f"{source}: results[{s['token']!r}][{j}]"
-                try:
-                    trans = [float(v) for v in b["translation"]]
-                    size = [float(v) for v in b["size"]]
-                    rot = [float(v) for v in b["rotation"]]
-                    vel = [float(v) for v in b.get("velocity", [0.0, 0.0])][:2]
-                    score = float(b["tracking_score"])
-                    tid = str(b["tracking_id"])
-                    name = b["tracking_name"]
-                except (KeyError, TypeError, ValueError) as exc:
-                    raise ResultsFileError(f"{where}: malformed or missing field ({exc})") from None
-                vals = trans + size + rot + vel + [score]
-                if len(trans) != 3 or len(size) != 3 or len(rot) != 4 or not all(math.isfinite(v) for v in vals):
-                    raise ResultsFileError(f"{where}: translation/size/rotation/velocity/tracking_score must be finite numbers")
-                if name not in cfg.tracking_names:
-                    raise ResultsFileError(f"{where}: field 'tracking_name' {name!r} is not a tracking class")
-                if name != class_name or not in_range(trans, ego):
-                    continue
-                pr_sc[ts].append(
-                    TrackingBox(
-                        sample_token=s["token"],
-                        translation=tuple(trans),
-                        size=tuple(size),
-                        rotation=tuple(rot),
-                        velocity=tuple(vel),
-                        ego_translation=tuple(np.asarray(trans) - ego),
-                        tracking_id=tid,
-                        tracking_name=name,
-                        tracking_score=score,
-                    )
-                )
+            pr_sc[ts] = _predicted_boxes(preds[s["token"]], s["token"], ego, cfg, class_name, in_range, source)
         tracks_gt[sc] = gt_sc
         tracks_pred[sc] = pr_sc
     if n_missing:
