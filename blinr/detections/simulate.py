@@ -87,6 +87,64 @@ def _in_image(cam: Camera, pc: np.ndarray, min_depth: float) -> tuple[bool, floa
     return inside, margin
 
 
+def _best_view(frame, box: np.ndarray, min_depth: float):
+    """The camera that sees the box centre farthest from its image border, and the centre in that camera's
+    frame (OpenCV); ``(None, None)`` when no camera sees it."""
+    best, best_m, best_pc = None, -math.inf, None
+    for cam in frame.cameras:
+        pc = _cam_point(cam, box[:3])
+        inside, m = _in_image(cam, pc, min_depth)
+        if inside and m > best_m:
+            best, best_m, best_pc = cam, m, pc
+    return best, best_pc
+
+
+def _noisy_detection(ann, box: np.ndarray, cam, pc_true: np.ndarray, depth_bias: float, noise: tuple,
+                     vis: float, cfg: SimulatorConfig) -> Detection:
+    """The detection of a seen annotation: depth error along the ray (the car's bias plus noise growing with
+    range), image-plane jitter across it, yaw noise and flips, size noise, a score that falls with the error."""
+    _, n_depth, n_lat, n_yaw, u_flip, n_size, n_score = noise
+    r = float(pc_true[2])
+    dist = float(np.linalg.norm(pc_true))
+    ray = pc_true / dist
+    sigma_rel = cfg.sigma_depth_0 / r + cfg.sigma_depth_rel
+    e = depth_bias + sigma_rel * n_depth
+    pc = pc_true + ray * (e * dist)
+    # across the ray: image-plane noise in pixels -> metres at this depth
+    a = np.cross(ray, [0.0, 1.0, 0.0])
+    a /= max(np.linalg.norm(a), 1e-9)
+    b = np.cross(ray, a)
+    lat = cfg.sigma_px * r / cam.K[0, 0]
+    pc = pc + lat * (n_lat[0] * a + n_lat[1] * b)
+    centre = transform_points(cam.T_cam_to_world, pc[None])[0]
+    yaw = box[6] + math.radians(cfg.sigma_yaw_deg) * n_yaw + (math.pi if u_flip < cfg.p_flip else 0.0)
+    size = box[3:6] * np.exp(cfg.sigma_size * n_size)
+    err = float(np.linalg.norm(centre[:2] - box[:2]))
+    q = math.exp(-err / (1.0 + 0.05 * r)) * vis
+    score = float(np.clip(cfg.score_base + cfg.score_gain * q + cfg.score_noise * n_score, 0.01, 0.99))
+    return Detection(box=np.array([*centre, *size, wrap_angle(yaw)]), score=round(score, 4), label=ann.label, camera=cam.name)
+
+
+def _false_positives(frame, cfg: SimulatorConfig, rng: np.random.Generator) -> list[Detection]:
+    """Poisson(``fp_rate``) false detections per camera, standing on the ego's ground level."""
+    out = []
+    for cam in frame.cameras:
+        for _ in range(int(rng.poisson(cfg.fp_rate))):
+            u = rng.uniform(0, cam.width - 1)
+            z = rng.uniform(cfg.fp_min_depth, cfg.fp_max_depth)
+            pc = np.array([(u - cam.K[0, 2]) * z / cam.K[0, 0], 0.0, z])
+            centre = transform_points(cam.T_cam_to_world, pc[None])[0]
+            size = np.array(cfg.fp_size) * np.exp(cfg.sigma_size * rng.normal(size=3))
+            centre[2] = frame.T_ego_to_world[2, 3] + size[2] / 2
+            yaw = rng.uniform(-math.pi, math.pi)
+            score = float(
+                np.clip(cfg.fp_score_base + cfg.fp_score_gain * rng.random() + cfg.score_noise * rng.normal(), 0.01, 0.99)
+            )
+            box = np.array([*centre, *size, wrap_angle(yaw)])
+            out.append(Detection(box=box, score=round(score, 4), label=cfg.labels[0], camera=cam.name))
+    return out
+
+
 def simulate_detections(sequence: Sequence, seed: int = 0, config: SimulatorConfig | None = None) -> list[list[Detection]]:
     """Simulated monocular detections per frame (each with ``camera`` set)."""
     cfg = config or SimulatorConfig()
@@ -101,78 +159,21 @@ def simulate_detections(sequence: Sequence, seed: int = 0, config: SimulatorConf
             if ann.label not in cfg.labels:
                 continue
             box = np.asarray(ann.box, dtype=float)
-            best, best_m, best_pc = None, -math.inf, None
-            for cam in frame.cameras:
-                pc = _cam_point(cam, box[:3])
-                inside, m = _in_image(cam, pc, cfg.min_depth)
-                if inside and m > best_m:
-                    best, best_m, best_pc = cam, m, pc
+            cam, pc = _best_view(frame, box, cfg.min_depth)
             # draw every random number in a fixed order whatever happens, for stable streams
-            u_det, n_depth, n_lat, n_yaw, u_flip, n_size, n_score = (
-                rng.random(),
-                rng.normal(),
-                rng.normal(size=2),
-                rng.normal(),
-                rng.random(),
-                rng.normal(size=3),
-                rng.normal(),
-            )
+            noise = (rng.random(), rng.normal(), rng.normal(size=2), rng.normal(), rng.random(), rng.normal(size=3), rng.normal())
             if ann.instance_id not in bias:
                 bias[ann.instance_id] = float(rng.normal(0.0, cfg.sigma_depth_bias))
-            if best is None:
+            if cam is None:
                 continue
-            r = float(best_pc[2])
             vis = cfg.vis.get(int(ann.visibility), cfg.vis.get(-1, 1.0))
-            p = cfg.p_max / (1.0 + math.exp(-(cfg.r_half - r) / cfg.r_width)) * vis
+            p = cfg.p_max / (1.0 + math.exp(-(cfg.r_half - float(pc[2])) / cfg.r_width)) * vis
             if ann.num_pts == 0:
                 p *= cfg.p_no_points
-            if u_det >= p:
+            if noise[0] >= p:
                 continue
-            dist = float(np.linalg.norm(best_pc))
-            ray = best_pc / dist
-            sigma_rel = cfg.sigma_depth_0 / r + cfg.sigma_depth_rel
-            e = bias[ann.instance_id] + sigma_rel * n_depth
-            pc = best_pc + ray * (e * dist)
-            # across the ray: image-plane noise in pixels -> metres at this depth
-            a = np.cross(ray, [0.0, 1.0, 0.0])
-            a /= max(np.linalg.norm(a), 1e-9)
-            b = np.cross(ray, a)
-            lat = cfg.sigma_px * r / best.K[0, 0]
-            pc = pc + lat * (n_lat[0] * a + n_lat[1] * b)
-            centre = transform_points(best.T_cam_to_world, pc[None])[0]
-            yaw = box[6] + math.radians(cfg.sigma_yaw_deg) * n_yaw + (math.pi if u_flip < cfg.p_flip else 0.0)
-            size = box[3:6] * np.exp(cfg.sigma_size * n_size)
-            err = float(np.linalg.norm(centre[:2] - box[:2]))
-            q = math.exp(-err / (1.0 + 0.05 * r)) * vis
-            score = float(np.clip(cfg.score_base + cfg.score_gain * q + cfg.score_noise * n_score, 0.01, 0.99))
-            dets.append(
-                Detection(
-                    box=np.array([*centre, *size, wrap_angle(yaw)]),
-                    score=round(score, 4),
-                    label=ann.label,
-                    camera=best.name,
-                )
-            )
-        for cam in frame.cameras:
-            for _ in range(int(rng.poisson(cfg.fp_rate))):
-                u = rng.uniform(0, cam.width - 1)
-                z = rng.uniform(cfg.fp_min_depth, cfg.fp_max_depth)
-                pc = np.array([(u - cam.K[0, 2]) * z / cam.K[0, 0], 0.0, z])
-                centre = transform_points(cam.T_cam_to_world, pc[None])[0]
-                size = np.array(cfg.fp_size) * np.exp(cfg.sigma_size * rng.normal(size=3))
-                centre[2] = frame.T_ego_to_world[2, 3] + size[2] / 2  # standing on the ego's ground level
-                yaw = rng.uniform(-math.pi, math.pi)
-                score = float(
-                    np.clip(cfg.fp_score_base + cfg.fp_score_gain * rng.random() + cfg.score_noise * rng.normal(), 0.01, 0.99)
-                )
-                dets.append(
-                    Detection(
-                        box=np.array([*centre, *size, wrap_angle(yaw)]),
-                        score=round(score, 4),
-                        label=cfg.labels[0],
-                        camera=cam.name,
-                    )
-                )
+            dets.append(_noisy_detection(ann, box, cam, pc, bias[ann.instance_id], noise, vis, cfg))
+        dets.extend(_false_positives(frame, cfg, rng))
         dets.sort(key=lambda d: -d.score)
         out.append(dets)
     return out
