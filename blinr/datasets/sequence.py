@@ -93,11 +93,8 @@ def read_sequence(folder: str | os.PathLike) -> tuple[Sequence, list[list[Detect
     return sequence_from_doc(doc, path)
 
 
-def sequence_from_doc(doc: Any, path: Path) -> tuple[Sequence, list[list[Detection]] | None]:
-    """The sequence (and detections) of a parsed ``sequence.json`` document; ``path`` is where it is (or will be)
-    written: image paths are relative to its folder, and errors name it."""
-    path = Path(path)
-    folder = path.parent
+def _check_header(doc: Any, path: Path) -> None:
+    """``format`` is one we read, ``format_version`` an integer not newer than ours, ``frames`` a list."""
     if not isinstance(doc, dict) or doc.get("format") not in ACCEPTED_FORMATS:
         got = doc.get("format") if isinstance(doc, dict) else None
         raise SequenceFormatError(f"{path}: field 'format' must be one of {ACCEPTED_FORMATS}, got {got!r}")
@@ -113,65 +110,88 @@ def sequence_from_doc(doc: Any, path: Path) -> tuple[Sequence, list[list[Detecti
         )
     if not isinstance(doc.get("frames"), list):
         raise SequenceFormatError(f"{path}: field 'frames' missing or not a list")
+
+
+def _camera(path: Path, w: str, c: dict, folder: Path) -> Camera:
+    """One ``cameras[j]`` record (``scene.camera_record``'s layout); image paths relative to ``folder``."""
+    img = _optional_str(path, w, "image_path", c.get("image_path"))
+    try:
+        return Camera(
+            str(c["name"]),
+            _arr(path, w, "K", c["K"], (3, 3)),
+            _arr(path, w, "T_world_to_cam", c["T_world_to_cam"], (4, 4)),
+            _int(path, w, "width", c["width"]),
+            _int(path, w, "height", c["height"]),
+            (folder / img) if img else None,
+        )
+    except KeyError as exc:
+        raise SequenceFormatError(f"{path}: {w}: field {exc} missing") from None
+    except ValueError as exc:
+        if isinstance(exc, SequenceFormatError):
+            raise
+        raise SequenceFormatError(f"{path}: {w}: {exc}") from None
+
+
+def _annotation(path: Path, w: str, a: dict) -> Annotation:
+    """One ``annotations[j]`` record: BOX7 in the world frame, label, instance id, optional points / visibility."""
+    if "label" not in a or "instance_id" not in a:
+        raise SequenceFormatError(f"{path}: {w}: fields 'label' and 'instance_id' are required")
+    return Annotation(
+        _box(path, w, a.get("box")),
+        str(a["label"]),
+        str(a["instance_id"]),
+        _int(path, w, "num_pts", a.get("num_pts", -1)),
+        _int(path, w, "visibility", a.get("visibility", -1) if a.get("visibility") is not None else -1),
+        str(a.get("category", "")),
+    )
+
+
+def _detection(path: Path, w: str, d: dict) -> Detection:
+    """One ``detections[j]`` record (``datasets.types.detection_record``'s layout)."""
+    if d.get("score") is None:
+        raise SequenceFormatError(f"{path}: {w}: field 'score' missing or not finite")
+    score = _float(path, w, "score", d["score"])
+    camera = _optional_str(path, w, "camera", d.get("camera"))
+    return Detection(_box(path, w, d.get("box")), score, str(d.get("label", "car")), camera=camera)
+
+
+def _frame(path: Path, k: int, f: Any, folder: Path) -> tuple[Frame, list[Detection] | None]:
+    """``frames[k]``: the frame and its detections (None when the record has no ``detections`` field)."""
+    where = f"frames[{k}]"
+    if not isinstance(f, dict):
+        raise SequenceFormatError(f"{path}: {where}: expected an object, got {type(f).__name__}")
+    for key in ("index", "timestamp", "token"):
+        if key not in f:
+            raise SequenceFormatError(f"{path}: {where}: field '{key}' missing")
+    ts = _float(path, where, "timestamp", f["timestamp"])
+    cams = [
+        _camera(path, f"{where}.cameras[{j}]", c, folder)
+        for j, c in enumerate(_objects(path, where, "cameras", f.get("cameras", [])))
+    ]
+    anns = [
+        _annotation(path, f"{where}.annotations[{j}]", a)
+        for j, a in enumerate(_objects(path, where, "annotations", f.get("annotations", [])))
+    ]
+    dets = None
+    if f.get("detections") is not None:
+        records = _objects(path, where, "detections", f["detections"])
+        dets = [_detection(path, f"{where}.detections[{j}]", d) for j, d in enumerate(records)]
+    t_ego = _arr(path, where, "T_ego_to_world", f.get("T_ego_to_world", np.eye(4).tolist()), (4, 4))
+    return Frame(_int(path, where, "index", f["index"]), ts, str(f["token"]), cams, t_ego, anns), dets
+
+
+def sequence_from_doc(doc: Any, path: Path) -> tuple[Sequence, list[list[Detection]] | None]:
+    """The sequence (and detections) of a parsed ``sequence.json`` document; ``path`` is where it is (or will be)
+    written: image paths are relative to its folder, and errors name it."""
+    path = Path(path)
+    folder = path.parent
+    _check_header(doc, path)
     frames, dets_all, any_dets = [], [], False
     for k, f in enumerate(doc["frames"]):
-        where = f"frames[{k}]"
-        if not isinstance(f, dict):
-            raise SequenceFormatError(f"{path}: {where}: expected an object, got {type(f).__name__}")
-        for key in ("index", "timestamp", "token"):
-            if key not in f:
-                raise SequenceFormatError(f"{path}: {where}: field '{key}' missing")
-        ts = _float(path, where, "timestamp", f["timestamp"])
-        cams = []
-        for j, c in enumerate(_objects(path, where, "cameras", f.get("cameras", []))):
-            w = f"{where}.cameras[{j}]"
-            img = _optional_str(path, w, "image_path", c.get("image_path"))
-            try:
-                cams.append(
-                    Camera(
-                        str(c["name"]),
-                        _arr(path, w, "K", c["K"], (3, 3)),
-                        _arr(path, w, "T_world_to_cam", c["T_world_to_cam"], (4, 4)),
-                        _int(path, w, "width", c["width"]),
-                        _int(path, w, "height", c["height"]),
-                        (folder / img) if img else None,
-                    )
-                )
-            except KeyError as exc:
-                raise SequenceFormatError(f"{path}: {w}: field {exc} missing") from None
-            except ValueError as exc:
-                if isinstance(exc, SequenceFormatError):
-                    raise
-                raise SequenceFormatError(f"{path}: {w}: {exc}") from None
-        anns = []
-        for j, a in enumerate(_objects(path, where, "annotations", f.get("annotations", []))):
-            w = f"{where}.annotations[{j}]"
-            if "label" not in a or "instance_id" not in a:
-                raise SequenceFormatError(f"{path}: {w}: fields 'label' and 'instance_id' are required")
-            anns.append(
-                Annotation(
-                    _box(path, w, a.get("box")),
-                    str(a["label"]),
-                    str(a["instance_id"]),
-                    _int(path, w, "num_pts", a.get("num_pts", -1)),
-                    _int(path, w, "visibility", a.get("visibility", -1) if a.get("visibility") is not None else -1),
-                    str(a.get("category", "")),
-                )
-            )
-        dets = None
-        if f.get("detections") is not None:
-            any_dets = True
-            dets = []
-            for j, d in enumerate(_objects(path, where, "detections", f["detections"])):
-                w = f"{where}.detections[{j}]"
-                if d.get("score") is None:
-                    raise SequenceFormatError(f"{path}: {w}: field 'score' missing or not finite")
-                score = _float(path, w, "score", d["score"])
-                camera = _optional_str(path, w, "camera", d.get("camera"))
-                dets.append(Detection(_box(path, w, d.get("box")), score, str(d.get("label", "car")), camera=camera))
+        frame, dets = _frame(path, k, f, folder)
+        any_dets = any_dets or dets is not None
         dets_all.append(dets or [])
-        t_ego = _arr(path, where, "T_ego_to_world", f.get("T_ego_to_world", np.eye(4).tolist()), (4, 4))
-        frames.append(Frame(_int(path, where, "index", f["index"]), ts, str(f["token"]), cams, t_ego, anns))
+        frames.append(frame)
     tokens = [f.token for f in frames]
     if len(set(tokens)) != len(tokens):
         dup = next(t for t in tokens if tokens.count(t) > 1)
