@@ -202,7 +202,8 @@ def load_fitter(options: dict[str, Any] | None = None, patch_dir: str | Path | N
 
     Calls ``blinr.fit.fit_frame(frame_with_those_cameras, detections, config=FitConfig(**options),
     prior=G)`` with the prior loaded once: ``prior="shipped"`` (``blinr.prior.load_prior()``),
-    ``"standin"`` (``blinr.fit.standin.TemplatePrior``, no trained weights) or a prior object.
+    ``"standin"`` (``blinr.fit.standin.TemplatePrior``, no trained weights), ``"get3d:PATH[?options]"``
+    (a GET3D checkpoint, ``blinr.prior.load_prior_spec``) or a prior object.
     Raises :class:`FitterUnavailable` if ``blinr.fit`` cannot be imported or the shipped prior
     weights are missing."""
     try:
@@ -232,10 +233,14 @@ def load_fitter(options: dict[str, Any] | None = None, patch_dir: str | Path | N
             state["prior"] = load_prior(device=getattr(cfg, "device", "cpu"))
         except FileNotFoundError as exc:
             raise FitterUnavailable(f"fitter not available: {exc} (or pass --prior standin)") from exc
+    elif isinstance(prior, str) and prior.startswith("get3d:"):
+        from blinr.prior import load_prior_spec
+
+        state["prior"] = load_prior_spec(prior, device=getattr(cfg, "device", "cpu"))  # docs/get3d.md
     elif prior is not None:
         state["prior"] = prior
     else:
-        raise ValueError("prior must be 'shipped', 'standin' or a prior object")
+        raise ValueError("prior must be 'shipped', 'standin', 'get3d:PATH' or a prior object")
 
     def fn(frame: Frame, dets: list[Detection], cameras: list[Camera]) -> list[Any]:
         sub = dataclasses.replace(frame, cameras=list(cameras))
@@ -354,6 +359,51 @@ def _stored_record(run: RunFolder, frame: Frame) -> dict[str, Any] | None:
     return rec
 
 
+def _frame_observations(
+    method: str, tracker, frame: Frame, dets: Sequence[Detection], cams: list[Camera], rec: dict[str, Any] | None,
+    fit_fn: FitFn | None, run: RunFolder | None, use_cameras_for_removal: bool,
+) -> tuple[list[dict[str, Any]], list[Observation], list[dict[str, Any]]]:
+    """(fit records, observations, skipped detections) of one frame: INR fits the wanted detections (or reads
+    them back from the stored record ``rec``); AB3DMOT observes the raw detections the cameras see."""
+    if method != "inr":
+        obs = observations_from_detections(dets)
+        if use_cameras_for_removal and cams:  # AB3DMOT has no cameras: keep what the cameras see
+            tolerance = getattr(tracker.config, "fov_tolerance_deg", 15.0)
+            obs = [o for o in obs if best_camera(o.box[:3], cams, tolerance)[1] >= 0]
+        return [], obs, []
+    if rec is not None:
+        return rec["fits"], observations_from_fits(rec["fits"], dets, _unfitted(rec.get("skipped", []))), []
+    wanted, own_box, unseen = _wanted(tracker, dets, cams)
+    wanted, own_box = _cap_fits(frame, dets, wanted, own_box, tracker.config.fit_max_per_frame)
+    why = "not fitted: score {:.3f} < fit_min_score"
+    low = [{"detection_index": i, "reason": why.format(dets[i].score)} for i in own_box]
+    low += [{"detection_index": i, "reason": OUTSIDE_VIEW} for i in unseen]
+    fits, obs, skipped = fit_frame_observations(fit_fn, frame, dets, cams, wanted, None if run is None else run.path, skipped=low)
+    release_freed_memory()  # the fit's working set: else the process keeps the largest frame's pages
+    return fits, obs, skipped
+
+
+def _write_frame(run: RunFolder, frame: Frame, cams: list[Camera], dets: Sequence[Detection], fits: list[dict[str, Any]],
+                 result, skipped: list[dict[str, Any]], seconds: dict[str, float]) -> None:
+    """The frame's timing, then its record (which marks the frame done)."""
+    # seconds per stage beside the records (they differ run to run; the records do not). Written before the
+    # record: a run killed between the two recomputes the frame (and rewrites its timing) instead of resuming a
+    # frame that has no timing
+    run.write_json(f"timing/{frame.index:06d}.json", seconds)
+    run.write_frame(
+        {
+            "frame_index": frame.index,
+            "timestamp": frame.timestamp,
+            "token": frame.token,
+            "cameras": [camera_record(c) for c in cams],
+            "detections": [detection_record(d) for d in dets],
+            "fits": fits,
+            "tracks": [t.to_record() for t in result.tracks],
+            "skipped": skipped,
+        }
+    )
+
+
 def run_tracking(
     sequence: Seq,
     detections: list[list[Detection]],
@@ -381,7 +431,6 @@ def run_tracking(
     if use_cameras_for_removal is None:
         use_cameras_for_removal = method == "inr"
     done = set(run.completed_frames()) if run is not None else set()
-    tracker_fov_tolerance = getattr(tracker.config, "fov_tolerance_deg", 15.0)
     reported: list[list[TrackOutput]] = []
     resumed = 0
     it = sequence.frames
@@ -393,26 +442,9 @@ def run_tracking(
         cams = [c for c in frame.cameras if cameras is None or c.name in cameras]
         rec = _stored_record(run, frame) if frame.index in done else None
         t_frame = time.perf_counter()
-        fit_skipped: list[dict[str, Any]] = []
-        if method == "inr":
-            if rec is not None:
-                fits = rec["fits"]
-                obs = observations_from_fits(fits, dets, _unfitted(rec.get("skipped", [])))
-            else:
-                wanted, own_box, unseen = _wanted(tracker, dets, cams)
-                wanted, own_box = _cap_fits(frame, dets, wanted, own_box, tracker.config.fit_max_per_frame)
-                why = "not fitted: score {:.3f} < fit_min_score"
-                low = [{"detection_index": i, "reason": why.format(dets[i].score)} for i in own_box]
-                low += [{"detection_index": i, "reason": OUTSIDE_VIEW} for i in unseen]
-                fits, obs, fit_skipped = fit_frame_observations(
-                    fit_fn, frame, dets, cams, wanted, None if run is None else run.path, skipped=low
-                )
-        else:
-            fits, obs = [], observations_from_detections(dets)
-            if use_cameras_for_removal and cams:  # AB3DMOT has no cameras: keep what the cameras see
-                obs = [o for o in obs if best_camera(o.box[:3], cams, tracker_fov_tolerance)[1] >= 0]
-        if method == "inr" and rec is None:
-            release_freed_memory()  # the fit's working set: else the process keeps the largest frame's pages
+        fits, obs, fit_skipped = _frame_observations(
+            method, tracker, frame, dets, cams, rec, fit_fn, run, use_cameras_for_removal
+        )
         t_fit = time.perf_counter()
         result = tracker.step(obs, cams if use_cameras_for_removal else None)
         t_track = time.perf_counter()
@@ -424,23 +456,8 @@ def run_tracking(
         if n_unseen:
             log.info("frame %d: %d detection(s) %s are not tracked", frame.index, n_unseen, OUTSIDE_VIEW)
         if run is not None:
-            # seconds per stage beside the records (they differ run to run; the records do not). Written before the
-            # record, which marks the frame done: a run killed between the two recomputes the frame (and rewrites
-            # its timing) instead of resuming a frame that has no timing
             seconds = {"fit_s": round(t_fit - t_frame, 4), "track_s": round(t_track - t_fit, 4)}
-            run.write_json(f"timing/{frame.index:06d}.json", seconds)
-            run.write_frame(
-                {
-                    "frame_index": frame.index,
-                    "timestamp": frame.timestamp,
-                    "token": frame.token,
-                    "cameras": [camera_record(c) for c in cams],
-                    "detections": [detection_record(d) for d in dets],
-                    "fits": fits,
-                    "tracks": [t.to_record() for t in result.tracks],
-                    "skipped": fit_skipped + result.skipped,
-                }
-            )
+            _write_frame(run, frame, cams, dets, fits, result, fit_skipped + result.skipped, seconds)
     return TrackingRun(reported=reported, seconds=time.perf_counter() - t0, frames_resumed=resumed)
 
 
