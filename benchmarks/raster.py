@@ -88,14 +88,15 @@ def time_patches(batch: int, reps: int) -> tuple[float, float]:
     v, f, yaw, trans, K = patch_scene(batch)
     faces, fimg, fobj = packed(v, f, batch)
     colors = car_colors(v.shape[0], batch)
+    topo = dr.edge_topology(faces, fimg if batch > 1 else None)  # the faces are fixed: one topology for every render
     with torch.no_grad():
-        target = render(pose_verts(v, yaw + 0.1, trans + 0.05), faces, fimg, fobj, K, (RES, RES), colors)[0]
+        target = render(pose_verts(v, yaw + 0.1, trans + 0.05), faces, fimg, fobj, K, (RES, RES), colors, topo)[0]
     times, cpu, cover = [], [], 0.0
     for i in range(reps + 2):
         t = trans.clone().requires_grad_(True)
         y = yaw.clone().requires_grad_(True)
         t0, c0 = time.perf_counter(), time.process_time()
-        img, rast = render(pose_verts(v, y, t), faces, fimg, fobj, K, (RES, RES), colors)
+        img, rast = render(pose_verts(v, y, t), faces, fimg, fobj, K, (RES, RES), colors, topo)
         loss = (img - target).square().mean()
         loss.backward()
         dt, dc = time.perf_counter() - t0, time.process_time() - c0
@@ -119,13 +120,14 @@ def time_frame(reps: int, seed: int = 3) -> tuple[float, int]:
     faces, _, fobj = packed(v, f, n)
     fimg = torch.zeros_like(fobj)
     colors = car_colors(v.shape[0], n)
+    topo = dr.edge_topology(faces)  # one image: no face_image needed
     with torch.no_grad():
-        target = render(pose_verts(v, yaw + 0.05, trans + 0.05), faces, fimg, fobj, K, (900, 1600), colors)[0]
+        target = render(pose_verts(v, yaw + 0.05, trans + 0.05), faces, fimg, fobj, K, (900, 1600), colors, topo)[0]
     times, cpu = [], []
     for i in range(reps + 1):
         t = trans.clone().requires_grad_(True)
         t0, c0 = time.perf_counter(), time.process_time()
-        img, rast = render(pose_verts(v, yaw, t), faces, fimg, fobj, K, (900, 1600), colors)
+        img, rast = render(pose_verts(v, yaw, t), faces, fimg, fobj, K, (900, 1600), colors, topo)
         loss = (img - target).square().mean()
         loss.backward()
         dt, dc = time.perf_counter() - t0, time.process_time() - c0
@@ -142,6 +144,7 @@ def grad_rel_err(shifts: int = 6, h: float = 0.01, ss: int = 4) -> float:
     v, f, yaw, trans, K = patch_scene(1, seed=5)
     faces, fimg, fobj = packed(v, f, 1)
     colors = car_colors(v.shape[0], 1)
+    topo = dr.edge_topology(faces)
     g = torch.Generator().manual_seed(7)
     low = torch.rand(1, 3, 6, 6, generator=g)
     wimg = torch.nn.functional.interpolate(low, size=(RES, RES), mode="bicubic", align_corners=True).permute(0, 2, 3, 1) + 0.5
@@ -156,7 +159,7 @@ def grad_rel_err(shifts: int = 6, h: float = 0.01, ss: int = 4) -> float:
     for _ in range(shifts):
         t = trans + torch.cat([(torch.rand(1, 2, generator=g) - 0.5) * px, torch.zeros(1, 1)], -1)
         tt = t.clone().requires_grad_(True)
-        img, _ = render(pose_verts(v, yaw, tt), faces, fimg, fobj, K, (RES, RES), colors)
+        img, _ = render(pose_verts(v, yaw, tt), faces, fimg, fobj, K, (RES, RES), colors, topo)
         (img * wimg).sum().backward()
         ga += tt.grad[0]
         with torch.no_grad():

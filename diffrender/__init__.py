@@ -3,9 +3,10 @@
 nvdiffrast-like composable ops on packed meshes (all meshes of all images in one call)::
 
     import diffrender as dr
+    topo = dr.edge_topology(faces, face_image)  # once, while the faces stay the same (the only cache)
     rast = dr.rasterize(verts_cam, faces, face_image, face_object, K, size=(H, W))
     col = dr.interpolate(colors, rast, faces)
-    img = dr.antialias(col, rast, verts_cam, faces, K, background)
+    img = dr.antialias(col, rast, verts_cam, faces, K, background, topology=topo)
 
 Imports nothing from blinr.
 """

@@ -219,16 +219,6 @@ def _plane_rows(tri: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return C, (C[:, 2] * tri[:, 0]).sum(-1)
 
 
-def _face_planes(tri: torch.Tensor, Kinv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Per face: G (F, 3, 3) with rows (t1, t2, tn) as linear functions of the pixel (u, v, 1), n.V0 (F,), n (F, 3).
-
-    For the ray d = Kinv (u, v, 1): b1 = t1 / tn, b2 = t2 / tn, b0 = 1 - b1 - b2 (perspective-correct,
-    exact 3D barycentrics of the ray/plane hit) and depth = nV0 / tn. Kinv (F, 3, 3).
-    """
-    C, nv0 = _plane_rows(tri)
-    return C @ Kinv, nv0, C[:, 2]  # row r: (Kinv^T c_r)^T, i.e. t_r = c_r . (Kinv p) = (c_r^T Kinv) p
-
-
 def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Tensor, face_object: torch.Tensor,
               K: torch.Tensor, size: tuple[int, int], near: float = 0.05, *, num_images: int | None = None,
               chunk: int = 1 << 20, check: bool = True, cull_backfaces: bool = False) -> Raster:
@@ -253,111 +243,194 @@ def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Te
     if check:
         _validate(verts_cam, faces, face_image, face_object, K, (h, w), near)
     nb = K.shape[0]
-    npix = nb * h * w
     Kinv = torch.linalg.inv(K.double()).to(dtype)
-
     with torch.no_grad():
-        buf = torch.full((npix,), _KEY_EMPTY, dtype=torch.long, device=device)
-        nf = faces.shape[0]
-        sgn = torch.zeros(nf, dtype=dtype, device=device)
-        if nf:
+        buf = torch.full((nb * h * w,), _KEY_EMPTY, dtype=torch.long, device=device)
+        facing = torch.zeros(faces.shape[0], dtype=dtype, device=device)
+        if faces.shape[0]:
             tri = gather(verts_cam.detach(), faces)
             C, nv0 = _plane_rows(tri)  # the plane rows of every face (culling needs n . v0 of all of them)
-            sgn_s = torch.sign(nv0)
-            sgn = sgn_s
-            fimg_s, gid = face_image, None  # the faces rasterized (all, or the front faces) and their global ids
-            if cull_backfaces:
-                gid = torch.nonzero(sgn < 0).flatten()
-                tri, C, nv0, sgn_s, fimg_s = tri[gid], C[gid], nv0[gid], sgn_s[gid], face_image[gid]
-            G = apply_matrix(C, Kinv.transpose(1, 2), fimg_s)  # C @ Kinv per face
-            lo, hi, any_front = clipped_bbox(tri, K, near, fimg_s)
-            n = C[:, 2]
-            # skip zero-area faces (|n| = 2 area, relative to the squared edge length) and faces seen edge-on
-            size2 = (tri[:, 1:] - tri[:, :1]).square().sum((1, 2))
-            ok = any_front & (n.square().sum(-1) > 1e-14 * size2.square()) & (sgn_s != 0)
-            y0 = torch.ceil(lo[:, 1]).clamp(0, h)
-            rows = torch.where(ok, (torch.floor(hi[:, 1]).clamp(-1, h - 1) - y0 + 1).clamp_min(0), 0).long()
-            # the part of a face with z > 0 is {p : E p >= 0} for its 3 sign-normalised homogeneous edge
-            # functions of the pixel p = (u, v, 1); per row that is a span u in [lower, upper]:
-            # E_k = a u + b v + c >= 0 gives u >= -(b v + c) / a if a > 0, u <= ... if a < 0
-            g1, g2, gn = G[:, 0], G[:, 1], G[:, 2]
-            E = torch.stack([g1, g2, gn - g1 - g2], 1) * sgn_s[:, None, None]
-            a_ = E[:, :, 0]
-            flat_edge = a_.abs() <= 1e-7 * E[:, :, :2].abs().amax(-1)  # horizontal edges: a row is in or out
-            a_safe = torch.where(flat_edge, torch.ones_like(a_), a_)
-            slope, icpt = -E[:, :, 1] / a_safe, -E[:, :, 2] / a_safe  # u_k(v) = slope v + icpt
-            is_lower = (a_ > 0) & ~flat_edge
-            is_upper = (a_ < 0) & ~flat_edge
-            inf = float("inf")
-            # one table of per-face row constants: 8 bounds (slope, icpt) as maxima: [lower edges, x >= xlo,
-            # -upper edges, -x >= -xhi] (unused edges: -inf), then y0 and 1/depth = iz . (u, v, 1)
-            zero3 = torch.zeros_like(slope)
-            xlo, xhi = lo[:, :1].clamp(-1, w), hi[:, :1].clamp(-1, w)
-            inv_z = gn / torch.where(sgn_s != 0, nv0, torch.ones_like(nv0))[:, None]
-            table = torch.cat([torch.where(is_lower, slope, zero3), torch.zeros_like(xlo),
-                               torch.where(is_upper, -slope, zero3), torch.zeros_like(xlo),
-                               torch.where(is_lower, icpt, -inf), xlo, torch.where(is_upper, -icpt, -inf), -xhi,
-                               y0[:, None], inv_z], 1)  # (F, 20)
-            has_flat = bool(flat_edge.any())
-            zinv_max = 1.0 / near
-            clamp_lo = torch.tensor([0.0, 1.0 - w], dtype=dtype, device=device)
-            clamp_hi = torch.tensor([float(w), 1.0], dtype=dtype, device=device)
-            rowbase = fimg_s * (h * w) + y0.long() * w  # flat index of (x = 0, y0) per face
-            for fid, dy in expand(rows, chunk):
-                tr = gather(table, fid)
-                yy = tr[:, 16] + dy
-                q = torch.addcmul(tr[:, 8:16], tr[:, :8], yy[:, None])
-                lu = q.view(-1, 2, 4).amax(2)  # (lower, -upper)
-                if has_flat:  # rows outside a horizontal edge's half-plane are empty
-                    e_ = gather(E, fid)
-                    bad = (flat_edge[fid] & (e_[:, :, 1] * yy[:, None] + e_[:, :, 2] < 0)).any(1)
-                    lu[:, 1] = torch.where(bad, inf, lu[:, 1])
-                # degenerate (sliver) faces can give inf - inf = NaN bounds: make those spans empty
-                lu = torch.nan_to_num(lu, nan=inf, posinf=inf, neginf=-inf)
-                xs = torch.ceil(lu - 1e-4).clamp(clamp_lo, clamp_hi)  # (xl, -xr)
-                xl = xs[:, 0]
-                span = (1 - xs.sum(1)).clamp_min(0).long()
-                # per row: 1/depth at the span start and its x slope, flat index of the span start, face id
-                zr = torch.stack([torch.addcmul(tr[:, 19], tr[:, 17], xl).addcmul_(tr[:, 18], yy), tr[:, 17]], 1)
-                lr = torch.stack([gather(rowbase, fid) + dy * w + xl.long(), fid if gid is None else gather(gid, fid)], 1)
-                for pid, dx in expand(span, chunk):
-                    zp, lp = gather(zr, pid), gather(lr, pid)
-                    zinv = torch.addcmul(zp[:, 0], zp[:, 1], dx.to(dtype))
-                    key = ((1.0 / zinv).float().view(torch.int32).long() << 32) | lp[:, 1]
-                    key = torch.where((zinv > 0) & (zinv <= zinv_max), key, _KEY_EMPTY)
-                    buf.scatter_reduce_(0, lp[:, 0] + dx, key, reduce="amin", include_self=True)
-        covered = buf != _KEY_EMPTY
-        pix = torch.nonzero(covered).flatten()
-        pix_face = buf[pix] & 0xFFFFFFFF
-        face = torch.full((npix,), -1, dtype=torch.long, device=device)
-        face[pix] = pix_face
-        obj = torch.full((npix,), -1, dtype=torch.long, device=device)
-        obj[pix] = face_object[pix_face]
-
-    # differentiable part: only covered pixels
-    if pix.numel():
-        # planes with autograd only for the visible faces (a mark / cumsum compaction: no sort)
-        seen = torch.zeros(faces.shape[0], dtype=torch.bool, device=device)
-        seen[pix_face] = True
-        vis = torch.nonzero(seen).flatten()
-        slot = (torch.cumsum(seen, 0) - 1)[pix_face]
-        C, nv0 = _plane_rows(gather(verts_cam, gather(faces, vis)))
-        G = apply_matrix(C, Kinv.transpose(1, 2), gather(face_image, vis), batched=True)  # C @ Kinv per face
-        # t = G (u, v, 1) = C d for the ray d = Kinv (u, v, 1) of each pixel centre: (b1, b2, 1) n.d
-        rem = pix % (h * w) if nb > 1 else pix
-        p = torch.stack([rem % w, rem // w, torch.ones_like(rem)], -1).to(dtype)
-        t = torch.bmm(gather(G, slot), p[:, :, None])[:, :, 0]
-        tn = t[:, 2:]
-        b12 = t[:, :2] / tn
-        pix_bary = torch.cat([1 - b12.sum(1, keepdim=True), b12], 1)
-        pix_depth = gather(nv0, slot) / tn[:, 0]
-    else:
-        zero = verts_cam.sum() * 0  # keeps the graph connected (backward works on an empty render)
-        pix_bary = verts_cam.new_zeros((0, 3)) + zero
-        pix_depth = verts_cam.new_zeros((0,)) + zero
+            facing = torch.sign(nv0)
+            rows = _face_rows(tri, C, nv0, facing, face_image, K, Kinv, (h, w), near, cull_backfaces)
+            _scan_rows(rows, buf, chunk, w, near)
+        covered, pix, pix_face, face, obj = _resolve(buf, face_object)
+    pix_bary, pix_depth = _barycentrics(verts_cam, faces, face_image, Kinv, pix, pix_face, nb, (h, w))
     return Raster(face=face.view(nb, h, w), object=obj.view(nb, h, w), mask=covered.view(nb, h, w), pix=pix,
                   pix_face=pix_face, pix_bary=pix_bary, K=K, face_image=face_image, face_object=face_object,
-                  size=(h, w), near=near, facing=sgn, pix_depth=pix_depth, Kinv=Kinv)
+                  size=(h, w), near=near, facing=facing, pix_depth=pix_depth, Kinv=Kinv)
+
+
+@dataclass
+class _FaceRows:
+    """The faces to scan as per-face row constants (F' faces: all, or the front faces when culling).
+
+    table (F', 20): see :func:`_row_table`; rows (F',) long: the pixel rows each face spans (0: skipped);
+    rowbase (F',) long: the flat pixel index of (x = 0, first row); E (F', 3, 3): the sign-normalised edge
+    functions of the pixel (u, v, 1), flat_edge (F', 3): which of them are horizontal, has_flat: any is;
+    gid (F',): the global face id of each scanned face (None: all faces, in order).
+    """
+
+    table: torch.Tensor
+    rows: torch.Tensor
+    rowbase: torch.Tensor
+    E: torch.Tensor
+    flat_edge: torch.Tensor
+    has_flat: bool
+    gid: torch.Tensor | None
+
+
+@torch.no_grad()
+def _face_rows(tri: torch.Tensor, C: torch.Tensor, nv0: torch.Tensor, sgn: torch.Tensor, face_image: torch.Tensor,
+               K: torch.Tensor, Kinv: torch.Tensor, size: tuple[int, int], near: float, cull_backfaces: bool) -> _FaceRows:
+    """Select the faces to scan (all, or those facing the camera) and set up their rows (:class:`_FaceRows`).
+
+    ``tri`` (F, 3, 3) camera-frame vertices, ``C``, ``nv0`` their :func:`_plane_rows`, ``sgn`` the sign of nv0
+    (F,). Zero-area faces
+    (|n| = 2 area, relative to the squared edge length), faces seen edge-on and faces wholly behind ``near`` span
+    no row.
+    """
+    h, w = size
+    fimg, gid = face_image, None
+    if cull_backfaces:
+        gid = torch.nonzero(sgn < 0).flatten()
+        tri, C, nv0, sgn, fimg = tri[gid], C[gid], nv0[gid], sgn[gid], face_image[gid]
+    G = apply_matrix(C, Kinv.transpose(1, 2), fimg)  # C @ Kinv per face
+    lo, hi, any_front = clipped_bbox(tri, K, near, fimg)
+    size2 = (tri[:, 1:] - tri[:, :1]).square().sum((1, 2))
+    ok = any_front & (C[:, 2].square().sum(-1) > 1e-14 * size2.square()) & (sgn != 0)
+    y0 = torch.ceil(lo[:, 1]).clamp(0, h)
+    rows = torch.where(ok, (torch.floor(hi[:, 1]).clamp(-1, h - 1) - y0 + 1).clamp_min(0), 0).long()
+    E, flat_edge = _edge_functions(G, sgn)
+    inv_z = G[:, 2] / torch.where(sgn != 0, nv0, torch.ones_like(nv0))[:, None]
+    table = _row_table(E, flat_edge, lo[:, :1].clamp(-1, w), hi[:, :1].clamp(-1, w), y0, inv_z)
+    rowbase = fimg * (h * w) + y0.long() * w  # flat index of (x = 0, y0) per face
+    return _FaceRows(table, rows, rowbase, E, flat_edge, bool(flat_edge.any()), gid)
+
+
+def _edge_functions(G: torch.Tensor, sgn: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The 3 sign-normalised homogeneous edge functions E (F, 3, 3) of each face's pixel p = (u, v, 1), and which
+    are horizontal (F, 3), from its plane rows ``G`` = C Kinv (F, 3, 3) (rows t1, t2, tn: linear in the pixel) and
+    side ``sgn`` (F,).
+
+    The part of a face with z > 0 is {p : E p >= 0}; a horizontal edge (a = 0 in E_k = a u + b v + c) puts a
+    whole row in or out.
+    """
+    g1, g2, gn = G[:, 0], G[:, 1], G[:, 2]
+    E = torch.stack([g1, g2, gn - g1 - g2], 1) * sgn[:, None, None]
+    a_ = E[:, :, 0]
+    return E, a_.abs() <= 1e-7 * E[:, :, :2].abs().amax(-1)
+
+
+def _row_table(E: torch.Tensor, flat_edge: torch.Tensor, xlo: torch.Tensor, xhi: torch.Tensor, y0: torch.Tensor,
+               inv_z: torch.Tensor) -> torch.Tensor:
+    """Per-face row constants (F, 20) from the edge functions, the x range [xlo, xhi] (F, 1) of the face's box,
+    its first row y0 (F,) and 1/depth = inv_z . (u, v, 1) (F, 3).
+
+    Per row v a face covers a span u in [lower, upper]: E_k = a u + b v + c >= 0 gives u >= -(b v + c) / a if
+    a > 0, u <= ... if a < 0. Columns: 8 bounds as (slope, intercept) of maxima [lower edges, x >= xlo, -upper
+    edges, -x >= -xhi] (unused edges: -inf): slopes 0-7, intercepts 8-15; then y0 (16) and inv_z (17-19).
+    """
+    a_ = E[:, :, 0]
+    a_safe = torch.where(flat_edge, torch.ones_like(a_), a_)
+    slope, icpt = -E[:, :, 1] / a_safe, -E[:, :, 2] / a_safe  # u_k(v) = slope v + icpt
+    is_lower = (a_ > 0) & ~flat_edge
+    is_upper = (a_ < 0) & ~flat_edge
+    inf = float("inf")
+    zero3 = torch.zeros_like(slope)
+    return torch.cat([torch.where(is_lower, slope, zero3), torch.zeros_like(xlo),
+                      torch.where(is_upper, -slope, zero3), torch.zeros_like(xlo),
+                      torch.where(is_lower, icpt, -inf), xlo, torch.where(is_upper, -icpt, -inf), -xhi,
+                      y0[:, None], inv_z], 1)
+
+
+@torch.no_grad()
+def _scan_rows(fr: _FaceRows, buf: torch.Tensor, chunk: int, w: int, near: float) -> None:
+    """The depth test: every covered pixel centre of every row of every face into ``buf`` (min of
+    ``depth_bits << 32 | face_id`` per pixel), about ``chunk`` rows and then pixels at a time."""
+    dtype, device = fr.table.dtype, fr.table.device
+    clamp_lo = torch.tensor([0.0, 1.0 - w], dtype=dtype, device=device)
+    clamp_hi = torch.tensor([float(w), 1.0], dtype=dtype, device=device)
+    for fid, dy in expand(fr.rows, chunk):
+        zr, lr, span = _row_spans(fr, fid, dy, w, clamp_lo, clamp_hi)
+        for pid, dx in expand(span, chunk):
+            _depth_keys(buf, zr, lr, pid, dx, 1.0 / near)
+
+
+@torch.no_grad()
+def _row_spans(fr: _FaceRows, fid: torch.Tensor, dy: torch.Tensor, w: int, clamp_lo: torch.Tensor,
+               clamp_hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """For rows ``dy`` of faces ``fid`` (N,): 1/depth at the span start and its x slope (N, 2), the flat index of
+    the span start and the global face id (N, 2) long, and the span's pixel count (N,) (clamped to the image)."""
+    inf = float("inf")
+    tr = gather(fr.table, fid)
+    yy = tr[:, 16] + dy
+    q = torch.addcmul(tr[:, 8:16], tr[:, :8], yy[:, None])
+    lu = q.view(-1, 2, 4).amax(2)  # (lower, -upper)
+    if fr.has_flat:  # rows outside a horizontal edge's half-plane are empty
+        e_ = gather(fr.E, fid)
+        bad = (fr.flat_edge[fid] & (e_[:, :, 1] * yy[:, None] + e_[:, :, 2] < 0)).any(1)
+        lu[:, 1] = torch.where(bad, inf, lu[:, 1])
+    # degenerate (sliver) faces can give inf - inf = NaN bounds: make those spans empty
+    lu = torch.nan_to_num(lu, nan=inf, posinf=inf, neginf=-inf)
+    xs = torch.ceil(lu - 1e-4).clamp(clamp_lo, clamp_hi)  # (xl, -xr)
+    xl = xs[:, 0]
+    span = (1 - xs.sum(1)).clamp_min(0).long()
+    zr = torch.stack([torch.addcmul(tr[:, 19], tr[:, 17], xl).addcmul_(tr[:, 18], yy), tr[:, 17]], 1)
+    lr = torch.stack([gather(fr.rowbase, fid) + dy * w + xl.long(), fid if fr.gid is None else gather(fr.gid, fid)], 1)
+    return zr, lr, span
+
+
+@torch.no_grad()
+def _depth_keys(buf: torch.Tensor, zr: torch.Tensor, lr: torch.Tensor, pid: torch.Tensor, dx: torch.Tensor,
+                zinv_max: float) -> None:
+    """Pixels ``dx`` of spans ``pid`` (rows of :func:`_row_spans`' ``zr``, ``lr``) into ``buf``: keys
+    ``depth_bits << 32 | face_id`` kept where 1/depth is in (0, 1/near]."""
+    zp, lp = gather(zr, pid), gather(lr, pid)
+    zinv = torch.addcmul(zp[:, 0], zp[:, 1], dx.to(zp.dtype))
+    key = ((1.0 / zinv).float().view(torch.int32).long() << 32) | lp[:, 1]
+    key = torch.where((zinv > 0) & (zinv <= zinv_max), key, _KEY_EMPTY)
+    buf.scatter_reduce_(0, lp[:, 0] + dx, key, reduce="amin", include_self=True)
+
+
+@torch.no_grad()
+def _resolve(buf: torch.Tensor, face_object: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The depth test's winners: covered (P,) bool, their flat indices pix (M,) and faces pix_face (M,), and the
+    dense face and object ids (P,) (-1 on background)."""
+    covered = buf != _KEY_EMPTY
+    pix = torch.nonzero(covered).flatten()
+    pix_face = buf[pix] & 0xFFFFFFFF
+    face = torch.full(buf.shape, -1, dtype=torch.long, device=buf.device)
+    face[pix] = pix_face
+    obj = torch.full(buf.shape, -1, dtype=torch.long, device=buf.device)
+    obj[pix] = face_object[pix_face]
+    return covered, pix, pix_face, face, obj
+
+
+def _barycentrics(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Tensor, Kinv: torch.Tensor,
+                  pix: torch.Tensor, pix_face: torch.Tensor, nb: int, size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Differentiable perspective-correct barycentrics (M, 3) and camera z (M,) of the covered pixels ``pix``.
+
+    The planes get autograd only for the visible faces (a mark / cumsum compaction: no sort); an empty render
+    keeps the graph connected (backward works on it).
+    """
+    h, w = size
+    dtype = verts_cam.dtype
+    if not pix.numel():
+        zero = verts_cam.sum() * 0
+        return verts_cam.new_zeros((0, 3)) + zero, verts_cam.new_zeros((0,)) + zero
+    seen = torch.zeros(faces.shape[0], dtype=torch.bool, device=pix.device)
+    seen[pix_face] = True
+    vis = torch.nonzero(seen).flatten()
+    slot = (torch.cumsum(seen, 0) - 1)[pix_face]
+    C, nv0 = _plane_rows(gather(verts_cam, gather(faces, vis)))
+    G = apply_matrix(C, Kinv.transpose(1, 2), gather(face_image, vis), batched=True)  # C @ Kinv per face
+    # t = G (u, v, 1) = C d for the ray d = Kinv (u, v, 1) of each pixel centre: (b1, b2, 1) n.d
+    rem = pix % (h * w) if nb > 1 else pix
+    p = torch.stack([rem % w, rem // w, torch.ones_like(rem)], -1).to(dtype)
+    t = torch.bmm(gather(G, slot), p[:, :, None])[:, :, 0]
+    tn = t[:, 2:]
+    b12 = t[:, :2] / tn
+    return torch.cat([1 - b12.sum(1, keepdim=True), b12], 1), gather(nv0, slot) / tn[:, 0]
 
 
 def interpolate(attr: torch.Tensor, rast: Raster, faces: torch.Tensor) -> torch.Tensor:

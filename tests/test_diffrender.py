@@ -422,9 +422,16 @@ def test_cull_backfaces_gives_the_same_render_for_closed_meshes():
     assert torch.allclose(i0, i1) and torch.allclose(g0, g1, atol=1e-5)
 
 
-def test_antialias_topology_argument_cache_and_background_none_agree():
-    """An explicit ``topology``, the cached one (same faces values, another tensor) and repeated calls give the same
-    image and gradients; ``background=None`` on a composited colour gives the same image as passing the background."""
+def test_antialias_topology_argument_per_call_topology_and_background_none_agree():
+    """An explicit ``topology`` built once, the one each call builds without it (also from a copy of the faces) and
+    repeated calls give bit-identical images and gradients; ``background=None`` on a composited colour gives the
+    same image as passing the background. A topology of other faces is refused, and diffrender keeps no
+    module-level cache (the explicit topology, held by the caller, is the only one)."""
+    import diffrender.camera
+    import diffrender.raster
+    import diffrender.shading
+    import diffrender.silhouette
+
     v, f = car_like()
     R = torch.tensor([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]) @ yaw_matrix(torch.tensor(-0.4))
     verts = ((v * 4.5) @ R.T + torch.tensor([0.2, 0.3, 10.0])).requires_grad_(True)
@@ -434,8 +441,8 @@ def test_antialias_topology_argument_cache_and_background_none_agree():
     col_v = torch.rand(len(v), 3, generator=torch.Generator().manual_seed(1))
     topo = dr.edge_topology(f)
     out = []
-    for kind in ("explicit", "cached", "cached_copy", "explicit", "composited"):
-        faces = f.clone() if kind == "cached_copy" else f
+    for kind in ("explicit", "per_call", "per_call_copy", "explicit", "composited"):
+        faces = f.clone() if kind == "per_call_copy" else f
         rast = dr.rasterize(verts, faces, fimg, fimg, K, (80, 96), cull_backfaces=True)
         col = dr.interpolate(col_v, rast, faces)
         if kind == "composited":
@@ -445,5 +452,11 @@ def test_antialias_topology_argument_cache_and_background_none_agree():
         (grad,) = torch.autograd.grad((img * torch.linspace(0, 1, 96)[:, None]).sum(), verts)
         out.append((img.detach(), grad))
     assert (out[0][0] != dr.composite(col, rast.mask, bg)).any(-1).sum() > 50  # the antialiasing did something
-    for img, grad in out[1:]:
-        assert torch.allclose(img, out[0][0], atol=1e-6) and torch.allclose(grad, out[0][1], atol=1e-5)
+    for img, grad in out[1:4]:
+        assert torch.equal(img, out[0][0]) and torch.equal(grad, out[0][1])
+    img, grad = out[4]
+    assert torch.allclose(img, out[0][0], atol=1e-6) and torch.allclose(grad, out[0][1], atol=1e-5)
+    with pytest.raises(ValueError, match="topology was built from 1935 faces"):
+        dr.antialias(col, rast, verts, f, K, bg, topology=dr.edge_topology(f[:-1]))
+    for module in (diffrender.camera, diffrender.raster, diffrender.shading, diffrender.silhouette):
+        assert not [n for n, x in vars(module).items() if isinstance(x, list | dict | set) and not n.startswith("__")]

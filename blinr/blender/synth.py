@@ -59,44 +59,71 @@ def plan_sequence(
     seed: int, frames: int, dt: float = 0.25, layout: str | None = None, mesh_resolution: float = 0.05, max_cars: int = 14
 ) -> dict:
     """Everything random about a sequence, from ``seed`` alone."""
-    from blinr.prior.procedural import generate_car
-
     rng = np.random.default_rng([seed, 0x5EED])
     layout = layout or LAYOUTS[int(rng.integers(len(LAYOUTS)))]
     ego_speed = float(rng.uniform(3.0, 8.0) if layout == "road" else rng.uniform(1.5, 3.5))
-    ego_y = -1.75 if layout == "road" else 0.0
     span = ego_speed * dt * frames
-    cars: list[tuple] = []
-    if layout == "road":
-        # parked cars along both kerbs, traffic in both lanes
-        for side in (-1, 1):
-            x = float(rng.uniform(4, 9))
-            while x < span + 45:
-                if rng.random() < 0.7:
-                    cars.append((x, side * 5.2 + rng.normal(0, 0.1), (0.0 if side < 0 else math.pi) + rng.normal(0, 0.04), 0.0))
-                x += float(rng.uniform(5.5, 9.0))
-        for _ in range(int(rng.integers(1, 3))):  # ahead in the ego lane
-            cars.append(
-                (float(rng.uniform(10, 30)), -1.75 + rng.normal(0, 0.15), rng.normal(0, 0.02), ego_speed * rng.uniform(0.6, 1.1))
-            )
-        for _ in range(int(rng.integers(1, 3))):  # oncoming
-            cars.append(
-                (
-                    span + float(rng.uniform(15, 45)),
-                    1.75 + rng.normal(0, 0.15),
-                    math.pi + rng.normal(0, 0.02),
-                    float(rng.uniform(3, 8)),
-                )
-            )
-    else:
-        for row_y, yaw in ((6.0, math.pi / 2), (-6.0, -math.pi / 2)):
-            x = float(rng.uniform(3, 6))
-            while x < span + 30:
-                if rng.random() < 0.75:
-                    cars.append((x, row_y + rng.normal(0, 0.2), yaw + rng.choice([0, math.pi]) + rng.normal(0, 0.06), 0.0))
-                x += float(rng.uniform(2.6, 3.2))
-        cars.append((span + float(rng.uniform(12, 25)), 1.2 + rng.normal(0, 0.2), math.pi, float(rng.uniform(1.5, 3.0))))
+    cars = _road_cars(rng, span, ego_speed) if layout == "road" else _parking_cars(rng, span)
     cars = sorted(cars, key=lambda c: abs(c[0] - 15.0))[: int(max_cars)]  # keep those nearest the view first
+    plans = _car_plans(cars, seed, mesh_resolution)
+    occluders = _occluders(rng, layout, span)
+    lighting = _lighting(rng)
+    ego = _ego(rng, -1.75 if layout == "road" else 0.0, ego_speed)
+    return {
+        "seed": int(seed),
+        "layout": layout,
+        "dt": dt,
+        "cars": plans,
+        "occluders": occluders,
+        "lighting": lighting,
+        "ego": ego,
+        "ground_color": [float(v) for v in rng.uniform(0.25, 0.4, 3)],
+    }
+
+
+def _road_cars(rng: np.random.Generator, span: float, ego_speed: float) -> list[tuple]:
+    """(x, y, yaw, speed) of the cars of a road: parked along both kerbs, traffic ahead in the ego lane, oncoming."""
+    cars: list[tuple] = []
+    for side in (-1, 1):
+        x = float(rng.uniform(4, 9))
+        while x < span + 45:
+            if rng.random() < 0.7:
+                cars.append((x, side * 5.2 + rng.normal(0, 0.1), (0.0 if side < 0 else math.pi) + rng.normal(0, 0.04), 0.0))
+            x += float(rng.uniform(5.5, 9.0))
+    for _ in range(int(rng.integers(1, 3))):  # ahead in the ego lane
+        cars.append(
+            (float(rng.uniform(10, 30)), -1.75 + rng.normal(0, 0.15), rng.normal(0, 0.02), ego_speed * rng.uniform(0.6, 1.1))
+        )
+    for _ in range(int(rng.integers(1, 3))):  # oncoming
+        cars.append(
+            (
+                span + float(rng.uniform(15, 45)),
+                1.75 + rng.normal(0, 0.15),
+                math.pi + rng.normal(0, 0.02),
+                float(rng.uniform(3, 8)),
+            )
+        )
+    return cars
+
+
+def _parking_cars(rng: np.random.Generator, span: float) -> list[tuple]:
+    """(x, y, yaw, speed) of the cars of a parking lot: two rows of parked cars and one driving along the aisle."""
+    cars: list[tuple] = []
+    for row_y, yaw in ((6.0, math.pi / 2), (-6.0, -math.pi / 2)):
+        x = float(rng.uniform(3, 6))
+        while x < span + 30:
+            if rng.random() < 0.75:
+                cars.append((x, row_y + rng.normal(0, 0.2), yaw + rng.choice([0, math.pi]) + rng.normal(0, 0.06), 0.0))
+            x += float(rng.uniform(2.6, 3.2))
+    cars.append((span + float(rng.uniform(12, 25)), 1.2 + rng.normal(0, 0.2), math.pi, float(rng.uniform(1.5, 3.0))))
+    return cars
+
+
+def _car_plans(cars: list[tuple], seed: int, mesh_resolution: float) -> list[CarPlan]:
+    """One :class:`CarPlan` per (x, y, yaw, speed), with its procedural car (seed ``CAR_SEED_BASE + 1000 seed + i``)
+    and a coarse 12 cm mesh of it."""
+    from blinr.prior.procedural import generate_car
+
     plans = []
     for i, (x, y, yaw, v) in enumerate(cars):
         s = CAR_SEED_BASE + int(seed) * 1000 + i
@@ -112,6 +139,11 @@ def plan_sequence(
                 generate_car(s, resolution=0.12).mesh,
             )
         )
+    return plans
+
+
+def _occluders(rng: np.random.Generator, layout: str, span: float) -> list[dict]:
+    """1-3 pillars or hedges beside the road or the parking rows."""
     occluders = []
     for _ in range(int(rng.integers(1, 4))):
         kind = "pillar" if rng.random() < 0.5 else "hedge"
@@ -119,6 +151,11 @@ def plan_sequence(
         y = float((rng.choice([-1, 1])) * (rng.uniform(3.4, 4.0) if layout == "road" else rng.uniform(3.5, 4.2)))
         size = (0.5, 0.5, 3.0) if kind == "pillar" else (float(rng.uniform(2, 5)), 0.8, float(rng.uniform(0.9, 1.4)))
         occluders.append({"kind": kind, "center": [x, y, size[2] / 2], "size": list(size)})
+    return occluders
+
+
+def _lighting(rng: np.random.Generator) -> dict:
+    """Sun (direction from elevation and azimuth, strength, a warm tint) and sky."""
     elev = float(rng.uniform(15, 70))
     azim = float(rng.uniform(-math.pi, math.pi))
     sun_dir = [
@@ -127,7 +164,7 @@ def plan_sequence(
         -math.sin(math.radians(elev)),
     ]
     warm = float(rng.uniform(0, 1))
-    lighting = {
+    return {
         "sun_direction": sun_dir,
         "sun_strength": float(rng.uniform(1.5, 5.0)),
         "sun_color": [1.0, 0.95 - 0.15 * warm, 0.9 - 0.3 * warm],
@@ -135,22 +172,16 @@ def plan_sequence(
         "sky_strength": float(rng.uniform(0.3, 1.0)),
         "sun_elevation_deg": elev,
     }
-    ego = {
-        "y": ego_y,
-        "speed": ego_speed,
+
+
+def _ego(rng: np.random.Generator, y: float, speed: float) -> dict:
+    """The ego vehicle's lane offset, speed, yaw wobble and camera mount (height, pitch)."""
+    return {
+        "y": y,
+        "speed": speed,
         "yaw_amp": float(rng.uniform(0, 0.04)),
         "height": 1.5 + float(rng.uniform(-0.1, 0.3)),
         "pitch_deg": float(rng.uniform(3, 8)),
-    }
-    return {
-        "seed": int(seed),
-        "layout": layout,
-        "dt": dt,
-        "cars": plans,
-        "occluders": occluders,
-        "lighting": lighting,
-        "ego": ego,
-        "ground_color": [float(v) for v in rng.uniform(0.25, 0.4, 3)],
     }
 
 
@@ -293,13 +324,10 @@ def render_sequence(
 ) -> Path:
     """Render sequence ``seed`` with ``frames`` frames into ``out``; returns the sequence.json path."""
     import bpy
-    import cv2
 
-    from blinr.blender.render import render_passes
     from blinr.blender.scene import build_scene
     from blinr.blender.util import reset_blender
     from blinr.io import atomic_write_json, check_new_output
-    from blinr.scene import Camera, Scene, SceneObject, camera_record
 
     if frames < 1:
         raise BlenderInputError(f"--frames must be >= 1, got {frames}")
@@ -309,6 +337,39 @@ def render_sequence(
     check_new_output(out / "sequence.json", overwrite=overwrite)
     t_start = time.perf_counter()
     plan = plan_sequence(seed, frames, dt=dt, layout=layout, max_cars=max_cars)
+    scenes = _frame_scenes(plan, frames, dt, width, height)
+    reset_blender()
+    scene = bpy.context.scene
+    build_scene([s for s, _ in scenes], meshes=True, index_by="track", scene=scene)
+    _static_scene(plan, scene)
+    doc_frames = []
+    render_s = 0.0
+    for s, T_ego in scenes:
+        cam_rec, object_index, seconds = _render_frame(scene, s, out, seed=seed, samples=samples, threads=threads, depth=depth)
+        render_s += seconds
+        alone = _unoccluded_pixels(plan["cars"], s.timestamp, s.cameras[0]) if visibility else {}
+        doc_frames.append(
+            {
+                "index": s.frame_index,
+                "timestamp": s.timestamp,
+                "token": f"synth-{seed}-{s.frame_index:06d}",
+                "T_ego_to_world": T_ego.tolist(),
+                "cameras": [cam_rec],
+                "annotations": _annotations(plan["cars"], s.timestamp, object_index, alone),
+            }
+        )
+    doc = _sequence_doc(plan, doc_frames, samples=samples, width=width, height=height, render_s=render_s)
+    doc["seconds"] = time.perf_counter() - t_start
+    if detections:
+        _add_detections(doc, out / "sequence.json", seed)
+    return atomic_write_json(out / "sequence.json", doc, indent=1)  # written once, when complete
+
+
+def _frame_scenes(plan: dict, frames: int, dt: float, width: int, height: int) -> list[tuple]:
+    """(:class:`blinr.scene.Scene`, T_ego_to_world) of every frame: the forward camera and every car (the meshes
+    on the first frame only: the scene builder keeps them)."""
+    from blinr.scene import Camera, Scene, SceneObject
+
     f = 0.75 * width
     K = np.array([[f, 0.0, (width - 1) / 2], [0.0, f, (height - 1) / 2], [0.0, 0.0, 1.0]])
     scenes = []
@@ -323,71 +384,77 @@ def render_sequence(
             for p in plan["cars"]
         ]
         scenes.append((Scene(i, t, [cam], objs), T_ego))
-    reset_blender()
-    scene = bpy.context.scene
-    build_scene([s for s, _ in scenes], meshes=True, index_by="track", scene=scene)
-    _static_scene(plan, scene)
-    doc_frames = []
-    render_s = 0.0
-    for s, T_ego in scenes:
-        cam = s.cameras[0]
-        r = render_passes(scene, samples=samples, seed=seed, frame=s.frame_index, threads=threads, filter_width=1.5)
-        render_s += r.seconds
-        # the mask: object index of the pixel centre is jittered by the 1.5 px filter; take it from a
-        # second, centre-sampled data pass so masks match the pinhole model exactly
-        rm = render_passes(scene, samples=1, seed=seed, frame=s.frame_index, threads=threads, filter_width=0.01)
-        render_s += rm.seconds
-        img_rel = f"images/{cam.name}/{s.frame_index:06d}.png"
-        mask_rel = f"masks/{cam.name}/{s.frame_index:06d}.png"
-        (out / img_rel).parent.mkdir(parents=True, exist_ok=True)
-        (out / mask_rel).parent.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(out / img_rel), r.srgb8()[:, :, ::-1])
-        cv2.imwrite(str(out / mask_rel), rm.object_index.astype(np.uint16))
-        cam_rec = {**camera_record(cam, img_rel), "width": width, "height": height, "mask_path": mask_rel}
-        if depth:
-            dep_rel = f"depth/{cam.name}/{s.frame_index:06d}.npy"
-            (out / dep_rel).parent.mkdir(parents=True, exist_ok=True)
-            np.save(out / dep_rel, rm.depth.astype(np.float32))
-            cam_rec["depth_path"] = dep_rel
-        alone = _unoccluded_pixels(plan["cars"], s.timestamp, cam) if visibility else {}
-        anns = []
-        for p in plan["cars"]:
-            px = int((rm.object_index == p.instance).sum())
-            full = alone.get(p.instance)
-            vis_frac = min(1.0, px / full) if full else (0.0 if full == 0 else None)
-            if px == 0 and not full:
-                continue  # not in view
-            anns.append(
-                {
-                    "box": p.box(s.timestamp).tolist(),
-                    "label": "car",
-                    "instance_id": f"car_{p.instance:03d}",
-                    "mask_id": p.instance,
-                    "num_pts": -1,
-                    "mask_pixels": px,
-                    "unoccluded_pixels": full,
-                    "visible_fraction": vis_frac,
-                    "visibility": visibility_level(vis_frac),
-                    "speed": p.speed,
-                }
-            )
-        doc_frames.append(
+    return scenes
+
+
+def _render_frame(scene, s, out: Path, *, seed: int, samples: int, threads: int | None,
+                  depth: bool) -> tuple[dict, np.ndarray, float]:
+    """Render frame ``s`` (a :class:`blinr.scene.Scene`) and write its image, mask (and depth) under ``out``.
+
+    Returns the camera record, the object-index image (H, W) and the render seconds.
+    """
+    import cv2
+
+    from blinr.blender.render import render_passes
+    from blinr.scene import camera_record
+
+    cam = s.cameras[0]
+    r = render_passes(scene, samples=samples, seed=seed, frame=s.frame_index, threads=threads, filter_width=1.5)
+    # the mask: object index of the pixel centre is jittered by the 1.5 px filter; take it from a
+    # second, centre-sampled data pass so masks match the pinhole model exactly
+    rm = render_passes(scene, samples=1, seed=seed, frame=s.frame_index, threads=threads, filter_width=0.01)
+    img_rel = f"images/{cam.name}/{s.frame_index:06d}.png"
+    mask_rel = f"masks/{cam.name}/{s.frame_index:06d}.png"
+    (out / img_rel).parent.mkdir(parents=True, exist_ok=True)
+    (out / mask_rel).parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(out / img_rel), r.srgb8()[:, :, ::-1])
+    cv2.imwrite(str(out / mask_rel), rm.object_index.astype(np.uint16))
+    cam_rec = {**camera_record(cam, img_rel), "width": cam.width, "height": cam.height, "mask_path": mask_rel}
+    if depth:
+        dep_rel = f"depth/{cam.name}/{s.frame_index:06d}.npy"
+        (out / dep_rel).parent.mkdir(parents=True, exist_ok=True)
+        np.save(out / dep_rel, rm.depth.astype(np.float32))
+        cam_rec["depth_path"] = dep_rel
+    return cam_rec, rm.object_index, r.seconds + rm.seconds
+
+
+def _annotations(car_plans: list[CarPlan], t: float, object_index: np.ndarray, alone: dict[int, int]) -> list[dict]:
+    """Ground truth of the cars in view at time ``t``: box, ids, mask pixels, unoccluded pixels (``alone``) and
+    the visible fraction with its visibility level."""
+    anns = []
+    for p in car_plans:
+        px = int((object_index == p.instance).sum())
+        full = alone.get(p.instance)
+        vis_frac = min(1.0, px / full) if full else (0.0 if full == 0 else None)
+        if px == 0 and not full:
+            continue  # not in view
+        anns.append(
             {
-                "index": s.frame_index,
-                "timestamp": s.timestamp,
-                "token": f"synth-{seed}-{s.frame_index:06d}",
-                "T_ego_to_world": T_ego.tolist(),
-                "cameras": [cam_rec],
-                "annotations": anns,
+                "box": p.box(t).tolist(),
+                "label": "car",
+                "instance_id": f"car_{p.instance:03d}",
+                "mask_id": p.instance,
+                "num_pts": -1,
+                "mask_pixels": px,
+                "unoccluded_pixels": full,
+                "visible_fraction": vis_frac,
+                "visibility": visibility_level(vis_frac),
+                "speed": p.speed,
             }
         )
-    doc = {
+    return anns
+
+
+def _sequence_doc(plan: dict, doc_frames: list[dict], *, samples: int, width: int, height: int, render_s: float) -> dict:
+    """The sequence.json document (:mod:`blinr.blender.synth_format`) of a rendered plan, without ``seconds``."""
+    seed = plan["seed"]
+    return {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "name": f"synth-{seed:06d}",
         "seed": int(seed),
         "layout": plan["layout"],
-        "dt": dt,
+        "dt": plan["dt"],
         "render": {
             "engine": "CYCLES",
             "device": "CPU",
@@ -412,18 +479,20 @@ def render_sequence(
             for p in plan["cars"]
         ],
         "frames": doc_frames,
-        "seconds": time.perf_counter() - t_start,
     }
-    if detections:  # simulated monocular detections, seeded by the sequence seed, so `blinr track sequence` runs as is
-        from blinr.datasets.sequence import sequence_from_doc
-        from blinr.datasets.types import detection_record
-        from blinr.detections.simulate import simulate_detections
 
-        dets = simulate_detections(sequence_from_doc(doc, out / "sequence.json")[0], seed=seed)
-        for f, ds in zip(doc_frames, dets, strict=True):
-            f["detections"] = [detection_record(d) for d in ds]
-        doc["detections"] = "blinr.detections.simulate (default config), seed = sequence seed"
-    return atomic_write_json(out / "sequence.json", doc, indent=1)  # written once, when complete
+
+def _add_detections(doc: dict, path: Path, seed: int) -> None:
+    """Simulated monocular detections in every frame of ``doc``, seeded by the sequence seed, so that
+    ``blinr track sequence`` runs on the folder as is."""
+    from blinr.datasets.sequence import sequence_from_doc
+    from blinr.datasets.types import detection_record
+    from blinr.detections.simulate import simulate_detections
+
+    dets = simulate_detections(sequence_from_doc(doc, path)[0], seed=seed)
+    for f, ds in zip(doc["frames"], dets, strict=True):
+        f["detections"] = [detection_record(d) for d in ds]
+    doc["detections"] = "blinr.detections.simulate (default config), seed = sequence seed"
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:

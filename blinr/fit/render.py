@@ -391,8 +391,8 @@ def render_views(
     bg = background.permute(0, 2, 3, 1)
     img = torch.cat([rgb + (1.0 - cov) * bg, cov], -1)  # background where uncovered
     bg4 = torch.cat([bg, torch.zeros_like(bg[..., :1])], -1)
-    if hasattr(dr, "antialias"):
-        img = dr.antialias(img, rast, verts_cam, faces, vs.K.to(dev, dtype), bg4)
+    topology = dr.edge_topology(faces, face_image if B > 1 else None)  # built per call: the culling changes the faces
+    img = dr.antialias(img, rast, verts_cam, faces, vs.K.to(dev, dtype), bg4, topology=topology)
     img = img.permute(0, 3, 1, 2)
     own = rast.object == torch.tensor([v.obj for v in vs.views], device=dev)[:, None, None]
     kept = dict(raster=rast, faces=faces, vert_index=v_order[src_v], shade=shade) if keep_raster else {}
