@@ -35,7 +35,6 @@ ALLOWED: dict[str, str] = {}
 # before the entry is removed), an entry of ALLOWED that is not over it fails.
 PENDING: dict[str, str] = {
     "blinr/commands/track.py::register": "#17: the argument definitions of `blinr track`, to split per subcommand",
-    "blinr/fit/render.py::render_views": "#17: to split into vertex/face packing, culling and shading",
 }
 _NOT_CODE = {
     tokenize.COMMENT,

@@ -18,6 +18,7 @@ renders the composite of a whole camera image (any size) for inspection.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -296,6 +297,94 @@ def _object_ranges(index: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Ten
     return order, counts, starts
 
 
+@dataclass
+class _PairGeometry:
+    """The vertices of every (object, camera) pair in that camera's frame, and their faces per view."""
+
+    verts_cam: torch.Tensor  # (Vp, 3) camera frame (OpenCV)
+    colors: torch.Tensor  # (Vp, 3)
+    vert_index: torch.Tensor  # (Vp,) index into the packed mesh's vertices
+    faces: torch.Tensor  # (Fp, 3) into verts_cam
+    face_image: torch.Tensor  # (Fp,) view index
+    face_object: torch.Tensor  # (Fp,) object index
+
+
+def _pair_vertices(mesh, R: torch.Tensor, t: torch.Tensor, s: torch.Tensor, vs: ViewSet):
+    """Every object's vertices posed (object -> world: ``s R x + t``) into each camera that sees it (world ->
+    camera: ``vs.T_wc``), with the sorting that makes the faces' indices local to an object."""
+    dev, dtype = R.device, R.dtype
+    n_obj = R.shape[0]
+    vobj = mesh.vert_object.long()
+    v_order, v_count, v_start = _object_ranges(vobj, n_obj)
+    # local vertex index of every vertex within its object (after sorting)
+    rank = torch.empty_like(v_order)
+    rank[v_order] = torch.arange(v_order.numel(), device=dev)
+    local = rank - v_start[vobj]  # (V,)
+    faces_local = local[mesh.faces.long()]  # (F, 3), sorted-object-local indices
+    verts_sorted = mesh.verts[v_order]
+    p_obj = torch.tensor([p[0] for p in vs.pairs], dtype=torch.long, device=dev)
+    p_cam = torch.tensor([p[1] for p in vs.pairs], dtype=torch.long, device=dev)
+    pv_count = v_count[p_obj]
+    pv_start = torch.cumsum(pv_count, 0) - pv_count
+    pair_of_v = torch.repeat_interleave(torch.arange(len(vs.pairs), device=dev), pv_count)
+    src_v = v_start[p_obj][pair_of_v] + (torch.arange(pair_of_v.numel(), device=dev) - pv_start[pair_of_v])
+    T = vs.T_wc.to(dev, dtype)
+    A = T[p_cam, :3, :3] @ R[p_obj] * s[p_obj, None, None]  # (P, 3, 3)
+    b = (T[p_cam, :3, :3] @ t[p_obj, :, None])[..., 0] + T[p_cam, :3, 3]  # (P, 3)
+    verts_cam = torch.einsum("vij,vj->vi", A[pair_of_v], verts_sorted[src_v]) + b[pair_of_v]
+    return verts_cam, mesh.colors[v_order][src_v], v_order[src_v], faces_local, p_obj, pv_start
+
+
+def _pair_geometry(mesh, R: torch.Tensor, t: torch.Tensor, s: torch.Tensor, vs: ViewSet) -> _PairGeometry:
+    """:class:`_PairGeometry` of the view set: each view draws the faces of the pairs in ``vs.view_pairs``."""
+    dev = R.device
+    verts_cam, colors, vert_index, faces_local, p_obj, pv_start = _pair_vertices(mesh, R, t, s, vs)
+    f_order, f_count, f_start = _object_ranges(mesh.face_object.long(), R.shape[0])
+    vp_view = torch.tensor([vi for vi, row in enumerate(vs.view_pairs) for _ in row], dtype=torch.long, device=dev)
+    vp_pair = torch.tensor([k for row in vs.view_pairs for k in row], dtype=torch.long, device=dev)
+    vp_fcount = f_count[p_obj[vp_pair]]
+    vp_fstart = torch.cumsum(vp_fcount, 0) - vp_fcount
+    owner = torch.repeat_interleave(torch.arange(vp_pair.numel(), device=dev), vp_fcount)
+    fsrc = f_order[f_start[p_obj[vp_pair]][owner] + (torch.arange(owner.numel(), device=dev) - vp_fstart[owner])]
+    return _PairGeometry(
+        verts_cam=verts_cam, colors=colors, vert_index=vert_index, faces=faces_local[fsrc] + pv_start[vp_pair][owner, None],
+        face_image=vp_view[owner], face_object=p_obj[vp_pair][owner],
+    )
+
+
+def _cull(g: _PairGeometry, vs: ViewSet, backfaces: bool, outside: bool) -> _PairGeometry:
+    """Drop faces that cannot cover a pixel: back faces of the closed, outward-oriented meshes (their
+    silhouette edges become boundary edges of the front faces, which the antialiasing treats as contours as
+    well), and faces wholly beyond one side of their view's window."""
+    faces, face_image, face_object = g.faces, g.face_image, g.face_object
+    if backfaces:
+        with torch.no_grad():
+            tri = g.verts_cam.detach()[faces]
+            front = (torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]) * tri[:, 0]).sum(-1) < 0
+        faces, face_image, face_object = faces[front], face_image[front], face_object[front]
+    if outside:
+        Hs, Ws = vs.size
+        keep = ~_outside_window(g.verts_cam.detach(), faces, face_image, vs.K.to(g.verts_cam.device, g.verts_cam.dtype), Hs, Ws)
+        faces, face_image, face_object = faces[keep], face_image[keep], face_object[keep]
+    return dataclasses.replace(g, faces=faces, face_image=face_image, face_object=face_object)
+
+
+def _shaded_colour(g: _PairGeometry, rast, shading: float, light_dir) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+    """(albedo x shading, the shading factor or None, coverage) per pixel (B, S, S, .): the vertex colours (and
+    normals) interpolated; with ``shading`` > 0 a two-sided Lambert factor ``1 - shading + shading |n . l|``."""
+    attr = g.colors
+    if shading > 0:
+        attr = torch.cat([g.colors, dr.vertex_normals(g.verts_cam, g.faces)], -1)
+    col = dr.interpolate(torch.cat([attr, torch.ones_like(attr[:, :1])], -1), rast, g.faces)  # (B, S, S, C+1)
+    rgb, shade = col[..., :3], None
+    if shading > 0:
+        light = -torch.as_tensor(light_dir, dtype=col.dtype, device=col.device)
+        shade = dr.shade_lambert(torch.ones_like(col[..., :1]), col[..., 3:6], light, ambient=1.0 - shading, diffuse=shading,
+                                 two_sided=True)
+        rgb = rgb * shade
+    return rgb, shade, col[..., -1:]
+
+
 def render_views(
     mesh,
     R: torch.Tensor,
@@ -326,78 +415,19 @@ def render_views(
     dev, dtype = R.device, R.dtype
     if background is None:
         background = torch.zeros(B, 3, Hs, Ws, dtype=dtype, device=dev)
-    n_obj = R.shape[0]
-    vobj = mesh.vert_object.long()
-    fobj = mesh.face_object.long()
-    v_order, v_count, v_start = _object_ranges(vobj, n_obj)
-    f_order, f_count, f_start = _object_ranges(fobj, n_obj)
-    # local vertex index of every vertex within its object (after sorting)
-    rank = torch.empty_like(v_order)
-    rank[v_order] = torch.arange(v_order.numel(), device=dev)
-    local = rank - v_start[vobj]  # (V,)
-    faces_local = local[mesh.faces.long()]  # (F, 3), sorted-object-local indices
-    verts_sorted = mesh.verts[v_order]
-    colors_sorted = mesh.colors[v_order]
-
-    pairs = vs.pairs
-    p_obj = torch.tensor([p[0] for p in pairs], dtype=torch.long, device=dev)
-    p_cam = torch.tensor([p[1] for p in pairs], dtype=torch.long, device=dev)
-    # vertices of every (object, camera) pair
-    pv_count = v_count[p_obj]
-    pv_start = torch.cumsum(pv_count, 0) - pv_count
-    pair_of_v = torch.repeat_interleave(torch.arange(len(pairs), device=dev), pv_count)
-    src_v = v_start[p_obj][pair_of_v] + (torch.arange(pair_of_v.numel(), device=dev) - pv_start[pair_of_v])
-    T = vs.T_wc.to(dev, dtype)
-    A = T[p_cam, :3, :3] @ R[p_obj] * s[p_obj, None, None]  # (P, 3, 3)
-    b = (T[p_cam, :3, :3] @ t[p_obj, :, None])[..., 0] + T[p_cam, :3, 3]  # (P, 3)
-    verts_cam = torch.einsum("vij,vj->vi", A[pair_of_v], verts_sorted[src_v]) + b[pair_of_v]
-    colors = colors_sorted[src_v]
-
-    # faces of every (view, drawn pair)
-    vp_view = torch.tensor([vi for vi, row in enumerate(vs.view_pairs) for _ in row], dtype=torch.long, device=dev)
-    vp_pair = torch.tensor([k for row in vs.view_pairs for k in row], dtype=torch.long, device=dev)
-    vp_fcount = f_count[p_obj[vp_pair]]
-    vp_fstart = torch.cumsum(vp_fcount, 0) - vp_fcount
-    owner = torch.repeat_interleave(torch.arange(vp_pair.numel(), device=dev), vp_fcount)
-    fsrc = f_order[f_start[p_obj[vp_pair]][owner] + (torch.arange(owner.numel(), device=dev) - vp_fstart[owner])]
-    faces = faces_local[fsrc] + pv_start[vp_pair][owner, None]
-    face_image = vp_view[owner]
-    face_object = p_obj[vp_pair][owner]
-    if cull_backfaces:
-        # closed, outward-oriented meshes: back faces are never visible; their silhouette edges become
-        # boundary edges of the front faces, which the antialiasing treats as contours as well
-        with torch.no_grad():
-            tri = verts_cam.detach()[faces]
-            front = (torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]) * tri[:, 0]).sum(-1) < 0
-        faces, face_image, face_object = faces[front], face_image[front], face_object[front]
-    if cull_outside:
-        keep = ~_outside_window(verts_cam.detach(), faces, face_image, vs.K.to(dev, dtype), Hs, Ws)
-        faces, face_image, face_object = faces[keep], face_image[keep], face_object[keep]
-
-    rast = dr.rasterize(verts_cam, faces, face_image, face_object, vs.K.to(dev, dtype), size=(Hs, Ws), num_images=B)
-    attr = colors
-    if shading > 0:
-        attr = torch.cat([colors, _vertex_normals(verts_cam, faces)], -1)
-    col = dr.interpolate(torch.cat([attr, torch.ones_like(attr[:, :1])], -1), rast, faces)  # (B, S, S, C+1)
-    rgb = col[..., :3]
-    shade = None
-    if shading > 0:
-        n = F.normalize(col[..., 3:6], dim=-1)
-        ld = F.normalize(torch.tensor(light_dir, dtype=dtype, device=dev), dim=0)
-        lam = (n * -ld).sum(-1, keepdim=True).abs()
-        shade = 1.0 - shading + shading * lam
-        rgb = rgb * shade
-    cov = col[..., -1:]
+    g = _cull(_pair_geometry(mesh, R, t, s, vs), vs, cull_backfaces, cull_outside)
+    K = vs.K.to(dev, dtype)
+    rast = dr.rasterize(g.verts_cam, g.faces, g.face_image, g.face_object, K, size=(Hs, Ws), num_images=B)
+    rgb, shade, cov = _shaded_colour(g, rast, shading, light_dir)
     bg = background.permute(0, 2, 3, 1)
     img = torch.cat([rgb + (1.0 - cov) * bg, cov], -1)  # background where uncovered
     bg4 = torch.cat([bg, torch.zeros_like(bg[..., :1])], -1)
-    topology = dr.edge_topology(faces, face_image if B > 1 else None)  # built per call: the culling changes the faces
-    img = dr.antialias(img, rast, verts_cam, faces, vs.K.to(dev, dtype), bg4, topology=topology)
-    img = img.permute(0, 3, 1, 2)
+    topology = dr.edge_topology(g.faces, g.face_image if B > 1 else None)  # built per call: the culling changes the faces
+    img = dr.antialias(img, rast, g.verts_cam, g.faces, K, bg4, topology=topology).permute(0, 3, 1, 2)
     own = rast.object == torch.tensor([v.obj for v in vs.views], device=dev)[:, None, None]
-    kept = dict(raster=rast, faces=faces, vert_index=v_order[src_v], shade=shade) if keep_raster else {}
+    kept = dict(raster=rast, faces=g.faces, vert_index=g.vert_index, shade=shade) if keep_raster else {}
     return Rendered(rgb=img[:, :3], alpha=img[:, 3:4], instance=rast.object, own=own & rast.mask, depth=rast.depth,
-                    n_faces=int(faces.shape[0]), **kept)
+                    n_faces=int(g.faces.shape[0]), **kept)
 
 
 @torch.no_grad()
@@ -412,13 +442,6 @@ def _outside_window(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: to
     u, v = p[..., 0] / z.clamp_min(1e-3), p[..., 1] / z.clamp_min(1e-3)
     out = (u < -margin).all(1) | (u > W - 1 + margin).all(1) | (v < -margin).all(1) | (v > H - 1 + margin).all(1)
     return ahead & out
-
-
-def _vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    tri = verts[faces]
-    fn = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    vn = torch.zeros_like(verts).index_add_(0, faces.reshape(-1), fn.repeat_interleave(3, 0))
-    return F.normalize(vn, dim=-1)
 
 
 @torch.no_grad()
