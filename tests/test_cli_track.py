@@ -302,7 +302,7 @@ def test_tracker_settings_override_the_preset():
     assert make_tracker("ab3dmot", None, {"max_age": 3}).config.max_age == 3
     with pytest.raises(ValueError, match="no setting acept.*settings: accept"):
         make_tracker("inr", None, {"acept": 0.8})
-    with pytest.raises(ValueError, match="weights has no field latnt"):
+    with pytest.raises(ValueError, match="weights has no field latnt; fields: iou, latent, "):
         make_tracker("inr", None, {"weights": {"latnt": 0}})
     with pytest.raises(ValueError, match="KEY=VALUE"):
         parse_settings(["accept"])

@@ -317,7 +317,7 @@ def test_load_fitter_refuses_unknown_settings():
     """A fitter setting that no FitConfig field takes is an error, not silently dropped (#17)."""
     from blinr.track.pipeline import load_fitter
 
-    with pytest.raises(ValueError, match="bogus_weight"):
+    with pytest.raises(ValueError, match="bogus_weight; fields: .*w_colour"):  # names the fields there are
         load_fitter({"bogus_weight": 1.0, "seed": 0}, prior="standin")
 
 
@@ -328,6 +328,19 @@ def test_tracker_config_checks_itself(field, value):
 
     with pytest.raises(ValueError, match=f"TrackerConfig.{field}"):
         preset("paper", **{field: value})
+
+
+@pytest.mark.parametrize(("field", "value"), [("algm", "auction"), ("metric", "iou_2d"), ("threshold", 2.0), ("min_hits", -1),
+                                              ("max_age", 1.5), ("min_score", "0.4"), ("labels", ("car", 3))])
+def test_ab3dmot_config_checks_itself(field, value):
+    """Ab3dmotConfig fails at construction (a preset's override too), naming the field, as TrackerConfig does."""
+    from blinr.track.ab3dmot import AB3DMOT_PRESETS
+    from blinr.track.pipeline import make_tracker
+
+    with pytest.raises(ValueError, match=f"Ab3dmotConfig.{field}"):
+        AB3DMOT_PRESETS["nuscenes"].with_(**{field: value})
+    with pytest.raises(ValueError, match=f"Ab3dmotConfig.{field}"):
+        make_tracker("ab3dmot", "kitti", {field: value})
 
 
 @pytest.mark.parametrize("model", ["ab3dmot", "reference", "paper"])

@@ -59,7 +59,7 @@ def _simulate(args) -> int:
         known = {f.name for f in fields(SimulatorConfig)}
         bad = set(overrides) - known
         if bad:
-            raise ValueError(f"{args.config}: unknown simulator field(s) {sorted(bad)}")
+            raise ValueError(f"{args.config}: unknown simulator field(s) {sorted(bad)}; fields: {', '.join(sorted(known))}")
         if "vis" in overrides:
             overrides["vis"] = {int(k): float(v) for k, v in overrides["vis"].items()}
         for k in ("labels", "fp_size"):

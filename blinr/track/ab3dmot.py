@@ -36,6 +36,22 @@ class Ab3dmotConfig:
     min_score: float = 0.0
     labels: tuple[str, ...] | None = ("car",)
 
+    def __post_init__(self) -> None:
+        """Checks itself, as TrackerConfig and FitConfig do: a bad preset or override fails here, naming the field."""
+        for name, allowed in (("algm", ("greedy", "hungar")), ("metric", ("giou_3d", "iou_3d"))):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"Ab3dmotConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        for name, lo, hi in (("threshold", -1.0, 1.0), ("min_score", 0.0, 1.0)):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not lo <= v <= hi:
+                raise ValueError(f"Ab3dmotConfig.{name} must be a number in [{lo:g}, {hi:g}], got {v!r}")
+        for name in ("min_hits", "max_age"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise ValueError(f"Ab3dmotConfig.{name} must be an integer >= 0, got {v!r}")
+        if self.labels is not None and not all(isinstance(x, str) for x in self.labels):
+            raise ValueError(f"Ab3dmotConfig.labels must be class names or None, got {self.labels!r}")
+
     def with_(self, **kw: Any) -> Ab3dmotConfig:
         return replace(self, **kw)
 
@@ -96,8 +112,6 @@ class Ab3dmot:
             if config not in AB3DMOT_PRESETS:
                 raise ValueError(f"unknown AB3DMOT preset {config!r}; choose from {', '.join(AB3DMOT_PRESETS)}")
             config = AB3DMOT_PRESETS[config]
-        if config.algm not in ("greedy", "hungar") or config.metric not in ("giou_3d", "iou_3d"):
-            raise ValueError(f"AB3DMOT config: algm {config.algm!r} / metric {config.metric!r} not supported")
         self.config = config
         self.tracks: list[_Trk] = []
         self.next_id = 1

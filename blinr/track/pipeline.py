@@ -61,7 +61,8 @@ def make_tracker(method: str, preset: str | None, overrides: dict[str, Any] | No
         if isinstance(overrides.get("weights"), dict):
             wbad = sorted(set(overrides["weights"]) - {f.name for f in dataclasses.fields(AffinityWeights)})
             if wbad:
-                raise ValueError(f"tracker setting weights has no field {', '.join(wbad)}")
+                known = ", ".join(f.name for f in dataclasses.fields(AffinityWeights))
+                raise ValueError(f"tracker setting weights has no field {', '.join(wbad)}; fields: {known}")
         if isinstance(overrides.get("labels"), list):
             overrides = {**overrides, "labels": tuple(overrides["labels"])}
         cfg = cfg.with_(**overrides)
@@ -216,7 +217,7 @@ def load_fitter(options: dict[str, Any] | None = None, patch_dir: str | Path | N
     known = {f.name for f in dataclasses.fields(FitConfig)}
     unknown = sorted(set(options or {}) - known)
     if unknown:  # a setting dropped silently would make a run that is not what its config says
-        raise ValueError(f"fitter options: unknown FitConfig field(s) {', '.join(unknown)}")
+        raise ValueError(f"fitter options: unknown FitConfig field(s) {', '.join(unknown)}; fields: {', '.join(sorted(known))}")
     opts = dict(options or {})
     if patch_dir is not None and "patch_dir" in known:
         opts["patch_dir"] = str(patch_dir)
