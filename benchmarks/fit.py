@@ -53,7 +53,7 @@ CONFIG_KEYS = (
 
 def load_prior(kind: str):
     if kind == "standin":
-        from blinr.fit.standin import TemplatePrior
+        from blinr.prior.standin import TemplatePrior
 
         return TemplatePrior(), "standin"
     try:
@@ -63,7 +63,7 @@ def load_prior(kind: str):
     except (FileNotFoundError, ImportError, RuntimeError) as e:
         if kind == "shipped":
             raise
-        from blinr.fit.standin import TemplatePrior
+        from blinr.prior.standin import TemplatePrior
 
         print(f"# prior weights unavailable ({e}); using the stand-in template prior", file=sys.stderr)
         return TemplatePrior(), "standin"
@@ -228,8 +228,8 @@ def perceptual_study(metrics=("gradpyr", "ssim", "randconv", "l2", "random_vgg")
 
     from blinr.datasets.types import Detection, Frame
     from blinr.fit.render import render_camera, yaw_matrix
-    from blinr.fit.standin import TemplatePrior
     from blinr.frames import rigid_transform
+    from blinr.prior.standin import TemplatePrior
     from blinr.scene import Camera
 
     G = TemplatePrior()

@@ -12,6 +12,13 @@
 
 Usage: python benchmarks/prior.py [--quick] [--weights PATH] [--heldout N] [--samples N]
 Last stdout line: a JSON object.
+
+GET3D (docs/get3d.md): ``python benchmarks/prior.py --prior get3d:PATH [--random-init] [--repeats N]`` measures
+only speed: generate 8 textured cars and back-propagate to (w_S, w_T) (gen_b8_ms, median of the repeats after
+one warm-up), forward only (gen_b8_fwd_ms), its phases, a fitter texture step (texture_step_b8_ms: w_S frozen,
+colours and backward to w_T), mesh sizes, on the checkpoint's tet grid and on the
+fitter's default grid (``FitConfig.mesh_cells``); ``--random-init`` first writes a full-size checkpoint with GET3D's
+random initialisation to PATH (speed does not depend on the weights' values; no NVIDIA weights needed).
 """
 
 from __future__ import annotations
@@ -34,7 +41,12 @@ def main(argv=None) -> int:
     ap.add_argument("--heldout", type=int, default=None, help="held-out cars (default 20, quick 4)")
     ap.add_argument("--samples", type=int, default=None, help="random samples for closedness (default 1000, quick 50)")
     ap.add_argument("--repeats", type=int, default=None)
+    ap.add_argument("--prior", default=None, help="get3d:PATH[?options]: GET3D speed only (docs/get3d.md)")
+    ap.add_argument("--random-init", action="store_true", help="with --prior get3d:PATH: write a random full-size checkpoint")
+    ap.add_argument("--threads", type=int, default=None, help="with --prior: torch threads (default: torch's)")
     args = ap.parse_args(argv)
+    if args.prior is not None:
+        return get3d_speed(args)
     import torch
     import trimesh
 
@@ -116,6 +128,107 @@ def main(argv=None) -> int:
         and res["weights_mb"] <= 20
         and (res["train_minutes"] or 1e9) <= 90
     )
+    print(json.dumps(res))
+    return 0
+
+
+def get3d_speed(args) -> int:
+    import torch
+
+    from blinr.fit.fitter import FitConfig
+    from blinr.prior import check_prior_spec
+    from blinr.prior.get3d import load_get3d, parse_spec
+    from blinr.prior.get3d.generator import GET3DPrior, release_config
+
+    spec = check_prior_spec(args.prior)
+    if not spec.startswith("get3d:"):
+        raise SystemExit("--prior: only get3d:PATH is measured here (the shipped prior: no --prior)")
+    path, _ = parse_spec(spec)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.random_init:
+        torch.manual_seed(0)
+        G0 = GET3DPrior(release_config())
+        path.parent.mkdir(parents=True, exist_ok=True)
+        torch.save({"G_ema": G0.state_dict()}, path)
+        del G0
+    t0 = time.perf_counter()
+    G = load_get3d(spec)
+    load_s = time.perf_counter() - t0
+    reps = args.repeats or (1 if args.quick else 3)
+    w_s0, w_t0 = G.sample_w(8, generator=torch.Generator().manual_seed(0))
+
+    def timed(H, backward: bool):
+        times, faces, verts = [], 0, 0
+        for _ in range(reps + 1):
+            w_s, w_t = w_s0.clone().requires_grad_(backward), w_t0.clone().requires_grad_(backward)
+            H.__dict__.pop("_trunk", None)  # no reuse of the trunk of the previous repeat (GET3DPrior.planes)
+            t = time.perf_counter()
+            with torch.set_grad_enabled(backward):
+                m = H.generate(w_s, w_t)
+                if backward:
+                    (m.verts.square().mean() + m.colors.mean()).backward()
+            times.append(time.perf_counter() - t)
+            faces, verts = len(m.faces) / 8, len(m.verts) / 8
+        return float(np.median(times[1:]) * 1000), faces, verts
+
+    def texture_step(H):  # a fitter texture step: w_S frozen, the trunk reused, colours + backward to w_T
+        with torch.no_grad():
+            geo = H.geometry(w_s0)
+        times = []
+        for _ in range(reps + 1):
+            w_t = w_t0.clone().requires_grad_(True)
+            t = time.perf_counter()
+            H.colors_at(geo.verts, geo.vert_object, w_s0, w_t).mean().backward()
+            times.append(time.perf_counter() - t)
+        return float(np.median(times[1:]) * 1000)
+
+    @torch.no_grad()
+    def phases(H):
+        ws_geo, ws_tex = H.ws_geo(w_s0), H.ws_tex(w_t0)
+        H.__dict__.pop("_trunk", None)
+        t = time.perf_counter()
+        sdf_planes, tex_planes = H.planes(ws_geo, ws_tex)
+        t_planes = time.perf_counter()
+        sdf, d = H.sdf_deformation(sdf_planes, ws_geo)
+        t_sdf = time.perf_counter()
+        v, f, vo, fo = H.extract(sdf, d)
+        t_mt = time.perf_counter()
+        H.texture_rgb(tex_planes, v, vo, ws_tex)
+        t_tex = time.perf_counter()
+        return {
+            "triplanes_ms": (t_planes - t) * 1000,
+            "sdf_mlp_ms": (t_sdf - t_planes) * 1000,
+            "dmtet_ms": (t_mt - t_sdf) * 1000,
+            "texture_ms": (t_tex - t_mt) * 1000,
+        }
+
+    res = {
+        "benchmark": "prior_get3d",
+        "prior": spec,
+        "device": "cpu",
+        "torch_threads": torch.get_num_threads(),
+        "grid": G.grid.source,
+        "grid_verts": G.grid.num_verts,
+        "load_s": round(load_s, 2),
+        "repeats": reps,
+        "params_m": round(sum(p.numel() for p in G.parameters()) / 1e6, 2),
+        "checkpoint_mb": round(path.stat().st_size / 2**20, 1),
+    }
+    for label, H in (("", G), ("_fitgrid", G.at_resolution(FitConfig().mesh_cells))):
+        ms, faces, verts = timed(H, True)
+        fwd, _, _ = timed(H, False)
+        res.update(
+            {
+                f"gen_b8_ms{label}": round(ms, 1),
+                f"gen_b8_fwd_ms{label}": round(fwd, 1),
+                f"faces_mean{label}": round(faces, 1),
+                f"verts_mean{label}": round(verts, 1),
+            }
+        )
+        res.update({f"{k}{label}": round(v, 1) for k, v in phases(H).items()})
+        res[f"texture_step_b8_ms{label}"] = round(texture_step(H), 1)
+    res["fit_grid"] = G.at_resolution(FitConfig().mesh_cells).grid.source
     print(json.dumps(res))
     return 0
 

@@ -144,7 +144,7 @@ class BLINR_OT_build_scene(bpy.types.Operator):
 
             run = runs.load_run(bpy.path.abspath(s.run_path), meshes=s.meshes)
             if s.meshes and s.generate:
-                runs.generate_meshes(run.scenes, run.problems)
+                runs.generate_meshes(run.scenes, run.problems, prior=run.prior_spec)
             _RUNS[bpy.path.abspath(s.run_path)] = run
             built = build_scene(run.scenes, meshes=s.meshes, boxes=s.boxes, scene=context.scene)
         except _bad_input_types() as exc:

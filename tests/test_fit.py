@@ -14,8 +14,8 @@ from blinr.fit import FitConfig, FitInputError, fit_frame, make_schedule
 from blinr.fit.losses import embedding_regulariser, masked_rgb_l2
 from blinr.fit.perceptual import LPIPSVGG, PERCEPTUAL, VGG16Features, find_vgg16_weights, make_perceptual
 from blinr.fit.render import background_plate, render_camera, so3_exp, yaw_matrix
-from blinr.fit.standin import TemplatePrior
 from blinr.frames import rigid_transform
+from blinr.prior.standin import TemplatePrior
 from blinr.scene import Camera
 
 W, H = 480, 270

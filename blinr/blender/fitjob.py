@@ -28,15 +28,18 @@ def fit_frame_steps(run_path: str | Path, frame_index: int, *, config=None) -> G
     try:
         from blinr.datasets.types import Detection, Frame
         from blinr.fit.fitter import FitConfig, fit_frame
-        from blinr.prior import load_prior
+        from blinr.prior import load_prior_spec
     except ImportError as exc:
         raise BlenderInputError(f"cannot fit: blinr.fit is not available ({exc})") from None
     cams = [camera_from_record(c, f"frame {frame_index} camera {i}") for i, c in enumerate(rec["cameras"])]
     frame = Frame(index=int(frame_index), timestamp=float(rec.get("timestamp", 0.0)), token=str(rec.get("token", "")),
                   cameras=cams)
     dets = [Detection(np.asarray(d["box"], float), float(d.get("score", 1.0)), d.get("label", "car")) for d in dets_rec]
-    try:
-        prior = load_prior()
+    try:  # the prior the run was fitted with (run.json config.prior)
+        run_cfg = (_read_json(run_path / "run.json", "run.json: not a run folder").get("config") or {})
+        prior = load_prior_spec(str(run_cfg.get("prior") or "shipped"))
+    except BlenderInputError:
+        raise
     except Exception as exc:  # noqa: BLE001 - missing weights etc. are bad input for the panel
         raise BlenderInputError(f"cannot fit: the prior did not load ({exc})") from None
     cfg = config or FitConfig()

@@ -48,7 +48,7 @@ def render_reference(run_path, frame_index: int, out_dir, *, camera: str | None 
     if not sc.objects:
         raise BlenderInputError(f"{run_path}: frame {frame_index} has no fits (an AB3DMOT run has none)")
     if generate:
-        generate_meshes([sc], run.problems)
+        generate_meshes([sc], run.problems, prior=run.prior_spec)
     cam = sc.camera(camera) if camera else (sc.cameras[0] if sc.cameras else None)
     if cam is None:
         raise BlenderInputError(f"{run_path}: frame {frame_index} has no cameras")

@@ -207,7 +207,7 @@ def _prepare(run_path, *, camera, meshes: bool = True, boxes: bool = True, label
     if meshes and generate:
         from blinr.blender.runs import generate_meshes
 
-        generate_meshes(run.scenes, run.problems)
+        generate_meshes(run.scenes, run.problems, prior=run.prior_spec)
     if reset:
         reset_blender()
         scene = bpy.context.scene

@@ -33,6 +33,11 @@ class LoadedRun:
     def frame_indices(self) -> list[int]:
         return sorted(self.records)
 
+    @property
+    def prior_spec(self) -> str:
+        """The prior the run was fitted with (``run.json`` ``config.prior``; ``blinr.prior.load_prior_spec``)."""
+        return str((self.meta.get("config") or {}).get("prior") or "shipped")
+
 
 def _read_json(path: Path, what: str):
     try:
@@ -175,20 +180,21 @@ def load_run(path: str | Path, *, meshes: bool = True, frames: list[int] | None 
     return LoadedRun(path, meta, records, scenes, problems)
 
 
-def generate_meshes(scenes: list[Scene], problems: list[str], *, texture_size: int = 256) -> int:
-    """Give every object that has fitted latents but no mesh the prior's mesh of those latents
-    (``blinr.prior.export.to_textured_mesh``; torch and the prior load here). Returns how many were
-    made; a prior that does not load is one entry in ``problems`` and no meshes."""
+def generate_meshes(scenes: list[Scene], problems: list[str], *, prior: str = "shipped", texture_size: int = 256) -> int:
+    """Give every object that has fitted latents but no mesh the mesh of those latents from ``prior`` (a prior
+    spec, the run's :attr:`LoadedRun.prior_spec`; ``blinr.prior.export.to_textured_mesh``; torch and the prior
+    load here). Returns how many were made; a prior that does not load is one entry in ``problems`` and no
+    meshes."""
     todo = [o for s in scenes for o in s.objects if o.mesh is None and o.w_shape is not None and o.w_texture is not None]
     if not todo:
         return 0
     try:
         import torch
 
-        from blinr.prior import load_prior
+        from blinr.prior import load_prior_spec
         from blinr.prior.export import to_textured_mesh
 
-        G = load_prior()
+        G = load_prior_spec(prior)
     except Exception as exc:  # noqa: BLE001 - no prior: boxes only, said so
         problems.append(f"cannot generate meshes from the fitted latents ({exc})")
         return 0

@@ -17,6 +17,17 @@ from pathlib import Path
 log = logging.getLogger(__name__)
 
 
+def _prior_spec(value: str) -> str:
+    import argparse
+
+    from blinr.prior import check_prior_spec
+
+    try:
+        return check_prior_spec(value)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "track", help="track a sequence (INR tracker or AB3DMOT) into a run folder", description=__doc__.splitlines()[0]
@@ -40,9 +51,11 @@ def register(subparsers) -> None:
         )
         q.add_argument(
             "--prior",
-            choices=("shipped", "standin"),
+            type=_prior_spec,
             default="shipped",
-            help="inr: the generative prior (standin: a template car, no weights)",
+            metavar="{shipped,standin,get3d:PATH}",
+            help="inr: the generative prior (standin: a template car, no weights; get3d:PATH[?options]: a GET3D "
+            "checkpoint, docs/get3d.md)",
         )
         q.add_argument(
             "--tracker-set",

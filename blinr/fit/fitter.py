@@ -275,8 +275,8 @@ def initial_latents(G, n: int, mode: str = "reference") -> tuple[torch.Tensor, t
     with torch.no_grad():
         zs = -0.1 * torch.ones(1, _z_dim(G, "shape"))
         zt = 0.1 * torch.ones(1, _z_dim(G, "texture"))
-        ws = G.truncate(G.map_shape(zs), psi=0.7).reshape(1, -1)
-        wt = G.truncate(G.map_texture(zt), psi=0.7).reshape(1, -1)
+        ws = G.truncate(G.map_shape(zs), psi=0.7, kind="shape").reshape(1, -1)
+        wt = G.truncate(G.map_texture(zt), psi=0.7, kind="texture").reshape(1, -1)
     return ws.expand(n, -1).clone().float(), wt.expand(n, -1).clone().float()
 
 

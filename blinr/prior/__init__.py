@@ -1,6 +1,13 @@
-"""The generative car prior: procedural cars, generator G, training, export (docs/architecture.md)."""
+"""The generative car prior: procedural cars, generator G, training, export (docs/architecture.md).
+
+A prior is named by a spec (``blinr track --prior SPEC``): ``shipped`` (blinr's own generator and weights),
+``standin`` (a template car, no weights; tests) or ``get3d:PATH[?options]`` (a GET3D checkpoint, the paper's
+prior; docs/get3d.md).
+"""
 
 from __future__ import annotations
+
+PRIOR_SPECS = ("shipped", "standin", "get3d:PATH")
 
 
 def load_prior(device="cpu", path=None):
@@ -10,4 +17,30 @@ def load_prior(device="cpu", path=None):
     return _load(device=device, path=path)
 
 
-__all__ = ["load_prior"]
+def check_prior_spec(spec: str) -> str:
+    """``spec`` if it names a prior (no file is read); ``ValueError`` saying which specs exist otherwise."""
+    if spec in ("shipped", "standin"):
+        return spec
+    if isinstance(spec, str) and spec.startswith("get3d:"):
+        from blinr.prior.get3d.checkpoint import parse_spec
+
+        parse_spec(spec)
+        return spec
+    raise ValueError(f"unknown prior {spec!r}: use one of {', '.join(PRIOR_SPECS)}")
+
+
+def load_prior_spec(spec: str, device="cpu"):
+    """The prior a spec names (see the module docstring), in eval mode with frozen weights."""
+    check_prior_spec(spec)
+    if spec == "shipped":
+        return load_prior(device=device)
+    if spec == "standin":
+        from blinr.prior.standin import TemplatePrior
+
+        return TemplatePrior().to(device)
+    from blinr.prior.get3d import load_get3d
+
+    return load_get3d(spec, device=device)
+
+
+__all__ = ["PRIOR_SPECS", "check_prior_spec", "load_prior", "load_prior_spec"]

@@ -65,7 +65,21 @@ def _onehot(obj: torch.Tensor, n: int, dtype) -> torch.Tensor:
     return (obj.unsqueeze(1) == torch.arange(n, device=obj.device)).to(dtype)
 
 
-class Generator(nn.Module):
+class TetGridPrior(nn.Module):
+    """What every prior extracting meshes on a tet grid shares: its marching-tets helper ``mt`` follows the
+    module to a device, and ``device`` is where its grid (``grid_verts``) is."""
+
+    def _apply(self, fn, *args, **kwargs):
+        out = super()._apply(fn, *args, **kwargs)
+        self.mt.to(self.grid_verts.device)
+        return out
+
+    @property
+    def device(self):
+        return self.grid_verts.device
+
+
+class Generator(TetGridPrior):
     def __init__(self, config: dict | None = None):
         super().__init__()
         cfg = dict(DEFAULT_CONFIG)
@@ -98,15 +112,6 @@ class Generator(nn.Module):
         self.mt = MarchingTets(self.grid)
 
     # ------------------------------------------------------------------ plumbing
-    def _apply(self, fn, *args, **kwargs):
-        out = super()._apply(fn, *args, **kwargs)
-        self.mt.to(self.grid_verts.device)
-        return out
-
-    @property
-    def device(self):
-        return self.grid_verts.device
-
     @property
     def ws_dim(self) -> int:
         return self.config["ws_dim"]

@@ -203,7 +203,7 @@ def load_fitter(options: dict[str, Any] | None = None, patch_dir: str | Path | N
 
     Calls ``blinr.fit.fit_frame(frame_with_those_cameras, detections, config=FitConfig(**options),
     prior=G)`` with the prior loaded once: ``prior="shipped"`` (``blinr.prior.load_prior()``),
-    ``"standin"`` (``blinr.fit.standin.TemplatePrior``, no trained weights), ``"get3d:PATH[?options]"``
+    ``"standin"`` (``blinr.prior.standin.TemplatePrior``, no trained weights), ``"get3d:PATH[?options]"``
     (a GET3D checkpoint, ``blinr.prior.load_prior_spec``) or a prior object.
     Raises :class:`FitterUnavailable` if ``blinr.fit`` cannot be imported or the shipped prior
     weights are missing."""
@@ -223,21 +223,15 @@ def load_fitter(options: dict[str, Any] | None = None, patch_dir: str | Path | N
         opts["patch_dir"] = str(patch_dir)
     cfg = FitConfig(**opts)
     state: dict[str, Any] = {}
-    if prior == "standin":
-        from blinr.fit.standin import TemplatePrior
-
-        state["prior"] = TemplatePrior()
-    elif prior == "shipped":
-        from blinr.prior import load_prior
-
-        try:
-            state["prior"] = load_prior(device=getattr(cfg, "device", "cpu"))
-        except FileNotFoundError as exc:
-            raise FitterUnavailable(f"fitter not available: {exc} (or pass --prior standin)") from exc
-    elif isinstance(prior, str) and prior.startswith("get3d:"):
+    if isinstance(prior, str):
         from blinr.prior import load_prior_spec
 
-        state["prior"] = load_prior_spec(prior, device=getattr(cfg, "device", "cpu"))  # docs/get3d.md
+        try:
+            state["prior"] = load_prior_spec(prior, device=getattr(cfg, "device", "cpu"))  # docs/get3d.md for get3d:
+        except FileNotFoundError as exc:
+            if prior != "shipped":
+                raise
+            raise FitterUnavailable(f"fitter not available: {exc} (or pass --prior standin)") from exc
     elif prior is not None:
         state["prior"] = prior
     else:
