@@ -9,10 +9,8 @@ decorators and nested functions included. Scope: ``blinr/``, ``diffrender/``, ``
     python .ci/function_lengths.py [--limit 80] [--all]
 
 prints one ``path:line qualified.name code_lines`` row per function over the limit (``--all``: every
-function, longest first) and exits 1 when a function over the limit is in neither :data:`ALLOWED` nor
-:data:`PENDING`, or an entry of :data:`ALLOWED` is no longer over it (a finished :data:`PENDING` entry is
-only reported). ``tests/test_function_lengths.py`` runs it in the
-suite.
+function, longest first) and exits 1 when a function over the limit is not in :data:`ALLOWED`, or an entry
+of :data:`ALLOWED` is no longer over it. ``tests/test_function_lengths.py`` runs it in the suite.
 """
 
 from __future__ import annotations
@@ -30,12 +28,6 @@ SCOPE = ("blinr", "diffrender", "blender_addon")
 LIMIT = 80
 # "path::qualified.name" -> why it must stay long. Empty: no function needs to.
 ALLOWED: dict[str, str] = {}
-# Still to split (issue #17), in files other work was changing when the check was added. Not an allow-list: it
-# must end empty; an entry that is no longer over the limit is only reported (the work that splits it may land
-# before the entry is removed), an entry of ALLOWED that is not over it fails.
-PENDING: dict[str, str] = {
-    "blinr/commands/track.py::register": "#17: the argument definitions of `blinr track`, to split per subcommand",
-}
 _NOT_CODE = {
     tokenize.COMMENT,
     tokenize.NL,
@@ -113,27 +105,15 @@ def scan(root: Path = ROOT, scope: tuple[str, ...] = SCOPE) -> list[FunctionLeng
     return sorted(rows, key=lambda r: (-r.code_lines, r.path, r.line))
 
 
-def problems(
-    rows: list[FunctionLength], limit: int = LIMIT, allowed: dict[str, str] | None = None, pending: dict[str, str] | None = None
-) -> list[str]:
-    """Functions over ``limit`` that are not listed (default lists: :data:`ALLOWED`, :data:`PENDING`), and
-    entries of ``allowed`` that are not (or no longer) over it."""
+def problems(rows: list[FunctionLength], limit: int = LIMIT, allowed: dict[str, str] | None = None) -> list[str]:
+    """Functions over ``limit`` that are not in ``allowed`` (default :data:`ALLOWED`), and entries of
+    ``allowed`` that are not (or no longer) over it."""
     allowed = ALLOWED if allowed is None else allowed
-    pending = PENDING if pending is None else pending
     over = {r.key: r for r in rows if r.code_lines > limit}
-    out = [
-        f"{r.path}:{r.line} {r.name} has {r.code_lines} code lines (limit {limit})"
-        for k, r in over.items()
-        if k not in allowed and k not in pending
-    ]
+    out = [f"{r.path}:{r.line} {r.name} has {r.code_lines} code lines (limit {limit})"
+           for k, r in over.items() if k not in allowed]
     out += [f"allow-list entry {k} is not over the limit any more: remove it" for k in allowed if k not in over]
     return out
-
-
-def done(rows: list[FunctionLength], limit: int = LIMIT, pending: dict[str, str] | None = None) -> list[str]:
-    """Entries of ``pending`` (default :data:`PENDING`) that are not over ``limit`` any more (to remove)."""
-    over = {r.key for r in rows if r.code_lines > limit}
-    return [k for k in (PENDING if pending is None else pending) if k not in over]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -144,11 +124,9 @@ def main(argv: list[str] | None = None) -> int:
     rows = scan()
     for r in rows:
         if args.all or r.code_lines > args.limit:
-            note = "  (allowed)" if r.key in ALLOWED else "  (pending)" if r.key in PENDING else ""
+            note = "  (allowed)" if r.key in ALLOWED else ""
             print(f"{r.path}:{r.line} {r.name} {r.code_lines}{note}")
     bad = problems(rows, args.limit)
-    for key in done(rows, args.limit):
-        print(f"pending entry {key} is not over the limit any more: remove it from PENDING", file=sys.stderr)
     for line in bad:
         print(line, file=sys.stderr)
     return 1 if bad else 0

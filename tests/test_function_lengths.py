@@ -18,11 +18,11 @@ def _script():
     return module
 
 
-def test_no_function_is_over_the_limit_outside_the_lists():
+def test_no_function_is_over_the_limit_outside_the_allow_list():
     fl = _script()
     assert fl.LIMIT == 80
     assert fl.problems(fl.scan()) == []
-    assert len(fl.ALLOWED) <= 1
+    assert fl.ALLOWED == {}  # no function needs to stay long
 
 
 def test_code_lines_leave_out_docstrings_comments_and_blank_lines(tmp_path):
@@ -65,10 +65,6 @@ def test_code_lines_leave_out_docstrings_comments_and_blank_lines(tmp_path):
     assert rows == {"f": 10, "f.g": 2, "C.m": 2}
     big = [fl.FunctionLength("pkg/m.py", 1, "f", 81)]
     listed = {"pkg/m.py::f": "why"}
-    assert fl.problems(big, allowed={}, pending={}) == ["pkg/m.py:1 f has 81 code lines (limit 80)"]
-    assert fl.problems(big, allowed=listed, pending={}) == []
-    assert fl.problems(big, allowed={}, pending=listed) == []
-    assert fl.problems([], allowed=listed, pending={}) == [
-        "allow-list entry pkg/m.py::f is not over the limit any more: remove it"
-    ]
-    assert fl.problems([], allowed={}, pending=listed) == [] and fl.done([], pending=listed) == ["pkg/m.py::f"]
+    assert fl.problems(big, allowed={}) == ["pkg/m.py:1 f has 81 code lines (limit 80)"]
+    assert fl.problems(big, allowed=listed) == []
+    assert fl.problems([], allowed=listed) == ["allow-list entry pkg/m.py::f is not over the limit any more: remove it"]

@@ -33,58 +33,69 @@ def register(subparsers) -> None:
         "track", help="track a sequence (INR tracker or AB3DMOT) into a run folder", description=__doc__.splitlines()[0]
     )
     sub = p.add_subparsers(dest="track_command", metavar="DATASET")
+    _register_nuscenes(sub)
+    _register_kitti(sub)
+    _register_sequence(sub)
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
-    def common(q, methods=("inr", "ab3dmot")):
-        q.add_argument("--method", choices=methods, required=True)
-        q.add_argument(
-            "--preset",
-            default=None,
-            help="inr: paper (default) | reference | lidar (LiDAR boxes); ab3dmot: nuscenes | kitti (default per dataset)",
-        )
-        q.add_argument("--out", type=Path, required=True, help="run folder (created; resumed if it holds the same run)")
-        q.add_argument("--seed", type=int, default=0, help="seed passed to the fitter (the trackers are deterministic)")
-        q.add_argument(
-            "--fit",
-            choices=("full", "none"),
-            default="full",
-            help="inr only: 'none' tracks the raw detection boxes without fitting (no latents; an ablation/check)",
-        )
-        q.add_argument(
-            "--prior",
-            type=_prior_spec,
-            default="shipped",
-            metavar="{shipped,standin,get3d:PATH}",
-            help="inr: the generative prior (standin: a template car, no weights; get3d:PATH[?options]: a GET3D "
-            "checkpoint, docs/get3d.md)",
-        )
-        q.add_argument(
-            "--tracker-set",
-            nargs="+",
-            default=None,
-            metavar="KEY=VALUE",
-            help="override tracker settings of the preset, VALUE as JSON (e.g. min_score=0 accept=0.8 "
-            "'weights={\"latent\": 0}'); see docs/tracking.md",
-        )
-        q.add_argument(
-            "--fit-set",
-            nargs="+",
-            default=None,
-            metavar="KEY=VALUE",
-            help="inr: override fitter settings (fields of blinr.fit.FitConfig), VALUE as JSON (e.g. "
-            "perceptual=lpips vgg_weights=vgg16.pth, preset=paper, mesh_cells=[32,16,16]); see docs/tracking.md",
-        )
-        q.add_argument("--progress", action="store_true", help="show a progress bar")
 
-    def many(q):
-        g = q.add_argument_group("many scenes (--scenes / --paths)")
-        g.add_argument("--workers", type=int, default=None, help="scenes at a time (default: the cores); each worker gets "
-                       "cores / workers torch threads")
-        g.add_argument("--ray", default=None, metavar="ADDRESS", help="run the scenes on a Ray cluster (auto, HOST:PORT, "
-                       "ray://HOST:10001; pip install -e '.[cluster]'); paths must be shared by the nodes")
-        g.add_argument("--retries", type=int, default=2, help="tries after a scene's first failure (default 2)")
-        g.add_argument("--report", action="store_true", help="also write each scene's HTML report to OUT/reports/<scene>")
-        g.add_argument("--replay", action="store_true", help="also render each scene's six-camera Blender replay")
+def _add_run_options(q, methods=("inr", "ab3dmot")) -> None:
+    """The options every `blinr track` dataset takes: method, preset, run folder, seed, fit, prior, overrides."""
+    q.add_argument("--method", choices=methods, required=True)
+    q.add_argument(
+        "--preset",
+        default=None,
+        help="inr: paper (default) | reference | lidar (LiDAR boxes); ab3dmot: nuscenes | kitti (default per dataset)",
+    )
+    q.add_argument("--out", type=Path, required=True, help="run folder (created; resumed if it holds the same run)")
+    q.add_argument("--seed", type=int, default=0, help="seed passed to the fitter (the trackers are deterministic)")
+    q.add_argument(
+        "--fit",
+        choices=("full", "none"),
+        default="full",
+        help="inr only: 'none' tracks the raw detection boxes without fitting (no latents; an ablation/check)",
+    )
+    q.add_argument(
+        "--prior",
+        type=_prior_spec,
+        default="shipped",
+        metavar="{shipped,standin,get3d:PATH}",
+        help="inr: the generative prior (standin: a template car, no weights; get3d:PATH[?options]: a GET3D "
+        "checkpoint, docs/get3d.md)",
+    )
+    q.add_argument(
+        "--tracker-set",
+        nargs="+",
+        default=None,
+        metavar="KEY=VALUE",
+        help="override tracker settings of the preset, VALUE as JSON (e.g. min_score=0 accept=0.8 "
+        "'weights={\"latent\": 0}'); see docs/tracking.md",
+    )
+    q.add_argument(
+        "--fit-set",
+        nargs="+",
+        default=None,
+        metavar="KEY=VALUE",
+        help="inr: override fitter settings (fields of blinr.fit.FitConfig), VALUE as JSON (e.g. "
+        "perceptual=lpips vgg_weights=vgg16.pth, preset=paper, mesh_cells=[32,16,16]); see docs/tracking.md",
+    )
+    q.add_argument("--progress", action="store_true", help="show a progress bar")
 
+
+def _add_many_options(q) -> None:
+    """The options of a many-scene run (``--scenes`` / ``--paths``; docs/scale.md)."""
+    g = q.add_argument_group("many scenes (--scenes / --paths)")
+    g.add_argument("--workers", type=int, default=None, help="scenes at a time (default: the cores); each worker gets "
+                   "cores / workers torch threads")
+    g.add_argument("--ray", default=None, metavar="ADDRESS", help="run the scenes on a Ray cluster (auto, HOST:PORT, "
+                   "ray://HOST:10001; pip install -e '.[cluster]'); paths must be shared by the nodes")
+    g.add_argument("--retries", type=int, default=2, help="tries after a scene's first failure (default 2)")
+    g.add_argument("--report", action="store_true", help="also write each scene's HTML report to OUT/reports/<scene>")
+    g.add_argument("--replay", action="store_true", help="also render each scene's six-camera Blender replay")
+
+
+def _register_nuscenes(sub) -> None:
+    """``blinr track nuscenes``: one scene or many, with detection-results JSON."""
     n = sub.add_parser("nuscenes", help="nuScenes scene(s) with detection-results JSON")
     n.add_argument("--dataroot", type=Path, required=True)
     n.add_argument("--version", default="v1.0-mini")
@@ -98,10 +109,13 @@ def register(subparsers) -> None:
     n.add_argument(
         "--frames", default=None, help="START:STOP keyframe slice (a quick partial run; the rest counts as empty in --eval)"
     )
-    common(n)
-    many(n)
+    _add_run_options(n)
+    _add_many_options(n)
     n.set_defaults(func=_nuscenes)
 
+
+def _register_kitti(sub) -> None:
+    """``blinr track kitti``: one KITTI tracking sequence."""
     k = sub.add_parser("kitti", help="a KITTI tracking sequence (label_02 / calib layout)")
     k.add_argument("--root", type=Path, required=True, help="folder with training/label_02, training/calib")
     k.add_argument("--seq", required=True, help="sequence number, e.g. 0001")
@@ -111,9 +125,12 @@ def register(subparsers) -> None:
         default=None,
         help="AB3DMOT-style detections (default: ROOT/detections/pointrcnn_Car_val/SEQ.txt)",
     )
-    common(k)
+    _add_run_options(k)
     k.set_defaults(func=_kitti)
 
+
+def _register_sequence(sub) -> None:
+    """``blinr track sequence``: one blinr sequence folder or many."""
     s = sub.add_parser("sequence", help="blinr sequence folder(s) (docs/sequence_format.md)")
     which = s.add_mutually_exclusive_group(required=True)
     which.add_argument("--path", type=Path, help="one sequence: --out is its run folder")
@@ -123,10 +140,9 @@ def register(subparsers) -> None:
         "--detections", type=Path, default=None, help="detection-results JSON (default: the sequence's own detections)"
     )
     s.add_argument("--cameras", default=None, help="comma-separated camera names (default all of the sequence)")
-    common(s)
-    many(s)
+    _add_run_options(s)
+    _add_many_options(s)
     s.set_defaults(func=_sequence)
-    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 
 def _slice(seq, spec: str):
