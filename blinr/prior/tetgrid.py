@@ -33,6 +33,14 @@ class TetGrid:
 LOCAL_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
 
 
+def unique_edges(tets: np.ndarray, num_verts: int) -> tuple[np.ndarray, np.ndarray]:
+    """The unique edges (E, 2) of the tets (a < b, sorted) and the tet -> edge table (T, 6) (:data:`LOCAL_EDGES`
+    order)."""
+    all_edges = np.sort(tets[:, LOCAL_EDGES].reshape(-1, 2), axis=1)
+    ukey, inverse = np.unique(all_edges[:, 0] * num_verts + all_edges[:, 1], return_inverse=True)
+    return np.stack([ukey // num_verts, ukey % num_verts], 1), inverse.reshape(-1, 6)
+
+
 def kuhn_tet_grid(cells=(40, 20, 20), lo=(-0.5, -0.25, -0.25), hi=(0.5, 0.25, 0.25)) -> TetGrid:
     """Tet grid over the box ``[lo, hi]`` with ``cells`` cubes per axis (6 tets per cube)."""
     nx, ny, nz = (int(c) for c in cells)
@@ -55,11 +63,7 @@ def kuhn_tet_grid(cells=(40, 20, 20), lo=(-0.5, -0.25, -0.25), hi=(0.5, 0.25, 0.
     vol = np.einsum("ij,ij->i", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), p[:, 3] - p[:, 0])
     neg = vol < 0
     tets[neg] = tets[neg][:, [1, 0, 2, 3]]
-    all_edges = np.sort(tets[:, LOCAL_EDGES].reshape(-1, 2), axis=1)
-    key = all_edges[:, 0] * len(verts) + all_edges[:, 1]
-    ukey, inverse = np.unique(key, return_inverse=True)
-    edges = np.stack([ukey // len(verts), ukey % len(verts)], 1)
-    tet_edges = inverse.reshape(-1, 6)
+    edges, tet_edges = unique_edges(tets, len(verts))
     eps = 1e-9
     boundary = np.any((np.abs(verts - lo) < eps) | (np.abs(verts - hi) < eps), axis=1)
     return TetGrid(verts.astype(np.float32), tets, edges, tet_edges, boundary, (nx, ny, nz), lo, hi)

@@ -24,7 +24,7 @@ import torch
 
 # GET3D's case table is blinr's (case = sum(occupied_i << i); local edges 01, 02, 03, 12, 13, 23)
 from blinr.prior.dmtet import MarchingTets
-from blinr.prior.tetgrid import LOCAL_EDGES
+from blinr.prior.tetgrid import kuhn_tet_grid, unique_edges
 
 
 @dataclass
@@ -54,15 +54,12 @@ def normalise_vertices(verts: np.ndarray, scale: float = 1.0) -> np.ndarray:
 def make_grid(verts: np.ndarray, tets: np.ndarray, scale: float = 1.0, source: str = "") -> Get3dTetGrid:
     verts = normalise_vertices(verts, scale)
     tets = np.asarray(tets, dtype=np.int64)
-    V = len(verts)
-    all_edges = np.sort(tets[:, LOCAL_EDGES].reshape(-1, 2), axis=1)
-    ukey, inverse = np.unique(all_edges[:, 0] * V + all_edges[:, 1], return_inverse=True)
-    edges = np.stack([ukey // V, ukey % V], 1)
+    edges, tet_edges = unique_edges(tets, len(verts))
     vt = torch.from_numpy(verts)
     center = int(torch.argmin(torch.sum(vt**2, dim=-1)))
     boundary = ((vt == vt.max()) | (vt == vt.min())).float().sum(-1)
     boundary_idx = torch.nonzero(boundary).squeeze(-1).numpy()
-    return Get3dTetGrid(verts.astype(np.float32), tets, edges, inverse.reshape(-1, 6), center, boundary_idx, source)
+    return Get3dTetGrid(verts.astype(np.float32), tets, edges, tet_edges, center, boundary_idx, source)
 
 
 def load_tet_file(path: str | Path, scale: float = 1.0) -> Get3dTetGrid:
@@ -82,12 +79,9 @@ def load_tet_file(path: str | Path, scale: float = 1.0) -> Get3dTetGrid:
 
 def kuhn_grid(cells: int | tuple[int, int, int], scale: float = 1.0) -> Get3dTetGrid:
     """A Kuhn grid (6 tets per cube) of the cube, made in code; ``cells`` per side (or per GET3D axis)."""
-    from blinr.prior.tetgrid import kuhn_tet_grid
-
     c = (cells,) * 3 if isinstance(cells, int) else tuple(int(x) for x in cells)
     g = kuhn_tet_grid(c, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
-    grid = make_grid(g.verts, g.tets, scale, source=f"kuhn:{'x'.join(map(str, c))}")
-    return grid
+    return make_grid(g.verts, g.tets, scale, source=f"kuhn:{'x'.join(map(str, c))}")
 
 
 class GET3DMarchingTets(MarchingTets):
