@@ -162,7 +162,6 @@ def get3d_speed(args) -> int:
         times, faces, verts = [], 0, 0
         for _ in range(reps + 1):
             w_s, w_t = w_s0.clone().requires_grad_(backward), w_t0.clone().requires_grad_(backward)
-            H.__dict__.pop("_trunk", None)  # no reuse of the trunk of the previous repeat (GET3DPrior.planes)
             t = time.perf_counter()
             with torch.set_grad_enabled(backward):
                 m = H.generate(w_s, w_t)
@@ -172,21 +171,21 @@ def get3d_speed(args) -> int:
             faces, verts = len(m.faces) / 8, len(m.verts) / 8
         return float(np.median(times[1:]) * 1000), faces, verts
 
-    def texture_step(H):  # a fitter texture step: w_S frozen, the trunk reused, colours + backward to w_T
+    def texture_step(H):  # a fitter texture step: w_S frozen, its colour field held, colours + backward to w_T
         with torch.no_grad():
             geo = H.geometry(w_s0)
+            field = H.colour_field(geo.verts, geo.vert_object, w_s0)
         times = []
         for _ in range(reps + 1):
             w_t = w_t0.clone().requires_grad_(True)
             t = time.perf_counter()
-            H.colors_at(geo.verts, geo.vert_object, w_s0, w_t).mean().backward()
+            field(w_t).mean().backward()
             times.append(time.perf_counter() - t)
         return float(np.median(times[1:]) * 1000)
 
     @torch.no_grad()
     def phases(H):
         ws_geo, ws_tex = H.ws_geo(w_s0), H.ws_tex(w_t0)
-        H.__dict__.pop("_trunk", None)
         t = time.perf_counter()
         sdf_planes, tex_planes = H.planes(ws_geo, ws_tex)
         t_planes = time.perf_counter()

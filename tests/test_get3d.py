@@ -119,14 +119,29 @@ def test_gradients_reach_both_latents_and_texture_never_moves_vertices(G, ref):
     assert torch.equal(G.generate(w_s, w_t.detach() + 1.0).verts, G.generate(w_s, w_t.detach()).verts)
 
 
-def test_texture_steps_reuse_the_trunk_and_stay_exact(G, ref):
+def test_the_colour_field_holds_the_trunk_and_stays_exact(G, ref):
+    """The caller holds ``colour_field`` while w_S is fixed: each call runs the texture skips only, with
+    gradients to w_T, and gives what ``colors_at`` (the whole network) gives; with w_S trainable the
+    gradient reaches w_S through the trunk."""
     w_s, w_t = _latents(G, ref)
-    geo = G.geometry(w_s)  # no grad wanted for w_S: the trunk is kept for the colour queries
-    w_t = w_t.detach().clone().requires_grad_(True)
-    c1 = G.colors_at(geo.verts, geo.vert_object, w_s, w_t)
-    c1.sum().backward()
-    assert G.__dict__["_trunk"][0].shape == (3, 8, 32) and w_t.grad.abs().sum() > 0
-    w_s2 = w_s.detach().clone().requires_grad_(True)  # a shape step: the trunk runs again, with gradients
+    geo = G.geometry(w_s)
+    with torch.no_grad():
+        field = G.colour_field(geo.verts, geo.vert_object, w_s)
+    calls = []
+    tp = G.synthesis.generator.tri_plane_synthesis
+    first_block = getattr(tp, f"b{tp.block_resolutions[0]}")  # runs in the trunk, not in the texture skips
+    hook = first_block.register_forward_hook(lambda *a: calls.append(1))
+    try:
+        w_t = w_t.detach().clone().requires_grad_(True)
+        c1 = field(w_t)
+        c1.sum().backward()
+        assert not calls and w_t.grad.abs().sum() > 0  # the trunk did not run again
+        with torch.no_grad():
+            G.colors_at(geo.verts, geo.vert_object, w_s, w_t)
+        assert calls  # colors_at runs it (the hook sees the trunk)
+    finally:
+        hook.remove()
+    w_s2 = w_s.detach().clone().requires_grad_(True)
     c2 = G.colors_at(geo.verts, geo.vert_object, w_s2, w_t)
     c2.sum().backward()
     assert (c1 - c2).abs().max() <= TOL and w_s2.grad.abs().sum() > 0

@@ -13,7 +13,7 @@ and ignores colour, and a few Adam steps at the schedule's texture rate move w_T
 - :func:`prefit_texture`: with the geometry and the raster of the first step fixed, the render's
   colour at every covered pixel is linear in the vertex colours, so many cheap Adam steps on w_T
   alone (vertex colours -> barycentric interpolation -> Lab) fit the interior pixels of every view
-  without rasterising again. Works for any prior with ``colors_at(points, obj, w_s, w_t)``.
+  without rasterising again. Works for any prior with ``colour_field(points, obj, w_s)`` (a function of w_T).
 """
 
 from __future__ import annotations
@@ -136,9 +136,10 @@ def prefit_texture(G, mesh, w_s: torch.Tensor, w_t: torch.Tensor, w_avg: torch.T
         offset = view[:, None].to(target.dtype) * 1000.0  # sorts by view first (colour values are < 1000 apart)
         offset_sorted = torch.sort(offset, 0).values
         t_sorted = torch.sort(target + offset, 0).values - offset_sorted
+    colours = G.colour_field(pts, pobj, ws)  # what depends on the fixed geometry, once
     for _ in range(iters):
         wt = w0 + coef
-        col = G.colors_at(pts, pobj, ws, wt)  # (U, 3)
+        col = colours(wt)  # (U, 3)
         rgb = (bary[:, :, None] * col[inverse]).sum(1)
         if shade is not None:
             rgb = rgb * shade

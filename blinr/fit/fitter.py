@@ -397,10 +397,10 @@ def heading_observable(extent: torch.Tensor, views: list, cams: list[Camera], bo
 
 
 def _generate(G, objs: _Objects, step, cache: dict):
-    """G.generate, reusing the extracted geometry while w_S is frozen (texture-only and pose-only
-    steps) and the colours too while w_T is frozen as well."""
+    """G.generate, reusing the extracted geometry and its colour field (``G.colour_field``) while w_S is frozen
+    (texture-only and pose-only steps), and the colours too while w_T is frozen as well."""
     ws, wt = objs.params["shape"], objs.params["texture"]
-    if step is None or "shape" in step.groups or not (hasattr(G, "geometry") and hasattr(G, "colors_at")):
+    if step is None or "shape" in step.groups or not (hasattr(G, "geometry") and hasattr(G, "colour_field")):
         cache.pop("geometry", None)
         return G.generate(ws, wt)
     geo = cache.get("geometry")
@@ -409,14 +409,17 @@ def _generate(G, objs: _Objects, step, cache: dict):
             geo = G.geometry(ws)
         cache["geometry"], cache["geometry_ws"] = geo, ws.detach().clone()
         cache.pop("colors", None)
+    if cache.get("colour_field_of") is not geo:
+        with torch.no_grad():  # w_S and the weights are frozen: only w_T needs gradients
+            cache["colour_field"], cache["colour_field_of"] = G.colour_field(geo.verts, geo.vert_object, ws), geo
     m = copy.copy(geo)
     if "texture" in step.groups:
-        m.colors = G.colors_at(geo.verts, geo.vert_object, ws, wt)
+        m.colors = cache["colour_field"](wt)
         cache.pop("colors", None)
     else:
         if "colors" not in cache or not torch.equal(cache["colors_wt"], wt.detach()):
             with torch.no_grad():
-                cache["colors"] = G.colors_at(geo.verts, geo.vert_object, ws, wt)
+                cache["colors"] = cache["colour_field"](wt)
             cache["colors_wt"] = wt.detach().clone()
         m.colors = cache["colors"]
     return m
@@ -714,7 +717,7 @@ def optimise(problem: FitProblem) -> None:
     groups = [g for g in GROUPS if g in objs.params]
     opt = torch.optim.Adam([{"params": [objs.params[g]], "lr": sched.lr.get(g, 0.0), "name": g} for g in groups])
     primary_views = p.primary_views
-    prefit = cfg.prefit_iters > 0 and hasattr(p.G, "colors_at")
+    prefit = cfg.prefit_iters > 0 and hasattr(p.G, "colour_field")
     if prefit:
         p.stages.append(("init", p.prefit_colours()[primary_views]))
     if cfg.flip_test:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import pickle
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -219,12 +220,19 @@ class Generator(TetGridPrior):
         """One RGB per part (B, P, 3) in [0, 1], from w_T only."""
         return torch.sigmoid(self.palette_head(w_t)).view(len(w_t), self.config["n_parts"], 3)
 
-    def colors_at(self, points, obj, w_s, w_t) -> torch.Tensor:
+    def colour_field(self, points: torch.Tensor, obj: torch.Tensor, w_s: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
+        """Colours at ``points`` (N, 3) of objects ``obj`` as a function of w_T (B, Dt) -> (N, 3): the part
+        weights, which depend on w_S and the points only, are computed here once. The caller holds the result
+        while w_S and the points stay fixed (the colour pre-fit, texture-only steps)."""
         weights = torch.softmax(self.part_logits(points, obj, w_s), -1)  # (N, P)
-        pal = self.palette(w_t)  # (B, P, 3)
-        onehot = _onehot(obj, len(w_t), points.dtype)
+        onehot = _onehot(obj, len(w_s), points.dtype)
         # sum_p weights[n, p] * pal[obj[n], p, :] as one matmul over (object, part) pairs
-        return (onehot.unsqueeze(2) * weights.unsqueeze(1)).flatten(1) @ pal.flatten(0, 1)
+        mix = (onehot.unsqueeze(2) * weights.unsqueeze(1)).flatten(1)
+        return lambda w_t: mix @ self.palette(w_t).flatten(0, 1)
+
+    def colors_at(self, points, obj, w_s, w_t) -> torch.Tensor:
+        """Colours (N, 3) at ``points`` of objects ``obj`` (:meth:`colour_field` evaluated once)."""
+        return self.colour_field(points, obj, w_s)(w_t)
 
     # ------------------------------------------------------------------ everything
     def generate(self, w_s: torch.Tensor, w_t: torch.Tensor | None = None) -> PackedMesh:

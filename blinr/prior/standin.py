@@ -67,14 +67,18 @@ class TemplatePrior(nn.Module):
         fobj = torch.arange(n).repeat_interleave(nf)
         return PackedMesh(verts, faces, vobj, fobj)
 
-    def colors_at(self, points: torch.Tensor, obj: torch.Tensor, w_s: torch.Tensor, w_t: torch.Tensor) -> torch.Tensor:
-        """Colours (N, 3) at surface points of objects ``obj``: the template colour of the nearest template
-        vertex (un-stretched), its paint replaced by sigmoid(w_T[:3])."""
+    def colour_field(self, points: torch.Tensor, obj: torch.Tensor, w_s: torch.Tensor):
+        """Colours (N, 3) at surface points of objects ``obj`` as a function of w_T: the template colour of the
+        nearest template vertex (un-stretched), its paint replaced by sigmoid(w_T[:3]); the nearest vertices are
+        found here once."""
         local = points / self._stretch(w_s)[obj]
         nearest = torch.cdist(local.detach(), self.template).argmin(1)
         paint = self.paint[nearest]  # (N, 1)
-        colour = torch.sigmoid(w_t[:, :3])[obj]  # mid grey at w_t = 0
-        return paint * colour + (1.0 - paint) * self.template_colors[nearest]
+        rest = (1.0 - paint) * self.template_colors[nearest]
+        return lambda w_t: paint * torch.sigmoid(w_t[:, :3])[obj] + rest  # mid grey at w_t = 0
+
+    def colors_at(self, points: torch.Tensor, obj: torch.Tensor, w_s: torch.Tensor, w_t: torch.Tensor) -> torch.Tensor:
+        return self.colour_field(points, obj, w_s)(w_t)
 
     def generate(self, w_s: torch.Tensor, w_t: torch.Tensor | None = None) -> PackedMesh:
         if w_s.dim() == 1:

@@ -161,29 +161,11 @@ class GET3DPrior(TetGridPrior):
         return self._rows(w_t).unsqueeze(1).expand(-1, self.config["num_ws_tex"], -1)
 
     def planes(self, ws_geo: torch.Tensor, ws_tex: torch.Tensor | None):
-        """GET3D's ``get_feature``: (sdf planes, texture planes or None without ``ws_tex``). When no gradient to
-        the geometry latent is wanted (``w_S`` not requiring grad, or grad off, and frozen weights: the fitter's
-        texture steps and colour pre-fit), the trunk's features are reused from the last call with equal ws_geo,
-        so a texture-only step costs the texture skips, not the whole tri-plane network."""
+        """GET3D's ``get_feature``: (sdf planes, texture planes or None without ``ws_tex``)."""
         tp = self.synthesis.generator.tri_plane_synthesis
-        ws_geo = ws_geo[:, : tp.num_ws_geo]
-        needs_grad = torch.is_grad_enabled() and (ws_geo.requires_grad or any(p.requires_grad for p in tp.parameters()))
-        if needs_grad:
-            xs, geo = tp.trunk(ws_geo)
-        else:
-            xs, geo = self._trunk_cached(tp, ws_geo)
+        xs, geo = tp.trunk(ws_geo[:, : tp.num_ws_geo])
         tex = None if ws_tex is None else tp.texture(xs, ws_tex[:, : tp.num_ws_tex])
         return geo, tex
-
-    def _trunk_cached(self, tp, ws_geo: torch.Tensor):
-        version = tuple(p._version for p in tp.parameters())
-        hit = self.__dict__.get("_trunk")
-        if hit is not None and hit[2] == version and hit[0].shape == ws_geo.shape and torch.equal(hit[0], ws_geo):
-            return hit[1]
-        with torch.no_grad():
-            out = tp.trunk(ws_geo)
-        self.__dict__["_trunk"] = (ws_geo.detach().clone(), out, version)
-        return out
 
     def sdf_deformation(self, sdf_planes: torch.Tensor, ws_geo: torch.Tensor):
         """GET3D's ``get_sdf_deformation_prediction``: SDF (B, V) (positive inside) and bounded deformation
@@ -248,11 +230,23 @@ class GET3DPrior(TetGridPrior):
         sdf_planes, _ = self.planes(ws_geo, None)
         return self._mesh(w_s, sdf_planes, ws_geo)
 
+    def colour_field(self, points: torch.Tensor, obj: torch.Tensor, w_s: torch.Tensor):
+        """Colours (N, 3) in [0, 1] at canonical-frame ``points`` of objects ``obj`` as a function of w_T: the
+        tri-plane trunk, which depends on w_S only, runs here once, so each call costs the texture skips and
+        MLP. The caller holds the result while w_S and the points stay fixed (the colour pre-fit, texture steps)."""
+        tp = self.synthesis.generator.tri_plane_synthesis
+        xs, _ = tp.trunk(self.ws_geo(w_s)[:, : tp.num_ws_geo])
+        p = self.from_canonical(points)
+
+        def colours(w_t: torch.Tensor) -> torch.Tensor:
+            ws_tex = self.ws_tex(w_t)
+            return self.rgb_to_colour(self.texture_rgb(tp.texture(xs, ws_tex[:, : tp.num_ws_tex]), p, obj, ws_tex))
+
+        return colours
+
     def colors_at(self, points: torch.Tensor, obj: torch.Tensor, w_s: torch.Tensor, w_t: torch.Tensor) -> torch.Tensor:
         """Colours (N, 3) in [0, 1] at canonical-frame ``points`` of objects ``obj``."""
-        ws_geo, ws_tex = self.ws_geo(w_s), self.ws_tex(w_t)
-        _, tex_planes = self.planes(ws_geo, ws_tex)
-        return self.rgb_to_colour(self.texture_rgb(tex_planes, self.from_canonical(points), obj, ws_tex))
+        return self.colour_field(points, obj, w_s)(w_t)
 
     def generate(self, w_s: torch.Tensor, w_t: torch.Tensor | None = None) -> PackedMesh:
         """Packed textured meshes (B = len(w_s)), canonical frame; differentiable in ``w_s`` and ``w_t``."""
