@@ -219,7 +219,7 @@ class GET3DPrior(TetGridPrior):
         return ((rgb + 1.0) * 0.5).clamp(0.0, 1.0)
 
     # ------------------------------------------------------------------ blinr's generator methods
-    def _mesh(self, w_s: torch.Tensor, sdf_planes: torch.Tensor, ws_geo: torch.Tensor) -> PackedMesh:
+    def _mesh(self, sdf_planes: torch.Tensor, ws_geo: torch.Tensor) -> PackedMesh:
         sdf, deformation = self.sdf_deformation(sdf_planes, ws_geo)
         v, f, vo, fo = self.extract(sdf, deformation)
         return PackedMesh(self.to_canonical(v), f, vo, fo, None, len(ws_geo))
@@ -228,7 +228,7 @@ class GET3DPrior(TetGridPrior):
         """Packed meshes (canonical frame, no colours) of the objects; differentiable in ``w_s``."""
         ws_geo = self.ws_geo(w_s)
         sdf_planes, _ = self.planes(ws_geo, None)
-        return self._mesh(w_s, sdf_planes, ws_geo)
+        return self._mesh(sdf_planes, ws_geo)
 
     def colour_field(self, points: torch.Tensor, obj: torch.Tensor, w_s: torch.Tensor):
         """Colours (N, 3) in [0, 1] at canonical-frame ``points`` of objects ``obj`` as a function of w_T: the
@@ -255,7 +255,7 @@ class GET3DPrior(TetGridPrior):
             return self.geometry(w_s)
         ws_geo, ws_tex = self.ws_geo(w_s), self.ws_tex(w_t)
         sdf_planes, tex_planes = self.planes(ws_geo, ws_tex)
-        m = self._mesh(w_s, sdf_planes, ws_geo)
+        m = self._mesh(sdf_planes, ws_geo)
         rgb = self.texture_rgb(tex_planes, self.from_canonical(m.verts), m.vert_object, ws_tex)
         m.colors = self.rgb_to_colour(rgb)
         return m
