@@ -88,6 +88,27 @@ def explain_track(records: Mapping[int, dict], frame_index: int, track_id: int) 
             lines.append(("detection patch (photo)", fit["patch_photo"]))
         if fit.get("patch_render"):
             lines.append(("detection fit (render)", fit["patch_render"]))
+    lines += fusion_lines(track)
     if track.get("removed_reason"):
         lines.append(("removed because", track["removed_reason"]))
     return lines
+
+
+def fusion_lines(track: Mapping) -> list[tuple[str, str]]:
+    """How the track's box was estimated (blinr.track.fusion): motion mode and the window's speed, the views in a
+    parked car's joint estimate and its range bias, the fused centre's standard deviations, this frame's observation
+    noise and a mode switch in this frame. None for a run without fusion."""
+    m = track.get("motion")
+    if not m:
+        return []
+    out = [("motion", f"{m['mode']} (window speed {_fmt(m.get('speed'))} m/s)"),
+           ("centre sigma (m)", " / ".join(_fmt(s) for s in m.get("centre_sigma", [])))]
+    if m.get("mode") == "parked":
+        out.append(("joint estimate", f"{m.get('views', 0)} views, range bias {_fmt(m.get('range_bias'))}"))
+    obs = m.get("observation") or {}
+    if obs.get("cov"):
+        sig = np.sqrt(np.clip(np.linalg.eigvalsh(np.asarray(obs["cov"], dtype=float)), 0.0, None))[::-1]
+        out.append(("observation sigma (m)", " / ".join(_fmt(float(s)) for s in sig)))
+    if m.get("switched"):
+        out.append(("motion switched", f"to {m['switched']} in this frame"))
+    return out

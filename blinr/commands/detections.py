@@ -30,7 +30,10 @@ def register(subparsers) -> None:
     common(s)
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--cameras", default="all", help="CAM_FRONT,... or all (detections are made in these cameras)")
-    s.add_argument("--config", type=Path, default=None, help="JSON object overriding SimulatorConfig fields")
+    s.add_argument("--errors", choices=("iid", "persistent"), default="iid",
+                   help="iid: mostly independent noise per frame (default); persistent: each car's depth and size errors "
+                        "drawn once per car plus a small jitter per frame, as real monocular detectors err")
+    s.add_argument("--config", type=Path, default=None, help="JSON object overriding SimulatorConfig fields (after --errors)")
     s.set_defaults(func=_simulate)
     g = sub.add_parser("gt", help="ground truth as detections")
     common(g)
@@ -49,7 +52,7 @@ def _simulate(args) -> int:
 
     from blinr.datasets.nuscenes import read_scene
     from blinr.detections.io import write_detection_results
-    from blinr.detections.simulate import SimulatorConfig, simulate_detections
+    from blinr.detections.simulate import SimulatorConfig, simulate_detections, simulator_config
     from blinr.io import check_new_output
 
     check_new_output(args.out, args.overwrite)
@@ -65,10 +68,11 @@ def _simulate(args) -> int:
         for k in ("labels", "fp_size"):
             if k in overrides:
                 overrides[k] = tuple(overrides[k])
-    cfg = SimulatorConfig(**{"labels": _labels(args.labels), **overrides})
+    cfg = simulator_config(args.errors, **{"labels": _labels(args.labels), **overrides})
     seq = read_scene(args.dataroot, args.scene, args.version, cameras=args.cameras)
     dets = simulate_detections(seq, seed=args.seed, config=cfg)
-    meta = {"use_camera": True, "blinr_simulator": {"seed": args.seed, "scene": seq.name, "config": cfg.to_dict()}}
+    meta = {"use_camera": True, "blinr_simulator": {"seed": args.seed, "scene": seq.name, "errors": args.errors,
+                                                "config": cfg.to_dict()}}
     write_detection_results(args.out, seq, dets, meta)
     print(f"{sum(len(d) for d in dets)} simulated detections in {len(dets)} frames -> {args.out}")
     return 0

@@ -17,7 +17,8 @@ For each frame and each ground-truth box of the selected classes:
    detector are correlated in time). **Lateral/vertical error**: ``sigma_px`` pixels in the image,
    i.e. ``sigma_px * r / f`` metres across the ray.
 4. **Heading**: ``N(0, sigma_yaw)`` plus a flip by pi with probability ``p_flip``.
-5. **Size**: each of l, w, h multiplied by ``exp(N(0, sigma_size))``.
+5. **Size**: each of l, w, h multiplied by ``exp(N(0, sigma_size))`` per frame and, with ``sigma_size_bias`` > 0,
+   by a per-car factor ``exp(N(0, sigma_size_bias))`` drawn once per instance and dimension.
 6. **False positives**: ``Poisson(fp_rate)`` per camera and frame, at a random pixel of that
    camera and a random depth in [``fp_min_depth``, ``fp_max_depth``], with a car-like size and a
    random heading.
@@ -25,13 +26,19 @@ For each frame and each ground-truth box of the selected classes:
    ``score = clip(score_base + score_gain * q + N(0, score_noise), 0.01, 0.99)``; false positives
    get ``clip(fp_score_base + fp_score_gain * U(0, 1) + N(0, score_noise), 0.01, 0.99)``.
 
+**Error modes** (:data:`ERROR_MODES`, ``blinr detections simulate --errors``): ``iid`` (the defaults above:
+mostly independent noise per frame, a 3 % per-car depth bias) and ``persistent`` (:func:`persistent_errors`:
+what real monocular detectors do, misjudging the same car the same way frame after frame: a per-car depth bias of
+8 % and a per-car size bias of 8 %, plus a small jitter per frame, 2 % in depth and 2 % in size). The per-car size
+biases come from a second random stream, so ``iid`` detections are the same as before the mode existed.
+
 Same sequence, config and seed -> the same detections.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
@@ -56,6 +63,7 @@ class SimulatorConfig:
     sigma_yaw_deg: float = 6.0
     p_flip: float = 0.1
     sigma_size: float = 0.07
+    sigma_size_bias: float = 0.0  # per-instance relative size bias (each of l, w, h), drawn once per car
     fp_rate: float = 0.3  # per camera per frame
     fp_min_depth: float = 5.0
     fp_max_depth: float = 50.0
@@ -70,6 +78,24 @@ class SimulatorConfig:
         d = asdict(self)
         d["vis"] = {str(k): v for k, v in self.vis.items()}
         return d
+
+
+ERROR_MODES = ("iid", "persistent")
+
+
+def persistent_errors(config: SimulatorConfig | None = None) -> SimulatorConfig:
+    """``config`` (default: the defaults) with errors that persist per car: depth bias 8 % and size bias 8 % drawn
+    once per car, jitter 2 % in depth and 2 % in size per frame (the lateral pixel noise is unchanged)."""
+    return replace(config or SimulatorConfig(), sigma_depth_bias=0.08, sigma_depth_rel=0.02, sigma_size_bias=0.08,
+                   sigma_size=0.02)
+
+
+def simulator_config(errors: str = "iid", **overrides) -> SimulatorConfig:
+    """The simulator's config for an error mode (:data:`ERROR_MODES`), then ``overrides`` (field -> value)."""
+    if errors not in ERROR_MODES:
+        raise ValueError(f"unknown detection error mode {errors!r}; choose from {', '.join(ERROR_MODES)}")
+    base = persistent_errors() if errors == "persistent" else SimulatorConfig()
+    return replace(base, **overrides)
 
 
 def _cam_point(cam: Camera, p_world: np.ndarray) -> np.ndarray:
@@ -99,8 +125,8 @@ def _best_view(frame, box: np.ndarray, min_depth: float):
     return best, best_pc
 
 
-def _noisy_detection(ann, box: np.ndarray, cam, pc_true: np.ndarray, depth_bias: float, noise: tuple,
-                     vis: float, cfg: SimulatorConfig) -> Detection:
+def _noisy_detection(ann, box: np.ndarray, cam, pc_true: np.ndarray, depth_bias: float, size_bias: np.ndarray,
+                     noise: tuple, vis: float, cfg: SimulatorConfig) -> Detection:
     """The detection of a seen annotation: depth error along the ray (the car's bias plus noise growing with
     range), image-plane jitter across it, yaw noise and flips, size noise, a score that falls with the error."""
     _, n_depth, n_lat, n_yaw, u_flip, n_size, n_score = noise
@@ -118,7 +144,7 @@ def _noisy_detection(ann, box: np.ndarray, cam, pc_true: np.ndarray, depth_bias:
     pc = pc + lat * (n_lat[0] * a + n_lat[1] * b)
     centre = transform_points(cam.T_cam_to_world, pc[None])[0]
     yaw = box[6] + math.radians(cfg.sigma_yaw_deg) * n_yaw + (math.pi if u_flip < cfg.p_flip else 0.0)
-    size = box[3:6] * np.exp(cfg.sigma_size * n_size)
+    size = box[3:6] * np.exp(cfg.sigma_size * n_size + size_bias)
     err = float(np.linalg.norm(centre[:2] - box[:2]))
     q = math.exp(-err / (1.0 + 0.05 * r)) * vis
     score = float(np.clip(cfg.score_base + cfg.score_gain * q + cfg.score_noise * n_score, 0.01, 0.99))
@@ -149,7 +175,9 @@ def simulate_detections(sequence: Sequence, seed: int = 0, config: SimulatorConf
     """Simulated monocular detections per frame (each with ``camera`` set)."""
     cfg = config or SimulatorConfig()
     rng = np.random.default_rng(seed)
+    car_rng = np.random.default_rng([seed, 1])  # per-car size biases: a stream of their own (iid streams unchanged)
     bias: dict[str, float] = {}
+    size_bias: dict[str, np.ndarray] = {}
     out: list[list[Detection]] = []
     for frame in sequence.frames:
         if not frame.cameras:
@@ -164,6 +192,8 @@ def simulate_detections(sequence: Sequence, seed: int = 0, config: SimulatorConf
             noise = (rng.random(), rng.normal(), rng.normal(size=2), rng.normal(), rng.random(), rng.normal(size=3), rng.normal())
             if ann.instance_id not in bias:
                 bias[ann.instance_id] = float(rng.normal(0.0, cfg.sigma_depth_bias))
+                size_bias[ann.instance_id] = (car_rng.normal(0.0, cfg.sigma_size_bias, size=3) if cfg.sigma_size_bias > 0
+                                              else np.zeros(3))
             if cam is None:
                 continue
             vis = cfg.vis.get(int(ann.visibility), cfg.vis.get(-1, 1.0))
@@ -172,7 +202,7 @@ def simulate_detections(sequence: Sequence, seed: int = 0, config: SimulatorConf
                 p *= cfg.p_no_points
             if noise[0] >= p:
                 continue
-            dets.append(_noisy_detection(ann, box, cam, pc, bias[ann.instance_id], noise, vis, cfg))
+            dets.append(_noisy_detection(ann, box, cam, pc, bias[ann.instance_id], size_bias[ann.instance_id], noise, vis, cfg))
         dets.extend(_false_positives(frame, cfg, rng))
         dets.sort(key=lambda d: -d.score)
         out.append(dets)

@@ -117,8 +117,10 @@ class Ab3dmot:
         self.next_id = 1
         self.frame_count = 0
 
-    def step(self, observations: Sequence[Observation], cameras: Sequence[Camera] | None = None) -> StepResult:
-        """One frame. ``cameras`` is accepted for interface parity and ignored (AB3DMOT has none)."""
+    def step(self, observations: Sequence[Observation], cameras: Sequence[Camera] | None = None,
+             timestamp: float | None = None) -> StepResult:
+        """One frame. ``cameras`` and ``timestamp`` are accepted for interface parity and ignored (AB3DMOT steps one
+        frame at a time and has no cameras)."""
         cfg = self.config
         self.frame_count += 1
         keep, skipped = filter_observations(observations, cfg.labels, cfg.min_score)

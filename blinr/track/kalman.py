@@ -47,11 +47,29 @@ def _paper_box(x: np.ndarray, size: np.ndarray) -> np.ndarray:
     return np.array([x[0], x[1], x[2], l, w, h, wrap_angle(x[4])])
 
 
+def _box7_obs_cov(cov: np.ndarray, var_yaw: float, var_size: float, box: np.ndarray) -> np.ndarray:
+    r = np.zeros((7, 7))
+    r[:3, :3] = cov
+    r[3, 3] = var_yaw
+    r[4:7, 4:7] = np.diag(var_size * np.asarray(box[3:6], dtype=float) ** 2)
+    return r
+
+
+def _paper_obs_cov(cov: np.ndarray, var_yaw: float, var_size: float, box: np.ndarray) -> np.ndarray:
+    r = np.zeros((5, 5))
+    r[:3, :3] = cov
+    r[3, 3] = var_size * float(max(box[3:6])) ** 2
+    r[4, 4] = var_yaw
+    return r
+
+
 @dataclass(frozen=True)
 class StateLayout:
     """How a model's state and observation vectors hold a BOX7: their sizes, where the heading is (the same index
     in both), and the maps box -> state (without the 3 velocities), box -> observation and (state, last observed
-    size l, w, h) -> box. ``size_from_observation``: the size is copied from each matched box (the paper's state
+    size l, w, h) -> box; ``obs_cov`` builds the observation covariance R from an observation's uncertainty
+    (:class:`blinr.track.noise.ObservationNoise`).
+    ``size_from_observation``: the size is copied from each matched box (the paper's state
     holds only s = max(w, h, l))."""
 
     name: str
@@ -61,13 +79,15 @@ class StateLayout:
     state_from_box: Callable[[np.ndarray], np.ndarray]
     obs_from_box: Callable[[np.ndarray], np.ndarray]
     box_from_state: Callable[[np.ndarray, np.ndarray], np.ndarray]
+    obs_cov: Callable[[np.ndarray, float, float, np.ndarray], np.ndarray]  # (centre cov, var yaw, var size rel, box) -> R
     size_from_observation: bool = False
 
 
 BOX7_LAYOUT = StateLayout("box7", dim_x=10, dim_z=7, yaw=3, state_from_box=_box7_state, obs_from_box=_box7_state,
-                          box_from_state=_box7_box)
+                          box_from_state=_box7_box, obs_cov=_box7_obs_cov)
 PAPER_LAYOUT = StateLayout("paper", dim_x=11, dim_z=5, yaw=4, state_from_box=_paper_state, obs_from_box=_paper_obs,
-                           box_from_state=_paper_box, size_from_observation=True)
+                           box_from_state=_paper_box, obs_cov=_paper_obs_cov,
+                           size_from_observation=True)
 
 
 @dataclass(frozen=True)
@@ -127,7 +147,11 @@ class BoxKalman:
         self.kf.x[k, 0] = wrap_angle(self.kf.x[k, 0])
         return self.box
 
-    def update(self, box: np.ndarray) -> np.ndarray:
+    def update(self, box: np.ndarray, noise=None, robust_nis: float | None = None) -> np.ndarray:
+        """Kalman update with an observed BOX7. ``noise`` (:class:`blinr.track.noise.ObservationNoise`): the
+        observation's own covariance, R = blockdiag(centre cov, size, heading) in the layout's order, instead of the
+        model's fixed R. ``robust_nis``: when the centre's normalised innovation squared d^2 = y^T S^-1 y (3 dof)
+        exceeds it, R is inflated by d^2 / robust_nis (an outlier is down-weighted, not followed)."""
         box = np.asarray(box, dtype=float)
         z = self.layout.obs_from_box(box)
         k = self.layout.yaw
@@ -138,8 +162,54 @@ class BoxKalman:
             diff = wrap_angle(z[k] - pred)
         self.kf.x[k, 0] = pred
         z[k] = pred + diff
-        self.kf.update(z)
+        r = None if noise is None else self.layout.obs_cov(noise.total, noise.var_yaw, noise.var_size, box)
+        if r is not None and robust_nis is not None:
+            nis = self.centre_nis(box[:3], r[:3, :3])
+            if nis > robust_nis:
+                r = r * (nis / robust_nis)
+        self.kf.update(z, R=r)
         self.kf.x[k, 0] = wrap_angle(self.kf.x[k, 0])
         if self.layout.size_from_observation:
             self._size = box[3:6].copy()
         return self.box
+
+    def centre_nis(self, centre: np.ndarray, cov: np.ndarray) -> float:
+        """Normalised innovation squared of an observed centre (3,) with covariance ``cov`` (m^2):
+        y^T (P_pos + cov)^-1 y, y = centre - predicted centre (chi-square with 3 dof when both are right)."""
+        y = np.asarray(centre, dtype=float)[:3] - self.kf.x[:3, 0]
+        s = self.kf.P[:3, :3] + cov
+        return float(y @ np.linalg.solve(s, y))
+
+    @property
+    def centre_cov(self) -> np.ndarray:
+        """Covariance (3, 3) of the estimated centre, m^2."""
+        return self.kf.P[:3, :3].copy()
+
+    def set_process_noise(self, q_pos: float, q_vel: float, q_yaw: float, q_size_rel: float) -> None:
+        """Process noise per step (standard deviations: position m, velocity m/frame, heading rad, size relative)."""
+        lay, x = self.layout, self.kf.x[:, 0]
+        q = np.zeros(lay.dim_x)
+        q[:3] = q_pos**2
+        q[lay.dim_x - 3:] = q_vel**2
+        q[lay.yaw] = q_yaw**2
+        for i in range(3, lay.dim_x - 3):  # every size entry (the paper layout's copied w, h, l too)
+            if i != lay.yaw:
+                q[i] = (q_size_rel * max(abs(x[i]), 1e-3)) ** 2
+        self.kf.Q = np.diag(q)
+
+    def set_centre(self, centre: np.ndarray, cov: np.ndarray) -> None:
+        """Set the centre (3,) and its covariance (3, 3, m^2), uncorrelated with the rest of the state (a joint estimate
+        made outside the filter: blinr.track.fusion.parked_estimate)."""
+        self.kf.x[:3, 0] = np.asarray(centre, dtype=float)[:3]
+        self.kf.P[:3, :] = 0.0
+        self.kf.P[:, :3] = 0.0
+        self.kf.P[:3, :3] = np.asarray(cov, dtype=float)
+
+    def set_velocity(self, velocity: np.ndarray, var: float) -> None:
+        """Set the velocity (m/frame, (3,)) with variance ``var`` per axis and no correlation with the rest of the
+        state: a track decided parked gets (0, 0, 0) and a tiny variance, one decided moving its window's estimate."""
+        n = self.layout.dim_x
+        self.kf.x[n - 3:, 0] = np.asarray(velocity, dtype=float)
+        self.kf.P[n - 3:, :] = 0.0
+        self.kf.P[:, n - 3:] = 0.0
+        self.kf.P[n - 3:, n - 3:] = np.eye(3) * var

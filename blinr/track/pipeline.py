@@ -185,7 +185,8 @@ def observations_from_fits(
             box = np.asarray(f["box_init"], dtype=float)  # a degenerate fit: keep the detection's box
         obs.append(
             Observation(
-                box=box, score=d.score, label=d.label, embedding=emb, camera=f.get("camera"), detection_index=f["detection_index"]
+                box=box, score=d.score, label=d.label, embedding=emb, camera=f.get("camera"),
+                detection_index=f["detection_index"], detection_box=d.box,
             )
         )
     fitted = {f["detection_index"] for f in fits}
@@ -441,7 +442,7 @@ def run_tracking(
             method, tracker, frame, dets, cams, rec, fit_fn, run, use_cameras_for_removal
         )
         t_fit = time.perf_counter()
-        result = tracker.step(obs, cams if use_cameras_for_removal else None)
+        result = tracker.step(obs, cams if use_cameras_for_removal else None, timestamp=frame.timestamp)
         t_track = time.perf_counter()
         reported.append(result.reported)
         if rec is not None:

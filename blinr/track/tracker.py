@@ -38,7 +38,9 @@ import numpy as np
 from blinr.scene import Camera
 from blinr.track.ab3dmot import AB3DMOT_PRESETS
 from blinr.track.affinity import Affinity, AffinityWeights, RunningMean, affinity, best_camera
+from blinr.track.fusion import DEFAULT_DT, FusionConfig, TrackFusion, observation_noise
 from blinr.track.kalman import MODELS, BoxKalman
+from blinr.track.noise import NOISE_MODELS
 from blinr.track.types import Observation, StepResult, TrackOutput, filter_observations
 
 log = logging.getLogger(__name__)
@@ -65,6 +67,9 @@ class TrackerConfig:
     labels: tuple[str, ...] | None = ("car",)
     latent_norm: str = "running"  # running: cosine of latents minus their running mean | none: raw cosine
     report_lost: int = 0  # a lost track's prediction is reported for its first report_lost lost frames
+    # fusion by uncertainty (blinr.track.fusion): each observation's own covariance, parked/moving modes; None: the
+    # Kalman model's fixed R and constant velocity only (sessions 1-7)
+    fusion: FusionConfig | None = field(default_factory=FusionConfig)
 
     def __post_init__(self) -> None:
         """Checks itself, as FitConfig does: a bad preset or override fails here, naming the field."""
@@ -87,6 +92,8 @@ class TrackerConfig:
     def with_(self, **kw: Any) -> TrackerConfig:
         if "weights" in kw and isinstance(kw["weights"], dict):
             kw["weights"] = replace(self.weights, **kw["weights"])
+        if isinstance(kw.get("fusion"), dict):
+            kw["fusion"] = (self.fusion or FusionConfig()).with_(**kw["fusion"])
         return replace(self, **kw)
 
 
@@ -104,7 +111,8 @@ PRESETS: dict[str, TrackerConfig] = {
     # reference code's threshold) are fitted.
     "lidar": replace(
         _PAPER, name="lidar", min_score=_AB3DMOT.min_score, accept=0.0, n_life=_AB3DMOT.max_age - 1,
-        report_lost=_AB3DMOT.max_age - 1, weights=AffinityWeights(giou_gate=_AB3DMOT.threshold)
+        report_lost=_AB3DMOT.max_age - 1, weights=AffinityWeights(giou_gate=_AB3DMOT.threshold),
+        fusion=FusionConfig(detector=NOISE_MODELS["lidar"]),
     ),
 }
 # the preset a user gets: measured against ``reference`` on scene-0916 (docs/benchmarks.md, session 4)
@@ -134,6 +142,7 @@ class Track:
     detection_index: int | None = None
     affinity: dict[str, float] | None = None
     removed_reason: str | None = None
+    fusion: TrackFusion | None = None
 
     @property
     def box(self) -> np.ndarray:
@@ -164,6 +173,8 @@ class InrTracker:
         self.tracks: list[Track] = []
         self.next_id = 1
         self.frame_count = 0
+        self.time: float | None = None  # timestamp of the last step (s)
+        self.dt = DEFAULT_DT  # seconds since the previous step
 
     def _ema(self, track: Track, emb: np.ndarray | None) -> None:
         if emb is None:
@@ -174,18 +185,25 @@ class InrTracker:
         beta = self.config.ema_alpha if self.config.ema == "fixed" else 2.0 / (track.n_obs + 1.0)
         track.embedding = (1.0 - beta) * track.embedding + beta * emb
 
-    def step(self, observations: Sequence[Observation], cameras: Sequence[Camera] | None = None) -> StepResult:
-        """One frame: keep the observations to track, predict every track, associate (affinity + Hungarian),
-        update the matched tracks, age the others, start tracks from the rest, drop those no camera sees,
-        report."""
+    def step(self, observations: Sequence[Observation], cameras: Sequence[Camera] | None = None,
+             timestamp: float | None = None) -> StepResult:
+        """One frame (``timestamp`` in seconds; without it frames are taken 0.5 s apart): keep the observations to
+        track, predict every track, associate (affinity + Hungarian), update the matched tracks, age the others,
+        start tracks from the rest, drop those no camera sees, report."""
         self.frame_count += 1
+        if timestamp is not None:
+            if self.time is not None and timestamp > self.time:
+                self.dt = float(timestamp - self.time)
+            self.time = float(timestamp)
+        else:
+            self.time = (self.time or 0.0) + self.dt
         obs, skipped = self._observations_to_track(observations, cameras)
         self._predict()
         aff, matches = self._associate(obs)
-        self._update_matched(obs, aff, matches)
+        self._update_matched(obs, aff, matches, cameras)
         matched_obs = {c for _, c in matches}
         self._age_unmatched({r for r, _ in matches})
-        self._start_tracks([o for c, o in enumerate(obs) if c not in matched_obs])
+        self._start_tracks([o for c, o in enumerate(obs) if c not in matched_obs], cameras)
         if cameras:
             self._remove_unseen(cameras)
         outputs = [self._output(t) for t in self.tracks]
@@ -211,7 +229,10 @@ class InrTracker:
 
     def _predict(self) -> None:
         for t in self.tracks:
-            t.kf.predict()
+            if t.fusion is not None:
+                t.fusion.predict(t.kf, self.dt)
+            else:
+                t.kf.predict()
             t.last_box = None
             t.age += 1
 
@@ -228,10 +249,16 @@ class InrTracker:
         aff: Affinity = affinity(pred, track_emb, ob, obs_emb, cfg.weights)
         return aff, _match(aff.total, aff.valid, cfg.accept)
 
-    def _update_matched(self, obs: Sequence[Observation], aff: Affinity, matches: list[tuple[int, int]]) -> None:
+    def _update_matched(self, obs: Sequence[Observation], aff: Affinity, matches: list[tuple[int, int]],
+                        cameras: Sequence[Camera] | None) -> None:
+        fusion = self.config.fusion
         for r, c in matches:
             t, o = self.tracks[r], obs[c]
-            t.kf.update(o.box)
+            if fusion is not None and t.fusion is not None:
+                box, noise = observation_noise(o, cameras, fusion)
+                t.fusion.update(t.kf, box, noise, self.time, self.dt)
+            else:
+                t.kf.update(o.box)
             if self.config.output_box == "observation":
                 t.last_box = o.box.copy()
             t.hits += 1
@@ -261,17 +288,20 @@ class InrTracker:
                 if t.lost_count > self.config.n_life:
                     t.state, t.removed_reason = "removed", "lost_too_long"
 
-    def _start_tracks(self, unmatched: Sequence[Observation]) -> None:
+    def _start_tracks(self, unmatched: Sequence[Observation], cameras: Sequence[Camera] | None) -> None:
         cfg = self.config
         for o in unmatched:
+            box, noise = (o.box, None) if cfg.fusion is None else observation_noise(o, cameras, cfg.fusion)
+            kf = BoxKalman(box, cfg.kalman)
             t = Track(
                 track_id=self.next_id,
-                kf=BoxKalman(o.box, cfg.kalman),
+                kf=kf,
                 label=o.label,
                 score=o.score,
                 embedding=None if o.embedding is None else o.embedding.copy(),
                 camera=o.camera,
                 detection_index=o.detection_index,
+                fusion=None if noise is None else TrackFusion(kf, noise, box, self.time, cfg.fusion),
             )
             if cfg.output_box == "observation":
                 t.last_box = o.box.copy()
@@ -294,4 +324,5 @@ class InrTracker:
         reported = t.state in ("tracked", "new") or (t.state == "lost" and t.lost_count <= self.config.report_lost)
         return TrackOutput(track_id=t.track_id, box=t.box.copy(), score=t.score, label=t.label, state=t.state, age=t.age,
                            hits=t.hits, lost_count=t.lost_count, reported=reported, detection_index=t.detection_index,
-                           affinity=t.affinity, velocity=t.kf.velocity, removed_reason=t.removed_reason)
+                           affinity=t.affinity, velocity=t.kf.velocity, removed_reason=t.removed_reason,
+                           motion=None if t.fusion is None else t.fusion.record(t.kf))

@@ -23,7 +23,9 @@ class Observation:
     ``label``: class name (nuScenes detection name, e.g. ``"car"``); ``embedding``: optional 1-D
     latent (the fitted ``[w_S, w_T]``) used by the latent affinity term; ``camera``: name of the
     camera the object was fitted in (optional); ``detection_index``: index of the detection in
-    the frame's detection list it came from (-1 if none).
+    the frame's detection list it came from (-1 if none); ``detection_box``: the detection's own BOX7 when ``box`` is
+    a fit's refinement of it (None: ``box`` is the detection's), which the tracker's fusion weighs with the fit by
+    their uncertainties (:func:`blinr.track.noise.fuse_fit`).
     """
 
     box: np.ndarray
@@ -32,6 +34,7 @@ class Observation:
     embedding: np.ndarray | None = None
     camera: str | None = None
     detection_index: int = -1
+    detection_box: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.box = np.asarray(self.box, dtype=float).reshape(-1)
@@ -48,6 +51,10 @@ class Observation:
             if self.embedding.size == 0 or not np.isfinite(self.embedding).all():
                 raise ValueError(f"{where}: embedding must be a non-empty finite 1-D vector")
         self.detection_index = int(self.detection_index)
+        if self.detection_box is not None:
+            self.detection_box = np.asarray(self.detection_box, dtype=float).reshape(-1)
+            if self.detection_box.shape != (7,) or not np.isfinite(self.detection_box).all():
+                raise ValueError(f"{where}: detection_box must be 7 finite numbers, got {self.detection_box.tolist()}")
 
 
 @dataclass
@@ -67,6 +74,7 @@ class TrackOutput:
     affinity: dict[str, float | None] | None
     velocity: np.ndarray | None = None
     removed_reason: str | None = None
+    motion: dict[str, Any] | None = None  # fusion: mode, window speed (m/s), centre sigmas (m), observation noise
 
     def to_record(self) -> dict[str, Any]:
         rec = {
@@ -84,6 +92,8 @@ class TrackOutput:
         }
         if self.removed_reason:
             rec["removed_reason"] = self.removed_reason
+        if self.motion is not None:
+            rec["motion"] = self.motion
         return rec
 
 

@@ -1,0 +1,180 @@
+"""Joint estimate benchmark (issue: fusion by uncertainty over a track's views): does tracking make the 3D estimate
+better than the detector's?
+
+Each detection set is fitted once with the defaults a user gets (what ``blinr track ... --method inr`` runs, every
+camera; the run folder is kept under ``--work`` and resumed), then the INR tracker is replayed over the stored fits twice in
+the same process: ``old`` (``fusion=None``: the Kalman model's fixed noise and constant velocity, the code before
+this issue) and ``new`` (the defaults: each observation's own covariance, parked/moving modes,
+:mod:`blinr.track.fusion`); AB3DMOT runs on the raw detections beside them. Reported per set and tracker:
+
+- reported-box median bird's-eye centre error against the truth for tracks matched in a frame, and the ratio to
+  their own detections' (all, parked, moving cars), and the same for size (:mod:`blinr.metrics.boxes`);
+- AMOTA, AMOTP, IDS, recall (the devkit's TrackingEvaluation; scene-0916 through the nuScenes database, the
+  synthetic streets through :func:`blinr.metrics.sequence.evaluate_sequence`);
+- tracking time of both trackers (fitting excluded: it is the same stored fits).
+
+Sets: ``centerpoint`` (scene-0916, LiDAR boxes, ``--preset lidar``), ``persistent:S`` / ``iid:S`` (scene-0916,
+simulated camera detections, seed S, per-car or independent errors: ``blinr detections simulate --errors``),
+``synth-persistent:S`` / ``synth-iid:S`` (a built-in synthetic street of seed S with ego motion, parked and moving
+cars; detections simulated with seed S).
+
+    python benchmarks/refine.py [--sets centerpoint,persistent:0,...] [--work runs/refine] [--quick]
+
+Prints a table and, as its last line, one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+DATA = Path(os.environ.get("BLINR_SHARED_DATA", REPO.parent / "shared" / "data")) / "nuscenes" / "scene-0916"
+DEFAULT_SETS = ("centerpoint,persistent:0,persistent:1,persistent:2,iid:0,"
+                "synth-persistent:1,synth-persistent:2,synth-persistent:3,synth-persistent:4,synth-persistent:5,"
+                "synth-iid:1,synth-iid:2,synth-iid:3,synth-iid:4,synth-iid:5")
+QUICK_SETS = "synth-persistent:1,synth-iid:1"
+SYNTH_FRAMES = 12
+
+
+FIT_FIELDS = ("labels", "min_score", "fit_min_score", "fit_max_per_frame", "fov_tolerance_deg")  # what picks the fits
+
+
+def fit_run(seq, dets, path: Path, preset: str | None, config: dict[str, Any]) -> Path:
+    """Fit every wanted detection of ``seq`` with the default fitter into the run folder ``path`` (resumed when it is
+    there). Its config names the inputs and the tracker settings that choose what is fitted, not the tracker's
+    fusion: the same fits serve both trackers of :func:`evaluate_set`."""
+    import dataclasses
+
+    from blinr.run import RunFolder
+    from blinr.track.pipeline import make_tracker, run_tracking
+
+    tracker = dataclasses.asdict(make_tracker("inr", preset).config)
+    config = {**config, "preset": preset, "tracker": {k: tracker[k] for k in FIT_FIELDS}}
+    run = RunFolder.create(path, command="benchmarks/refine.py", config=config, dataset=seq.name, sequence=seq.name,
+                           method="inr", preset=preset, cameras=sorted({c.name for f in seq.frames for c in f.cameras}))
+    if not {f.index for f in seq.frames} <= set(run.completed_frames()):
+        run_tracking(seq, dets, method="inr", preset=preset, run=run, progress=True)
+    return path
+
+
+def _nuscenes_set(name: str, work: Path) -> tuple[Any, Path, str | None]:
+    """scene-0916 (every camera) with its CenterPoint detections or simulated ones."""
+    from blinr.datasets.nuscenes import read_scene
+    from blinr.detections.io import read_detection_results
+    from blinr.detections.simulate import simulate_detections, simulator_config
+
+    if not DATA.is_dir():
+        raise SystemExit(f"{DATA}: scene-0916 not found (set BLINR_SHARED_DATA); run with --sets synth-...")
+    seq = read_scene(DATA, "scene-0916")
+    if name == "centerpoint":
+        dets, _ = read_detection_results(DATA / "detections" / "centerpoint_val.json", seq)
+        preset, config = "lidar", {"detections": "centerpoint_val.json"}
+    else:
+        mode, seed = name.split(":")
+        dets = simulate_detections(seq, seed=int(seed), config=simulator_config(mode))
+        preset, config = None, {"detections": "simulated", "errors": mode, "seed": int(seed)}
+    return seq, fit_run(seq, dets, work / f"inr_{name.replace(':', '')}", preset, config), preset
+
+
+def _synth_set(name: str, work: Path) -> tuple[Any, Path, str | None]:
+    """A synthetic street (ego motion, parked and moving cars) with simulated detections."""
+    from blinr.detections.simulate import simulate_detections, simulator_config
+    from blinr.synthetic import make_scenario, make_sequence
+
+    mode, seed = name.removeprefix("synth-").split(":")
+    seq = make_sequence(make_scenario(int(seed), frames=SYNTH_FRAMES), work / f"synth{seed}" / "images")
+    dets = simulate_detections(seq, seed=int(seed), config=simulator_config(mode))
+    config = {"detections": "simulated", "errors": mode, "seed": int(seed), "frames": SYNTH_FRAMES}
+    return seq, fit_run(seq, dets, work / f"inr_synth{mode}{seed}", None, config), None
+
+
+def _stored_detections(run: Path, frames) -> list[list[Any]]:
+    from blinr.datasets.types import Detection
+
+    out = []
+    for f in frames:
+        rec = json.loads((run / "frames" / f"{f.index:06d}.json").read_text())
+        out.append([Detection(box=np.asarray(d["box"], float), score=d["score"], label=d["label"], camera=d.get("camera"))
+                    for d in rec["detections"]])
+    return out
+
+
+def replay(seq, run: Path, method: str, preset: str | None, overrides: dict[str, Any]) -> tuple[list, list, float]:
+    """The tracker over the run's stored fits (INR) or raw detections (AB3DMOT): (reported per frame, detections per
+    frame, seconds)."""
+    from blinr.track.affinity import best_camera
+    from blinr.track.pipeline import _unfitted, make_tracker, observations_from_detections, observations_from_fits
+
+    tracker = make_tracker(method, preset, overrides)
+    dets = _stored_detections(run, seq.frames)
+    reported, seconds = [], 0.0
+    for frame, fd in zip(seq.frames, dets, strict=True):
+        rec = json.loads((run / "frames" / f"{frame.index:06d}.json").read_text())
+        if method == "inr":
+            obs = observations_from_fits(rec["fits"], fd, _unfitted(rec.get("skipped", [])))
+        else:
+            obs = [o for o in observations_from_detections(fd) if best_camera(o.box[:3], frame.cameras)[1] >= 0]
+        t0 = time.perf_counter()
+        res = tracker.step(obs, frame.cameras if method == "inr" else None, timestamp=frame.timestamp)
+        seconds += time.perf_counter() - t0
+        reported.append(res.reported)
+    return reported, dets, seconds
+
+
+def _metrics(seq, reported, nuscenes: bool) -> dict[str, Any]:
+    if nuscenes:
+        from blinr.datasets.nuscenes import load_nuscenes
+        from blinr.metrics.nuscenes import evaluate_tracking
+        from blinr.track.pipeline import nuscenes_results
+
+        m = evaluate_tracking(load_nuscenes(DATA), nuscenes_results(seq, reported))
+    else:
+        from blinr.metrics.sequence import evaluate_sequence
+
+        m = evaluate_sequence(seq, reported)
+    return {k: None if m.get(k) is None else round(float(m[k]), 4) for k in ("amota", "amotp", "ids", "recall")}
+
+
+def evaluate_set(name: str, work: Path) -> dict[str, Any]:
+    from blinr.metrics.boxes import reported_box_errors, summarise_box_errors
+
+    seq, run, preset = (_synth_set if name.startswith("synth") else _nuscenes_set)(name, work)
+    out: dict[str, Any] = {}
+    for label, method, overrides in (("old", "inr", {"fusion": None}), ("new", "inr", {}), ("ab3dmot", "ab3dmot", {})):
+        reported, dets, seconds = replay(seq, run, method, preset if method == "inr" else None, overrides)
+        out[label] = {**summarise_box_errors(reported_box_errors(seq, dets, reported)),
+                      **_metrics(seq, reported, not name.startswith("synth")), "track_s": round(seconds, 3)}
+    return out
+
+
+KEYS = ("all_ratio", "parked_ratio", "moving_ratio", "all_size_ratio", "amota", "amotp", "ids")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sets", default=None, help=f"comma-separated (default: {DEFAULT_SETS})")
+    ap.add_argument("--work", type=Path, default=REPO / "runs" / "refine", help="fitted run folders (kept, resumed)")
+    ap.add_argument("--quick", action="store_true", help=f"only {QUICK_SETS}")
+    args = ap.parse_args()
+    sets = (args.sets or (QUICK_SETS if args.quick else DEFAULT_SETS)).split(",")
+    args.work.mkdir(parents=True, exist_ok=True)
+    results = {}
+    for name in sets:
+        results[name] = evaluate_set(name, args.work)
+        for label, r in results[name].items():
+            print(f"{name:22s} {label:8s} " + " ".join(f"{k} {r.get(k)}" for k in KEYS), flush=True)
+    print(json.dumps(results))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
