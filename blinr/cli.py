@@ -33,6 +33,24 @@ COMMAND_MODULES = [
 ]
 
 
+class HelpFormatter(argparse.HelpFormatter):
+    """Every option's help ends with its default (unless it says it, or there is none to say)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if action.default in (None, False, [], argparse.SUPPRESS) or not action.option_strings or "default" in text:
+            return text
+        return f"{text} (default: %(default)s)"
+
+
+def _use_formatter(parser: argparse.ArgumentParser) -> None:
+    parser.formatter_class = HelpFormatter
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                _use_formatter(sub)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="blinr", description=__doc__.split("\n\nDevelopers:")[0])
     parser.add_argument("--version", action="version", version=f"blinr {__version__}")
@@ -46,6 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
                 continue
             raise
         module.register(sub)
+    _use_formatter(parser)
     return parser
 
 
@@ -57,6 +76,13 @@ def input_errors() -> tuple[type[BaseException], ...]:
     from blinr.track.pipeline import FitterUnavailable
 
     return (OSError, ValueError, KeyError, DetectionFileError, OutputExistsError, RunFolderMismatch, FitterUnavailable)
+
+
+def error_line(exc: BaseException) -> str:
+    """The user's line for an input error (a KeyError's message without the quotes ``str`` adds)."""
+    if isinstance(exc, KeyError) and len(exc.args) == 1 and isinstance(exc.args[0], str):
+        return exc.args[0]
+    return str(exc)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -74,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     except input_errors() as exc:
         if args.verbose:
             raise
-        print(f"blinr: error: {exc}", file=sys.stderr)
+        print(f"blinr: error: {error_line(exc)}", file=sys.stderr)
         return 2
 
 

@@ -344,3 +344,10 @@ def test_fit_settings_reach_the_fitter_and_bad_ones_fail_early(nuscenes_scene_di
     # a resume with other fitter settings is refused
     assert _track(nuscenes_scene_dir, gt_file, out, *base, "--fit-set", "preset=none", "steps=3") == 2
     assert "fit_set" in capsys.readouterr().err
+
+
+def test_unknown_scene_is_one_line_without_stray_quotes(nuscenes_scene_dir, gt_file, tmp_path, capsys):
+    assert main(["track", "nuscenes", "--dataroot", str(nuscenes_scene_dir), "--scene", "scene-0061", "--detections",
+                 str(gt_file), "--method", "ab3dmot", "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert err == "blinr: error: scene 'scene-0061' not in this nuScenes database (have scene-0916)\n"

@@ -316,14 +316,14 @@ def add_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
     ap.add_argument("run", type=Path, help="run folder (run.json, frames/)")
     ap.add_argument("--out", type=Path, required=True, help="output folder (frames/*.png, replay.mp4, replay.blend)")
     ap.add_argument("--camera", default=None, help="camera to render from (default: the first; 'all': every camera, as a mosaic)")
-    ap.add_argument("--samples", type=int, default=8)
+    ap.add_argument("--samples", type=int, default=8, help="Cycles samples per pixel")
     ap.add_argument("--scale", type=int, default=100, help="resolution percentage")
     ap.add_argument("--photos", action="store_true", help="composite over the camera photos")
     ap.add_argument("--no-meshes", action="store_true", help="boxes and labels only")
     ap.add_argument("--track-colors", action="store_true", help="paint fitted meshes in their track colour, not their texture")
     ap.add_argument("--generate", action="store_true", help="meshes from the fitted latents (the prior) where no GLB was stored")
-    ap.add_argument("--max-frames", type=int, default=None)
-    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--max-frames", type=int, default=None, help="render only the first N frames (default all)")
+    ap.add_argument("--threads", type=int, default=None, help="render threads (default: Blender's, all cores)")
     return ap
 
 

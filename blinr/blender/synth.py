@@ -498,19 +498,19 @@ def _add_detections(doc: dict, path: Path, seed: int) -> None:
 def add_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """The job's options (shared by ``python -m blinr.blender.synth`` and ``blinr synth``)."""
     ap.add_argument("--seed", type=int, required=True, help="sequence seed (car seeds are 1_000_000 + 1000 * seed + k)")
-    ap.add_argument("--frames", type=int, required=True)
-    ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--width", type=int, default=320)
-    ap.add_argument("--height", type=int, default=240)
-    ap.add_argument("--samples", type=int, default=16)
+    ap.add_argument("--frames", type=int, required=True, help="frames to render")
+    ap.add_argument("--out", type=Path, required=True, help="sequence folder to write (docs/sequence_format.md)")
+    ap.add_argument("--width", type=int, default=320, help="image width in pixels")
+    ap.add_argument("--height", type=int, default=240, help="image height in pixels")
+    ap.add_argument("--samples", type=int, default=16, help="Cycles samples per pixel")
     ap.add_argument("--dt", type=float, default=0.25, help="seconds between frames")
     ap.add_argument("--layout", choices=LAYOUTS, default=None, help="default: drawn from the seed")
     ap.add_argument("--depth", action="store_true", help="also write depth maps (.npy)")
-    ap.add_argument("--threads", type=int, default=None)
-    ap.add_argument("--max-cars", type=int, default=14)
+    ap.add_argument("--threads", type=int, default=None, help="render threads (default: Blender's, all cores)")
+    ap.add_argument("--max-cars", type=int, default=14, help="most cars in the street")
     ap.add_argument("--no-visibility", action="store_true", help="skip the visible-fraction estimate (diffrender)")
     ap.add_argument("--detections", action="store_true", help="also store simulated detections (blinr.detections.simulate)")
-    ap.add_argument("--overwrite", action="store_true")
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")
     return ap
 
 

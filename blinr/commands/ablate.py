@@ -10,9 +10,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("ablate", help="track a scene with each fitter variant (the paper's Table 2); table, JSON and chart")
     ds = p.add_subparsers(dest="ablate_command", metavar="DATASET")
     n = ds.add_parser("nuscenes", help="a nuScenes scene")
-    n.add_argument("--dataroot", type=Path, required=True)
-    n.add_argument("--version", default="v1.0-mini")
-    n.add_argument("--scene", required=True)
+    n.add_argument("--dataroot", type=Path, required=True, help="nuScenes root (holds the version folder)")
+    n.add_argument("--version", default="v1.0-mini", help="nuScenes version folder under DATAROOT")
+    n.add_argument("--scene", required=True, help="scene name, e.g. scene-0916")
     src = n.add_mutually_exclusive_group(required=True)
     src.add_argument("--detections", type=Path, help="detection-results JSON (the same for every seed; --seeds seed the fitter)")
     src.add_argument("--simulate", action="store_true",

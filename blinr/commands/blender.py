@@ -16,7 +16,7 @@ def register(subparsers) -> None:
     sub = p.add_subparsers(dest="blender_command", metavar="JOB")
     b = sub.add_parser("build-addon", help="write the installable add-on zip (Blender >= 4.2 extension)")
     b.add_argument("--out", type=Path, required=True, help="folder for <id>-<version>.zip")
-    b.add_argument("--overwrite", action="store_true")
+    b.add_argument("--overwrite", action="store_true", help="replace an existing zip")
     b.set_defaults(func=_build_addon)
     r = replay.add_arguments(sub.add_parser("replay", help="render a tracking replay of a run folder"))
     r.set_defaults(func=_replay)

@@ -8,8 +8,8 @@ import argparse
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="track a built-in synthetic sequence with INR and AB3DMOT, score both, write a video")
     p.add_argument("--out", default=None, help="run folder (default: runs/demo-<time>); an existing demo folder is resumed")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--frames", type=int, default=8)
+    p.add_argument("--seed", type=int, default=0, help="seed of the synthetic street, its detections and the fitter")
+    p.add_argument("--frames", type=int, default=8, help="frames of the synthetic street")
     p.add_argument("--size", default="480x270", help="image size WxH")
     p.add_argument("--methods", default="ab3dmot,inr", help="comma-separated: ab3dmot, inr")
     p.set_defaults(func=run)

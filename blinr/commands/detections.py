@@ -20,22 +20,23 @@ def register(subparsers) -> None:
 
     def common(q):
         q.add_argument("--dataroot", type=Path, required=True, help="nuScenes root (holds the version folder)")
-        q.add_argument("--version", default="v1.0-mini")
+        q.add_argument("--version", default="v1.0-mini", help="nuScenes version folder under DATAROOT")
         q.add_argument("--scene", required=True, help="scene name, e.g. scene-0916")
         q.add_argument("--out", type=Path, required=True, help="detection-results JSON to write")
         q.add_argument("--labels", default="car", help="comma-separated classes (default car)")
-        q.add_argument("--overwrite", action="store_true")
+        q.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
 
     s = sub.add_parser("simulate", help="simulated monocular detections from ground truth")
     common(s)
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=int, default=0, help="seed of the simulated errors")
     s.add_argument("--cameras", default="all", help="CAM_FRONT,... or all (detections are made in these cameras)")
     s.add_argument("--config", type=Path, default=None, help="JSON object overriding SimulatorConfig fields")
     s.set_defaults(func=_simulate)
     g = sub.add_parser("gt", help="ground truth as detections")
     common(g)
-    g.add_argument("--mode", choices=("eval", "raw"), default="eval")
-    g.add_argument("--score", type=float, default=1.0)
+    g.add_argument("--mode", choices=("eval", "raw"), default="eval",
+                   help="eval: the boxes the devkit scores (filtered as its evaluation does); raw: every annotation")
+    g.add_argument("--score", type=float, default=1.0, help="detection_score of every box")
     g.set_defaults(func=_gt)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 

@@ -41,12 +41,12 @@ def register(subparsers) -> None:
     s.set_defaults(func=_sample)
 
     d = sub.add_parser("dataset", help="write N procedural cars (GLB with vertex colours + parameters JSON)")
-    d.add_argument("--n", type=int, required=True)
+    d.add_argument("--n", type=int, required=True, help="number of cars to write")
     d.add_argument("--seed", type=int, default=0, help="first seed; car i uses seed + i")
     d.add_argument("--out", required=True, help="output folder")
     d.add_argument("--resolution", type=float, default=0.03, help="marching-cubes cell size (metres)")
     d.add_argument("--normalised", action="store_true", help="write meshes in the normalised frame instead of metres")
-    d.add_argument("--overwrite", action="store_true")
+    d.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")
     d.set_defaults(func=_dataset)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 

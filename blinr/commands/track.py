@@ -41,7 +41,8 @@ def register(subparsers) -> None:
 
 def _add_run_options(q, methods=("inr", "ab3dmot")) -> None:
     """The options every `blinr track` dataset takes: method, preset, run folder, seed, fit, prior, overrides."""
-    q.add_argument("--method", choices=methods, required=True)
+    q.add_argument("--method", choices=methods, required=True,
+                   help="inr: fit a generative car to every detection, then track; ab3dmot: track the boxes")
     q.add_argument(
         "--preset",
         default=None,
@@ -82,14 +83,14 @@ def _add_run_options(q, methods=("inr", "ab3dmot")) -> None:
     q.add_argument("--progress", action="store_true", help="show a progress bar")
 
 
-def _add_many_options(q) -> None:
-    """The options of a many-scene run (``--scenes`` / ``--paths``; docs/scale.md)."""
-    g = q.add_argument_group("many scenes (--scenes / --paths)")
-    g.add_argument("--workers", type=int, default=None, help="scenes at a time (default: the cores); each worker gets "
+def _add_many_options(q, option: str) -> None:
+    """The options of a many-scene run (``option``: ``--scenes`` or ``--paths``; docs/scale.md)."""
+    g = q.add_argument_group(f"many scenes (with {option})")
+    g.add_argument("--workers", type=positive_int, default=None, help="scenes at a time (default: the cores); each worker gets "
                    "cores / workers torch threads")
     g.add_argument("--ray", default=None, metavar="ADDRESS", help="run the scenes on a Ray cluster (auto, HOST:PORT, "
                    "ray://HOST:10001; pip install -e '.[cluster]'); paths must be shared by the nodes")
-    g.add_argument("--retries", type=int, default=2, help="tries after a scene's first failure (default 2)")
+    g.add_argument("--retries", type=int, default=2, help="tries after a scene's first failure")
     g.add_argument("--report", action="store_true", help="also write each scene's HTML report to OUT/reports/<scene>")
     g.add_argument("--replay", action="store_true", help="also render each scene's six-camera Blender replay")
 
@@ -97,20 +98,24 @@ def _add_many_options(q) -> None:
 def _register_nuscenes(sub) -> None:
     """``blinr track nuscenes``: one scene or many, with detection-results JSON."""
     n = sub.add_parser("nuscenes", help="nuScenes scene(s) with detection-results JSON")
-    n.add_argument("--dataroot", type=Path, required=True)
-    n.add_argument("--version", default="v1.0-mini")
+    n.add_argument("--dataroot", type=Path, required=True, help="nuScenes root (holds the version folder and samples/)")
+    n.add_argument("--version", default="v1.0-mini", help="nuScenes version folder under DATAROOT")
     which = n.add_mutually_exclusive_group(required=True)
     which.add_argument("--scene", help="one scene: --out is its run folder")
     which.add_argument("--scenes", help="many scenes: all (those the dataroot holds) | split:NAME (a devkit split) | "
                        "scene-a,scene-b; --out gets one run folder per scene and the merged submission (docs/scale.md)")
-    n.add_argument("--detections", type=Path, required=True, help="nuScenes detection-results JSON")
+    n.add_argument("--detections", type=Path, required=True,
+                   help="nuScenes detection-results JSON (e.g. DATAROOT/detections/centerpoint_val.json)")
     n.add_argument("--cameras", default="all", help="CAM_FRONT,CAM_BACK,... or all")
     n.add_argument("--eval", action="store_true", help="also evaluate (car) and write metrics.json")
     n.add_argument(
-        "--frames", default=None, help="START:STOP keyframe slice (a quick partial run; the rest counts as empty in --eval)"
+        "--frames",
+        type=frame_slice,
+        default=None,
+        help="START:STOP keyframe slice (a quick partial run; --eval, blinr eval and blinr report score those frames only)",
     )
     _add_run_options(n)
-    _add_many_options(n)
+    _add_many_options(n, "--scenes")
     n.set_defaults(func=_nuscenes)
 
 
@@ -141,17 +146,43 @@ def _register_sequence(sub) -> None:
     )
     s.add_argument("--cameras", default=None, help="comma-separated camera names (default all of the sequence)")
     _add_run_options(s)
-    _add_many_options(s)
+    _add_many_options(s, "--paths")
     s.set_defaults(func=_sequence)
+
+
+def frame_slice(spec: str) -> str:
+    """An argparse type: ``START:STOP`` (either may be empty), checked before anything is loaded."""
+    import argparse
+
+    parts = spec.split(":")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        bounds = [int(x) for x in parts if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be START:STOP keyframes (e.g. 0:8), got {spec!r}") from None
+    if any(b < 0 for b in bounds):
+        raise argparse.ArgumentTypeError(f"START and STOP count keyframes from 0, got {spec!r}")
+    return spec
+
+
+def positive_int(value: str) -> int:
+    """An argparse type: an integer >= 1."""
+    import argparse
+
+    try:
+        n = int(value)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 1, got {value!r}")
+    return n
 
 
 def _slice(seq, spec: str):
     from blinr.datasets.types import Sequence
 
-    try:
-        a, b = (int(x) if x.strip() else None for x in spec.split(":"))
-    except ValueError:
-        raise ValueError(f"--frames must be START:STOP, got {spec!r}") from None
+    a, b = (int(x) if x.strip() else None for x in frame_slice(spec).split(":"))
     frames = seq.frames[a:b]
     if not frames:
         raise ValueError(f"--frames {spec}: no frames of {seq.name} ({len(seq.frames)} keyframes)")
