@@ -27,3 +27,20 @@ def test_python_example_runs(tmp_path, monkeypatch, capsys):
     assert sum(f.losses[-1] < f.losses[0] for f in fitted) >= len(fitted) / 2
     assert len(result.reported) == 3 and result.reported[-1], "tracks in the last frame"
     assert len(list((tmp_path / "example_images").glob("*.png"))) == 3
+
+
+def test_box_layout_in_the_readme_is_the_one_frames_defines():
+    from blinr.frames import BOX7_FIELDS
+
+    layouts = re.findall(r"BOX7[^(\n]*\(([^)]*)\)", README.read_text())
+    assert layouts, "README.md names no BOX7 layout"
+    for text in layouts:
+        assert tuple(re.split(r"[,\s]+", text.strip())) == BOX7_FIELDS, text
+
+
+def test_readme_names_the_data_variable_the_tests_read():
+    conftest = (README.parent / "tests" / "conftest.py").read_text()
+    variables = set(re.findall(r"os\.environ\.get\(\"(\w+)\"", conftest))
+    assert variables == {"BLINR_SHARED_DATA"}
+    text = README.read_text()
+    assert all(f"`{v}`" in text for v in variables) and "../shared/data" in text
