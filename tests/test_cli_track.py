@@ -351,3 +351,15 @@ def test_unknown_scene_is_one_line_without_stray_quotes(nuscenes_scene_dir, gt_f
                  str(gt_file), "--method", "ab3dmot", "--out", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err
     assert err == "blinr: error: scene 'scene-0061' not in this nuScenes database (have scene-0916)\n"
+
+
+def test_a_partial_run_logs_the_frames_it_skips_and_refuses_an_empty_file(nuscenes_scene_dir, tmp_path, caplog, capsys):
+    dets = nuscenes_scene_dir / "detections" / "centerpoint_val.json"  # scene-0916 only: 41 samples
+    with caplog.at_level("INFO"):
+        assert _track(nuscenes_scene_dir, dets, tmp_path / "r", "--method", "ab3dmot", "--frames", "0:8") == 0
+    assert "33 sample(s) of scene-0916 outside the 8 frames run skipped" in caplog.text and "other scenes" not in caplog.text
+    empty = tmp_path / "empty.json"
+    empty.write_text(json.dumps({"meta": {}, "results": {}}))
+    capsys.readouterr()
+    assert _track(nuscenes_scene_dir, empty, tmp_path / "e", "--method", "ab3dmot") == 2
+    assert "empty.json: field 'results' is empty" in capsys.readouterr().err and not (tmp_path / "e").exists()

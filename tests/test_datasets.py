@@ -241,3 +241,24 @@ def test_blinr_sequence_bad_input(tmp_path):
     p.write_text(json.dumps(doc))
     with pytest.raises(SequenceFormatError, match=r"frames\[1\].annotations\[0\].*box"):
         read_sequence(tmp_path / "seq")
+
+
+def test_detections_of_a_partial_run_say_which_samples_they_skip(scene, tmp_path, caplog):
+    from blinr.datasets.types import Sequence
+
+    part = Sequence(scene.name, scene.frames[:8])
+    tokens = {f.token for f in scene.frames}
+    entry = {"translation": [1.0, 2.0, 3.0], "size": [1.8, 4.5, 1.6], "rotation": [1, 0, 0, 0],
+             "detection_name": "car", "detection_score": 0.5}
+    whole = _write(tmp_path, {"results": {f.token: [entry] for f in scene.frames}})
+    with caplog.at_level("INFO"):
+        d, _ = read_detection_results(whole, part, known_token=lambda t: True, scene_tokens=tokens)
+    assert len(d) == 8 and all(len(x) == 1 for x in d)
+    assert f"{len(scene.frames) - 8} sample(s) of {scene.name} outside the 8 frames run skipped" in caplog.text
+    assert "other scenes" not in caplog.text
+    # a file with no sample of the frames run is an error naming the file, not an empty run
+    later = _write(tmp_path, {"results": {f.token: [entry] for f in scene.frames[8:]}}, "later.json")
+    with pytest.raises(DetectionFileError, match=r"later\.json.*all outside the 8 frames run"):
+        read_detection_results(later, part, known_token=lambda t: True, scene_tokens=tokens)
+    with pytest.raises(DetectionFileError, match=r"empty\.json: field 'results' is empty"):
+        read_detection_results(_write(tmp_path, {"results": {}}, "empty.json"), scene)

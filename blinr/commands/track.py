@@ -311,11 +311,14 @@ def _nuscenes_run(args) -> None:
     preset = args.preset or default_preset(args.method, "nuscenes")
     overrides = _check_settings(args, preset)
     seq = read_scene(args.dataroot, args.scene, args.version, cameras=cams)
+    scene_tokens = {f.token for f in seq.frames}
     if args.frames:
         seq = _slice(seq, args.frames)
     nusc = load_nuscenes(args.dataroot, args.version)
     sample_index = nusc._token2ind["sample"]
-    dets, meta = read_detection_results(args.detections, seq, known_token=lambda t: t in sample_index)
+    dets, meta = read_detection_results(
+        args.detections, seq, known_token=lambda t: t in sample_index, scene_tokens=scene_tokens
+    )
     if args.method == "inr" and args.preset is None and meta.get("use_lidar") is True:
         log.warning(
             "%s: meta.use_lidar is true, but the default tracker preset %r is made for camera detections; "

@@ -6,9 +6,11 @@ Format (nuScenes detection submission): ``{"meta": {...}, "results": {sample_tok
 
 Validation (errors name the file and the field):
 
-- a token that is no sample of the sequence: if no token at all belongs to the sequence the file
-  is for another scene (error); if the database knows it (another scene of a full database) it is
-  skipped with a log line; otherwise it is an unknown sample token (error);
+- no token of the sequence at all (an empty ``results``, or a file for another scene or for other frames of
+  this one): error;
+- a token that is no sample of the sequence: a sample of the same scene outside the frames run (a
+  ``--frames`` slice) or of another scene the database knows is skipped with a log line saying which;
+  otherwise it is an unknown sample token (error);
 - non-finite or malformed numbers, non-positive sizes, a zero quaternion: error; a quaternion whose norm is
   not 1 (beyond 1e-3) is normalised, with a log line;
 - a key given twice in one object (e.g. a sample token in ``results``): error;
@@ -20,7 +22,7 @@ from __future__ import annotations
 import logging
 import math
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from pathlib import Path
 from typing import Any
 
@@ -91,15 +93,34 @@ def parse_detection(path, where: str, d: Any) -> Detection:
     return Detection(box=box, score=score, label=name, velocity=velocity, camera=camera)
 
 
+def _check_tokens(path: Path, sequence: Sequence, results: dict, in_seq: list[str], outside: list[str]) -> None:
+    """A file with no sample of the frames run is an error, naming what it holds instead."""
+    if in_seq:
+        return
+    if not results:
+        raise DetectionFileError(f"{path}: field 'results' is empty: no sample of sequence {sequence.name!r} has an entry")
+    if outside:
+        raise DetectionFileError(
+            f"{path}: field 'results': its {len(outside)} sample(s) of {sequence.name!r} are all outside the "
+            f"{len(sequence.frames)} frames run"
+        )
+    raise DetectionFileError(
+        f"{path}: field 'results': none of its {len(results)} sample tokens belongs to sequence {sequence.name!r} "
+        f"(first: {next(iter(results))!r}); is this a detections file for another scene?"
+    )
+
+
 def read_detection_results(
     path: str | os.PathLike,
     sequence: Sequence,
     known_token: Callable[[str], bool] | None = None,
+    scene_tokens: Collection[str] = (),
 ) -> tuple[list[list[Detection]], dict[str, Any]]:
     """Read a detection-results file for ``sequence``; returns (detections per frame, meta).
 
     ``known_token(token)`` tells whether a token not in the sequence is a sample of the database
-    (then it is skipped); without it every such token is an error.
+    (then it is skipped); without it every such token is an error. ``scene_tokens``: every sample of the
+    scene when ``sequence`` holds only some of its frames (those others are skipped, and said to be).
     """
     path = Path(path)
     data = read_json(path, "detections file", DetectionFileError)
@@ -109,17 +130,16 @@ def read_detection_results(
     meta = data.get("meta") if isinstance(data.get("meta"), dict) else {}
     index = {f.token: i for i, f in enumerate(sequence.frames)}
     in_seq = [t for t in results if t in index]
-    others = [t for t in results if t not in index]
-    if results and not in_seq:
-        raise DetectionFileError(
-            f"{path}: field 'results': none of its {len(results)} sample tokens belongs to sequence {sequence.name!r} "
-            f"(first: {next(iter(results))!r}); is this a detections file for another scene?"
-        )
+    outside = [t for t in results if t not in index and t in scene_tokens]
+    others = [t for t in results if t not in index and t not in scene_tokens]
+    _check_tokens(path, sequence, results, in_seq, outside)
     unknown = [t for t in others if known_token is None or not known_token(t)]
     if unknown:
         raise DetectionFileError(
             f"{path}: field 'results': {len(unknown)} unknown sample token(s), e.g. {unknown[0]!r} (not in {sequence.name!r})"
         )
+    if outside:
+        log.info("%s: %d sample(s) of %s outside the %d frames run skipped", path, len(outside), sequence.name, len(index))
     if others:
         log.info("%s: %d sample(s) of other scenes skipped", path, len(others))
     per_frame: list[list[Detection]] = [[] for _ in sequence.frames]
