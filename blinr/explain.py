@@ -43,6 +43,12 @@ def latent_distance(a: dict | None, b: dict | None) -> float | None:
     return float(np.linalg.norm(va - vb))
 
 
+def _kept(best: int, steps: int, start: float | None) -> str:
+    """Which iterate the fit returned, in words."""
+    where = "the last" if best == steps else "the start" if best == 0 else f"before step {best}"
+    return f"{where} (loss at the start {_fmt(start)})"
+
+
 def explain_track(records: Mapping[int, dict], frame_index: int, track_id: int) -> list[tuple[str, str]]:
     """(label, value) lines explaining track ``track_id`` at ``frame_index``: state, score, the matched
     detection, each affinity term, the fit's final losses and the latent distance to the track's
@@ -68,12 +74,14 @@ def explain_track(records: Mapping[int, dict], frame_index: int, track_id: int) 
     fit = next((f for f in rec.get("fits", []) if det is not None and f.get("detection_index") == det), None)
     if fit:
         losses = fit.get("losses") or []
-        if losses:
+        if losses:  # one record before each step, then the returned parameters' (terms that were off are absent)
             last = losses[-1]
             for k, v in last.items():
                 if k != "step":
                     lines.append((f"loss {k}", _fmt(v)))
-            lines.append(("fit steps", str(len(losses))))
+            lines.append(("fit steps", str(len(losses) - 1)))
+            if fit.get("best_step") is not None:
+                lines.append(("kept iterate", _kept(fit["best_step"], len(losses) - 1, fit.get("start_loss"))))
         prev = None
         for fi in sorted(i for i in records if i < int(frame_index)):
             r = records[fi]

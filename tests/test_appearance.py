@@ -132,5 +132,6 @@ def test_fit_frame_takes_the_photos_colour(shipped):
         means.append((r.patch_render[m].mean(0), r.patch_photo[m].mean(0)))
         assert np.abs(means[-1][0] - means[-1][1]).mean() <= 0.06, means[-1]
     assert means[0][0].mean() < means[1][0].mean() - 0.2
-    assert res[0].losses[-1] < res[0].losses[0]
-    assert "colour" in res[0].loss_terms
+    assert res[0].losses[-1] < res[0].start_loss
+    # the colour term is the pre-fit's: no step of the default schedule moves w_T, so no step reports it
+    assert "colour" not in res[0].loss_terms and "rgb" not in res[0].loss_terms and "perceptual" in res[0].loss_terms

@@ -23,8 +23,11 @@ def test_python_example_runs(tmp_path, monkeypatch, capsys):
     fits, result = namespace["fits"], namespace["result"]
     assert len(lines) == len(fits) + 1 and any(f.fitted for f in fits)
     fitted = [f for f in fits if f.fitted]
-    # step weights change along the schedule, so one object's total may rise; most fall
-    assert sum(f.losses[-1] < f.losses[0] for f in fitted) >= len(fitted) / 2
+    # a fit returns its best iterate: never worse than where it started (under the same objective), and says so
+    printed = [tuple(map(float, m)) for m in re.findall(r"loss ([\d.]+) -> ([\d.]+)", "\n".join(lines))]
+    assert len(printed) == len(fits) and all(b <= a for a, b in printed), printed
+    assert all(f.losses[-1] <= f.start_loss + 1e-6 and 0 <= f.best_step <= len(f.losses) - 1 for f in fitted)
+    assert sum(f.losses[-1] < f.start_loss for f in fitted) >= len(fitted) / 2  # most fits move
     assert len(result.reported) == 3 and result.reported[-1], "tracks in the last frame"
     assert len(list((tmp_path / "example_images").glob("*.png"))) == 3
 

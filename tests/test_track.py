@@ -376,3 +376,24 @@ def test_box_kalman_equals_a_hand_built_filterpy_filter(model):
         ref.update(state(b)[:nz])
         np.testing.assert_allclose(ours.kf.x, ref.x, rtol=0, atol=1e-12)
         np.testing.assert_allclose(ours.kf.P, ref.P, rtol=0, atol=1e-12)
+
+
+def test_explain_counts_steps_as_the_report_does_and_leaves_out_terms_that_were_off():
+    from blinr.datasets.types import Detection
+    from blinr.explain import explain_track
+    from blinr.fit import FitResult
+    from blinr.track.pipeline import fit_records_from_results
+
+    box = np.array([0.0, 0, 0.8, 4.2, 1.8, 1.5, 0.0])
+    res = FitResult(detection_index=0, box_init=box, box=box, label="car", score=0.9,
+                    losses=[1.0, 0.8, 0.7, 0.75], best_step=2, start_loss=1.1,
+                    loss_terms={"rgb": [None] * 4, "perceptual": [0.1, 0.08, 0.07, 0.075], "colour": [0.3, None, None, None]})
+    fits, _ = fit_records_from_results([res], [0], [Detection(box=box, score=0.9, label="car")])
+    assert [sorted(r) for r in fits[0]["losses"]] == [["colour", "perceptual", "step", "total"]] + [
+        ["perceptual", "step", "total"]] * 3
+    records = {0: {"tracks": [{"track_id": 1, "detection_index": 0, "affinity": {}}], "detections": [{"score": 0.9}],
+                   "fits": fits}}
+    lines = dict(explain_track(records, 0, 1))
+    assert lines["fit steps"] == "3"  # 4 loss records: one before each of the 3 steps and the returned parameters'
+    assert "loss rgb" not in lines and "loss colour" not in lines and lines["loss perceptual"] == "0.075"
+    assert lines["kept iterate"] == "before step 2 (loss at the start 1.1)"

@@ -33,6 +33,7 @@ import torch
 
 from blinr.datasets.types import Detection, Frame
 from blinr.fit.appearance import prefit_texture, robust_colour_loss
+from blinr.fit.best import BestIterate, objective
 from blinr.fit.losses import embedding_regulariser, masked_rgb_l2
 from blinr.fit.perceptual import PERCEPTUAL, find_vgg16_weights, make_perceptual
 from blinr.fit.render import ViewSet, build_views, end_on_angle, render_views, so3_exp, yaw_matrix
@@ -172,7 +173,12 @@ class FitResult:
     the detection's box and the latents/embedding are None. Otherwise: ``box`` the refined BOX7
     in the world, ``scale`` (world = scale x canonical), ``w_shape`` / ``w_texture`` the latents,
     ``embedding`` = concat(w_shape, w_texture) (what the tracker compares), ``losses`` the object's
-    total loss before each step plus the final one (len = steps + 1), ``loss_terms`` per term,
+    total loss before each step (under that step's objective) plus the loss of the returned parameters under the
+    final step's objective (len = steps + 1); the fit returns its best iterate under that objective (the schedule's
+    start, a step with the final objective, or the last parameters; :mod:`blinr.fit.best`): ``best_step`` says which
+    (0: the start, k: before step k, steps: the last), ``start_loss`` is the start's loss under that objective, so
+    ``losses[-1] <= start_loss``; ``loss_terms`` per term (a term that was off at a step is None there; a term off at
+    every step is left out),
     ``camera`` the primary camera (largest visible area) and ``cameras`` all cameras it was fitted
     in; ``patch_render`` (S, S, 3) float render over black, ``patch_mask`` (S, S) bool its own
     instance mask (after occlusion), ``patch_photo`` (S, S, 3) the same window of the photo, and
@@ -192,7 +198,9 @@ class FitResult:
     w_texture: np.ndarray | None = None
     embedding: np.ndarray | None = None
     losses: list[float] = field(default_factory=list)
-    loss_terms: dict[str, list[float]] = field(default_factory=dict)
+    loss_terms: dict[str, list[float | None]] = field(default_factory=dict)
+    best_step: int | None = None
+    start_loss: float | None = None
     camera: str | None = None
     cameras: list[str] = field(default_factory=list)
     patch_box: np.ndarray | None = None
@@ -511,6 +519,8 @@ class FitProblem:
     terms_hist: dict[str, list[torch.Tensor]] = field(default_factory=lambda: {"rgb": [], "colour": [], "perceptual": [],
                                                                                   "embed": []})
     occluded: dict[int, str] = field(default_factory=dict)
+    best: BestIterate | None = None  # filled by optimise() when the schedule has steps
+    start_loss: torch.Tensor | None = None
 
     @property
     def n(self) -> int:
@@ -558,12 +568,11 @@ class FitProblem:
                 anchor = anchor + (objs.params["depth"] / objs.sigma_depth) ** 2
             anchor = 0.5 * cfg.w_anchor * anchor
         emb = emb + anchor
-        terms = {
-            "rgb": torch.zeros(n).index_add(0, obj_of_view, rgb.detach()) / nviews,
-            "colour": torch.zeros(n).index_add(0, obj_of_view, colour.detach()) / nviews,
-            "perceptual": torch.zeros(n).index_add(0, obj_of_view, perc.detach()) / nviews,
-            "embed": emb.detach(),
-        }
+        on = {"rgb": step.rgb and cfg.w_rgb > 0, "colour": cfg.w_colour > 0 and "texture" in step.groups,
+              "perceptual": cfg.w_perc > 0}
+        terms = {k: torch.zeros(n).index_add(0, obj_of_view, v.detach()) / nviews if on[k] else None
+                 for k, v in (("rgb", rgb), ("colour", colour), ("perceptual", perc))}
+        terms["embed"] = emb.detach()
         return data + emb, terms, out, mesh
 
     @torch.no_grad()
@@ -722,6 +731,12 @@ def optimise(problem: FitProblem) -> None:
         p.stages.append(("init", p.prefit_colours()[primary_views]))
     if cfg.flip_test:
         p.flip_test()
+    if sched.steps:  # the start, under the final step's objective: what the returned iterate must not be worse than
+        final_objective = objective(sched.steps[-1], cfg.w_colour)
+        with torch.no_grad():
+            p.start_loss = p.losses(sched.steps[-1])[0]
+        p.best = BestIterate.empty(n)
+        p.best.offer(0, p.start_loss, objs.params)
     frozen: torch.Tensor | None = None
     extent = torch.zeros(n)
     for v in p.vs.views:
@@ -751,6 +766,8 @@ def optimise(problem: FitProblem) -> None:
         p.hist.append(loss.detach())
         for k, v in terms.items():
             p.terms_hist[k].append(v)
+        if objective(step, cfg.w_colour) == final_objective:
+            p.best.offer(k_step, loss, objs.params)
         opt.zero_grad(set_to_none=True)
         loss.sum().backward()
         if frozen.any():
@@ -773,6 +790,10 @@ def collect(problem: FitProblem) -> None:
     with torch.no_grad():
         last = p.sched.steps[-1] if p.sched.steps else make_schedule("none", steps=1).steps[0]
         loss, terms, _, mesh = p.losses(last)
+        if p.best is not None:  # keep the best iterate: put the earlier one back where it was lower
+            p.best.offer(len(p.sched.steps), loss, objs.params, ties=True)
+            if p.best.restore(objs.params, len(p.sched.steps)).any():
+                loss, terms, _, mesh = p.losses(last)
         p.hist.append(loss)
         for k, v in terms.items():
             p.terms_hist[k].append(v)
@@ -783,7 +804,7 @@ def collect(problem: FitProblem) -> None:
         yaw = objs.yaw()
         extent = _mesh_extent(mesh, n) if cfg.size_from == "mesh" else None
     H = torch.stack(p.hist, 1).numpy()
-    TH = {k: torch.stack(v, 1).numpy() for k, v in p.terms_hist.items()}
+    TH = {k: v for k, v in p.terms_hist.items() if any(x is not None for x in v)}  # terms on at some step
     for j, k in enumerate(p.keep):
         r = p.results[p.todo[k]]
         b = r.box_init.copy()
@@ -799,7 +820,9 @@ def collect(problem: FitProblem) -> None:
         r.w_texture = objs.params["texture"][j].numpy().copy()
         r.embedding = np.concatenate([r.w_shape, r.w_texture]).astype(np.float32)
         r.losses = [float(x) for x in H[j]]
-        r.loss_terms = {key: [float(x) for x in TH[key][j]] for key in TH}
+        r.loss_terms = {key: [None if x is None else float(x[j]) for x in TH[key]] for key in TH}
+        if p.best is not None:
+            r.best_step, r.start_loss = int(p.best.step[j]), float(p.start_loss[j])
         vi = p.primary[j]
         v = vs.views[vi]
         r.camera = cams[v.cam].name

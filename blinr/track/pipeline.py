@@ -104,7 +104,7 @@ def _losses_record(res: Any) -> list[dict[str, Any]]:
             continue
         rec = {"step": k, "total": float(v)}
         for name, vals in terms.items():
-            if k < len(vals):
+            if k < len(vals) and vals[k] is not None:  # None: the term was off at that step
                 rec[name] = float(vals[k])
         out.append(rec)
     return out
@@ -156,6 +156,8 @@ def fit_records_from_results(
             "w_shape": None if w_s is None else np.asarray(w_s, dtype=float).reshape(-1).tolist(),
             "w_texture": None if w_t is None else np.asarray(w_t, dtype=float).reshape(-1).tolist(),
             "losses": _losses_record(res),
+            "best_step": _get(res, "best_step"),
+            "start_loss": _get(res, "start_loss"),
             "patch_box": None if _get(res, "patch_box") is None else np.asarray(_get(res, "patch_box"), dtype=float).tolist(),
             "patch_render": _rel(paths.get("render"), run_root),
             "patch_photo": _rel(paths.get("photo"), run_root),
