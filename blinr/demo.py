@@ -7,6 +7,7 @@ truth -> an overlay video with track-coloured 3D boxes. Everything lands in one 
 
     OUT/images/NNNNNN.png     rendered frames          OUT/inr/, OUT/ab3dmot/   run folders
     OUT/detections.json       simulated detections     OUT/metrics.json         both methods
+    OUT/sequence.json         the sequence (blinr format: cameras, GT, detections; blinr report reads its GT)
     OUT/inr_tracks.mp4        overlay video            OUT/summary.json         what was printed
     OUT/demo.json             the demo's settings (a rerun with other settings is refused)
 
@@ -58,6 +59,7 @@ def run_demo(out: Path, seed: int = 0, frames: int = 8, width: int = 480, height
     """Run the demo into ``out`` (resumable: rerunning continues the run folders there)."""
     from PIL import Image
 
+    from blinr.datasets.sequence import write_sequence
     from blinr.detections.simulate import simulate_detections
     from blinr.metrics.sequence import evaluate_sequence
     from blinr.overlay import draw_tracks, write_mp4
@@ -77,13 +79,14 @@ def run_demo(out: Path, seed: int = 0, frames: int = 8, width: int = 480, height
     detections = simulate_detections(sequence, seed=seed)
     atomic_write_json(out / "detections.json", [[{"box": d.box.tolist(), "score": d.score, "label": d.label} for d in fd]
                                                 for fd in detections])
+    write_sequence(out, sequence, detections, overwrite=True)  # the run folders name it: their GT for blinr report
     metrics: dict[str, Any] = {}
     seconds: dict[str, float] = {}
     reported_by_method = {}
     for method in methods:
         preset = default_preset(method, "blinr")
         config = {"seed": seed, "frames": frames, "width": width, "height": height, "method": method, "preset": preset,
-                  "tracker_config": tracker_config_record(method, preset)}
+                  "tracker_config": tracker_config_record(method, preset), "path": str(out.resolve())}
         run = RunFolder.create(out / method, command="demo", config=config, dataset="blinr", sequence=sequence.name,
                                method=method, preset=preset, cameras=["CAM_FRONT"])
         result = run_tracking(sequence, detections, method=method, preset=preset, run=run, progress=progress)

@@ -363,3 +363,25 @@ def test_a_partial_run_logs_the_frames_it_skips_and_refuses_an_empty_file(nuscen
     capsys.readouterr()
     assert _track(nuscenes_scene_dir, empty, tmp_path / "e", "--method", "ab3dmot") == 2
     assert "empty.json: field 'results' is empty" in capsys.readouterr().err and not (tmp_path / "e").exists()
+
+
+def test_a_partial_run_is_scored_on_its_frames_by_eval_track_and_report(nuscenes_scene_dir, gt_file, tmp_path, capsys):
+    from blinr.report import build_report
+
+    out = tmp_path / "part"
+    assert _track(nuscenes_scene_dir, gt_file, out, "--method", "ab3dmot", "--frames", "0:8", "--eval") == 0
+    m = _eval(nuscenes_scene_dir, out / "tracking_results.json", capsys)
+    assert m["samples_scored"] == 8 and m["samples_in_scenes"] == 41
+    assert m["recall"] > 0.5 and m["amota"] > 0.3  # GT as detections, scored on the 8 frames run (was 0: 33 empty frames)
+    stored = json.loads((out / "metrics.json").read_text())
+    assert {k: stored[k] for k in m} == m
+    (out / "metrics.json").unlink()  # the report computes its own from the run's records and the GT
+    build_report(out, tmp_path / "rep")
+    html = (tmp_path / "rep" / "index.html").read_text()
+    assert f"<td>{m['amota']:.4g}</td>" in html and f"<td>{m['recall']:.4g}</td>" in html
+    assert "scored on the 8 of 41 samples" in html
+    capsys.readouterr()
+    assert main(["eval", "nuscenes", "--dataroot", str(nuscenes_scene_dir), "--results", str(out / "tracking_results.json"),
+                 "--json", "--all-samples"]) == 0
+    whole = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert whole["samples_scored"] == 41 and whole["recall"] < m["recall"]

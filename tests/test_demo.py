@@ -93,3 +93,14 @@ def test_demo_refuses_other_settings_and_foreign_folders(tmp_path, capsys):
     assert main(["demo", "--out", str(mine), "--frames", "2", "--size", "96x54", "--methods", "ab3dmot"]) == 2
     assert "not a blinr demo folder" in capsys.readouterr().err
     assert sorted(p.name for p in mine.iterdir()) == ["notes.txt"]
+
+
+def test_the_demos_report_shows_the_demos_metrics(tmp_path):
+    from blinr.report import build_report
+
+    run_demo(tmp_path / "d", seed=0, frames=3, width=192, height=108, methods=("ab3dmot",), progress=False)
+    demo = json.loads((tmp_path / "d" / "metrics.json").read_text())["ab3dmot"]
+    build_report(tmp_path / "d" / "ab3dmot", tmp_path / "rep")
+    html = (tmp_path / "rep" / "index.html").read_text()
+    assert "No metrics" not in html and "No GT events" not in html
+    assert f"<td>{demo['amota']:.4g}</td>" in html and f"<td>{demo['recall']:.4g}</td>" in html

@@ -2,7 +2,8 @@
 
 - ``blinr eval nuscenes --dataroot DIR --version v1.0-mini --results FILE [--json] [--class car]``:
   nuscenes-devkit ``TrackingEvaluation`` (``blinr.metrics.nuscenes``); with ``--json`` the last
-  stdout line is a JSON object with ``amota, amotp, mota, recall, ids, fp, fn``.
+  stdout line is a JSON object with ``amota, amotp, mota, recall, ids, fp, fn`` and ``samples_scored`` /
+  ``samples_in_scenes`` (a partial run is scored on its samples; ``--all-samples``: every sample, missing ones empty).
 - ``blinr eval kitti --root DIR --seq 0001 --results FILE [--json]``: MOTA, MOTP, IDF1, IDS, FP,
   FN through motmetrics (``blinr.metrics.clear``), 2 m bird's-eye centre matching.
 """
@@ -25,6 +26,8 @@ def register(subparsers) -> None:
     n.add_argument("--class", dest="class_name", default="car", help="tracking class to score (car, pedestrian, truck, ...)")
     n.add_argument("--json", action="store_true", help="print the metrics as one JSON object on the last line")
     n.add_argument("--out", type=Path, default=None, help="also write all metrics to this JSON file")
+    n.add_argument("--all-samples", action="store_true", help="score every sample of the scenes, those without an entry "
+                   "as empty (the benchmark's rule); without it a partial run (--frames) is scored on its samples")
     n.set_defaults(func=_nuscenes)
     k = sub.add_parser("kitti", help="CLEAR MOT + IDF1 (motmetrics, 2 m bird's-eye match) of KITTI tracking results")
     k.add_argument("--root", type=Path, required=True, help="folder with training/label_02, training/calib")
@@ -45,14 +48,15 @@ def _nuscenes(args) -> int:
 
     results = load_results(args.results)
     nusc = load_nuscenes(args.dataroot, args.version)
-    m = evaluate_tracking(nusc, results, class_name=args.class_name, source=str(args.results))
+    m = evaluate_tracking(nusc, results, class_name=args.class_name, source=str(args.results), all_samples=args.all_samples)
     if args.out is not None:
         atomic_write_json(args.out, m, indent=2)
-    summary = {k: m.get(k) for k in KEYS}
+    summary = {k: m.get(k) for k in (*KEYS, "samples_scored", "samples_in_scenes")}
     if args.json:
         print(json.dumps(summary))
     else:
-        print(f"nuScenes tracking, class {m['class']}, scenes {', '.join(m['scenes'])}")
+        print(f"nuScenes tracking, class {m['class']}, scenes {', '.join(m['scenes'])}, "
+              f"{m['samples_scored']} of {m['samples_in_scenes']} samples scored")
         for k in KEYS:
             v = m.get(k)
             print(f"  {k:7s} {v:.4f}" if isinstance(v, float) else f"  {k:7s} {v}")

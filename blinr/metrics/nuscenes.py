@@ -157,9 +157,14 @@ def evaluate_tracking(
     class_name: str = "car",
     source: str = "results",
     verbose: bool = False,
+    all_samples: bool = False,
 ) -> dict[str, Any]:
     """Evaluate a tracking submission dict for ``class_name``; returns a dict of metrics
-    (``amota``, ``amotp``, ``mota``, ``motp``, ``recall``, ``ids``, ``fp``, ``fn``, ...)."""
+    (``amota``, ``amotp``, ``mota``, ``motp``, ``recall``, ``ids``, ``fp``, ``fn``, ...).
+
+    A scene is scored on the samples the submission holds (a partial run, ``--frames``, is scored on its frames,
+    as ``blinr report`` scores it; said in a log line); ``all_samples``: the benchmark's rule, every sample of the
+    evaluated scenes, those without an entry counted as empty. ``samples_scored`` / ``samples_in_scenes`` say which."""
     from nuscenes.eval.common.config import config_factory
 
     cfg = config_factory("tracking_nips_2019")  # first: sets tracking_names in the devkit
@@ -174,27 +179,37 @@ def evaluate_tracking(
 
     tracks_gt: dict[str, dict[int, list]] = {}
     tracks_pred: dict[str, dict[int, list]] = {}
-    n_missing = 0
+    n_total = n_scored = 0
     for sc in scene_tokens:
         gt_sc: dict[int, list] = defaultdict(list)
         pr_sc: dict[int, list] = defaultdict(list)
-        for s in _scene_samples(nusc, sc):
+        samples = _scene_samples(nusc, sc)
+        n_total += len(samples)
+        for s in samples if all_samples else [s for s in samples if s["token"] in preds]:
+            n_scored += 1
             ts = s["timestamp"]
             ego = _ego_poses(nusc, s["token"])
             gt_sc[ts] = _gt_boxes(nusc, s, ego, cfg.tracking_names, in_range)
             pr_sc[ts] = []
-            if s["token"] not in preds:
-                n_missing += 1
-                continue
-            pr_sc[ts] = _predicted_boxes(preds[s["token"]], s["token"], ego, cfg, class_name, in_range, source)
+            if s["token"] in preds:
+                pr_sc[ts] = _predicted_boxes(preds[s["token"]], s["token"], ego, cfg, class_name, in_range, source)
         tracks_gt[sc] = gt_sc
         tracks_pred[sc] = pr_sc
-    if n_missing:
-        log.warning("%s: %d sample(s) of the evaluated scene(s) have no entry; counted as empty", source, n_missing)
-
+    n_held = sum(1 for sc in scene_tokens for s in _scene_samples(nusc, sc) if s["token"] in preds)
+    if n_held < n_total:
+        log.warning("%s: %s", source, partial_note(n_held, n_total, all_samples))
     out = evaluate_track_boxes(tracks_gt, tracks_pred, class_name, verbose=verbose)
     out["scenes"] = [nusc.get("scene", s)["name"] for s in scene_tokens]
+    out["samples_scored"], out["samples_in_scenes"] = n_scored, n_total
     return out
+
+
+def partial_note(held: int, total: int, all_samples: bool = False) -> str:
+    """What a score of a partial run covers, in words."""
+    if all_samples:
+        return f"{total - held} of the {total} samples of the evaluated scene(s) have no entry; counted as empty"
+    return (f"scored on the {held} of {total} samples that the results hold (a partial run); the other {total - held} "
+            "are not counted (blinr eval nuscenes --all-samples counts them as empty)")
 
 
 def evaluate_track_boxes(

@@ -76,6 +76,8 @@ def load_inputs(run: RunFolder, records: Mapping[int, Mapping], dataroot: Path |
         why = "" if gt else f"no frame of {seq.name} matches the run's tokens"
         if gt and metrics is None:
             metrics = _evaluate(seq.name, frames, records, label)
+            if metrics is not None:  # the frames that were run, as blinr eval scores a partial run
+                metrics.update(samples_scored=len(frames), samples_in_scenes=len(seq.frames))
     return RunInputs(gt=gt, gt_reason=why, metrics=metrics, timings=load_timings(run))
 
 

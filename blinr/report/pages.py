@@ -116,6 +116,11 @@ def index_html(meta: Mapping[str, Any], tl: Timeline, metrics: Mapping[str, Any]
     if metrics:
         keys = [k for k in ("amota", "amotp", "mota", "motp", "recall", "ids", "frag", "fp", "fn", "tp") if k in metrics]
         body.append(_table([[metrics[k] for k in keys]], keys))
+        held, total = metrics.get("samples_scored"), metrics.get("samples_in_scenes")
+        if isinstance(held, int) and isinstance(total, int) and held < total:
+            from blinr.metrics.nuscenes import partial_note
+
+            body.append(f'<p class="partial">{escape(partial_note(held, total))}.</p>')
     else:
         body.append(f"<p>No metrics: {escape(gt_note or 'no metrics.json and no ground truth')}.</p>")
     if timings:
