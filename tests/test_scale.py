@@ -202,3 +202,31 @@ def test_reports_per_scene_go_through_the_scheduler(tmp_path, sequences):
     stamp = (out / "reports" / sequences[0].name / "report.json").stat().st_mtime_ns
     assert main(argv) == 0  # finished reports are not rebuilt
     assert (out / "reports" / sequences[0].name / "report.json").stat().st_mtime_ns == stamp
+
+
+def test_finished_metrics_are_kept_with_a_digest_of_their_inputs(tmp_path):
+    """A rerun of a finished many-scene job reuses OUT/metrics.json when the merged submission and the evaluation are
+    the same (#25 item 21: it took 27 s for one scene); new results or another evaluation recompute it."""
+    out = tmp_path / "out"
+    tasks = []
+    for name, tok in (("a", "t1"), ("b", "t2")):
+        run = out / "scenes" / name
+        atomic_write_json(run / RESULTS, {"meta": {"use_camera": True}, "results": {tok: []}})
+        tasks.append(Task(name, ("never", "run"), run / RESULTS))  # done: the scheduler skips it
+    calls = []
+
+    def evaluate(merged):
+        calls.append(sorted(merged["results"]))
+        return {"amota": 0.5 + 0.1 * len(calls)}
+
+    def job(evaluation="nuscenes D v1.0-mini car"):
+        return run_many(tasks, out, workers=1, ray=None, retries=0, progress=False, nusc_evaluate=evaluate,
+                        evaluation=evaluation, cores=1)[1]["metrics"]
+
+    first = job()
+    assert calls == [["t1", "t2"]] and first["amota"] == pytest.approx(0.6) and len(first["inputs_digest"]) == 64
+    stamp = (out / "metrics.json").stat().st_mtime_ns
+    assert job() == first and len(calls) == 1 and (out / "metrics.json").stat().st_mtime_ns == stamp
+    atomic_write_json(tasks[1].done, {"meta": {}, "results": {"t2": [], "t3": []}})  # a scene's results changed
+    assert job()["amota"] == pytest.approx(0.7) and calls[-1] == ["t1", "t2", "t3"]
+    assert job("nuscenes D v1.0-trainval car")["amota"] == pytest.approx(0.8) and len(calls) == 3

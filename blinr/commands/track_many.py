@@ -22,12 +22,12 @@ def _common_argv(args: argparse.Namespace) -> list[str]:
     return argv
 
 
-def _finish(args, tasks: list[Task], evaluate=None) -> int:
+def _finish(args, tasks: list[Task], evaluate=None, evaluation: str = "") -> int:
     from blinr.scale.many import follow_up_tasks, format_table, run_many
     from blinr.scale.scheduler import run_tasks
 
     results, summary = run_many(tasks, args.out, workers=args.workers, ray=args.ray, retries=args.retries,
-                                progress=True, nusc_evaluate=evaluate)
+                                progress=True, nusc_evaluate=evaluate, evaluation=evaluation)
     done = [t for t, r in zip(tasks, results, strict=True) if r.ok]
     extra = follow_up_tasks(done, args.out, args.report, args.replay)
     failed = [r for r in results if not r.ok]
@@ -62,7 +62,7 @@ def nuscenes_many(args: argparse.Namespace) -> int:
     def evaluate(merged):
         return evaluate_tracking(nusc, merged, source=str(args.out / "tracking_results.json"))
 
-    return _finish(args, tasks, evaluate)
+    return _finish(args, tasks, evaluate, f"nuscenes {args.dataroot.resolve()} {args.version} car")
 
 
 def sequences_many(args: argparse.Namespace) -> int:

@@ -5,7 +5,8 @@ Layout (``docs/scale.md``)::
     OUT/scenes/<scene>/        the run folder of each scene (``blinr track ... --out`` of one scene)
     OUT/logs/<task>.log        each task's output
     OUT/tracking_results.json  every scene's tracks: one nuScenes tracking submission
-    OUT/metrics.json           the devkit's metrics over all scenes (nuScenes), once
+    OUT/metrics.json           the devkit's metrics over all scenes (nuScenes), once: kept with a digest of their
+                               inputs (the merged submission and the evaluation), a rerun with the same inputs reuses them
     OUT/scenes.json            per-scene metrics and task outcomes
     OUT/reports/<scene>/, OUT/replays/<scene>/   with --report / --replay
 
@@ -14,6 +15,7 @@ A finished scene is never recomputed; a rerun on the same OUT resumes the unfini
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 from collections.abc import Sequence
@@ -78,10 +80,30 @@ def merge_submissions(paths: Sequence[Path]) -> dict[str, Any]:
     return merged
 
 
+def inputs_digest(merged: dict[str, Any], evaluation: str) -> str:
+    """SHA-256 of what the merged metrics depend on: the submission and what evaluates it (``evaluation``)."""
+    from blinr import __version__
+
+    h = hashlib.sha256(f"{evaluation}\nblinr {__version__}\n".encode())
+    h.update(json.dumps(merged, sort_keys=True, separators=(",", ":")).encode())
+    return h.hexdigest()
+
+
+def _kept_metrics(path: Path, digest: str) -> dict[str, Any] | None:
+    """The metrics at ``path`` if they were computed from the inputs with ``digest``."""
+    try:
+        m = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return m if isinstance(m, dict) and m.get("inputs_digest") == digest else None
+
+
 def run_many(tasks: Sequence[Task], out: Path, *, workers: int | None, ray: str | None, retries: int, progress: bool,
-             nusc_evaluate=None, cores: int | None = None) -> tuple[list[TaskResult], dict[str, Any]]:
+             nusc_evaluate=None, evaluation: str = "", cores: int | None = None) -> tuple[list[TaskResult], dict[str, Any]]:
     """Run ``tasks`` (one scene each, filling ``OUT/scenes/<name>/``), then merge and (``nusc_evaluate``: a
-    callable results -> metrics) evaluate once. A scene that failed is reported and left out of the merge."""
+    callable results -> metrics; ``evaluation`` names what it computes, e.g. its dataroot and class) evaluate once:
+    metrics of the same inputs (:func:`inputs_digest`) are kept, not recomputed. A scene that failed is reported
+    and left out of the merge."""
     out.mkdir(parents=True, exist_ok=True)
     results = run_tasks(tasks, out / "logs", workers=workers, ray=ray, retries=retries, progress=progress, cores=cores)
     ok = [t for t, r in zip(tasks, results, strict=True) if r.ok]
@@ -94,9 +116,14 @@ def run_many(tasks: Sequence[Task], out: Path, *, workers: int | None, ray: str 
         merged = merge_submissions([t.done.parent / RESULTS for t in ok])
         atomic_write_json(out / RESULTS, merged)
         if nusc_evaluate is not None:
-            metrics = nusc_evaluate(merged)
-            metrics["scenes_failed"] = [t.name for t, r in zip(tasks, results, strict=True) if not r.ok]
-            atomic_write_json(out / "metrics.json", metrics, indent=2)
+            failed = [t.name for t, r in zip(tasks, results, strict=True) if not r.ok]
+            digest = inputs_digest({**merged, "scenes_failed": failed}, evaluation)
+            metrics = _kept_metrics(out / "metrics.json", digest)
+            if metrics is None:
+                metrics = {**nusc_evaluate(merged), "scenes_failed": failed, "inputs_digest": digest}
+                atomic_write_json(out / "metrics.json", metrics, indent=2)
+            else:
+                log.info("%s: the same inputs as before (digest %s); kept, not recomputed", out / "metrics.json", digest[:12])
             summary["metrics"] = metrics
     atomic_write_json(out / "scenes.json", summary, indent=2)
     return results, summary
