@@ -51,9 +51,20 @@ def draw_box(image: np.ndarray, camera: Camera, box: Sequence[float], colour: tu
         if len(top):
             uv = (camera.K @ top.T).T
             uv = uv[:, :2] / uv[:, 2:3]
-            x, y = int(uv[:, 0].min()), int(uv[:, 1].min()) - 4
-            cv2.putText(image, label, (x, max(y, 12)), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour, 1, cv2.LINE_AA)
+            put_label(image, label, (uv[:, 0].min(), uv[:, 1].min() - 4), colour)
     return image
+
+
+def put_label(image: np.ndarray, text: str, xy: Sequence[float], colour: tuple[int, int, int], scale: float = 0.5) -> None:
+    """Draw ``text`` (in place) with its lower left corner at ``xy`` in ``colour`` on a dark outline, moved as little
+    as needed to lie wholly inside the image (a label of a box at the image's edge stays readable)."""
+    thick = max(1, int(round(scale * 2)))
+    (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, thick)
+    pad = thick + 1
+    x = int(round(min(max(float(xy[0]), pad), image.shape[1] - w - pad)))
+    y = int(round(min(max(float(xy[1]), h + pad), image.shape[0] - base - pad)))
+    cv2.putText(image, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thick + 2, cv2.LINE_AA)
+    cv2.putText(image, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale, colour, thick, cv2.LINE_AA)
 
 
 def draw_tracks(image: np.ndarray, camera: Camera, tracks: Iterable[tuple[int, Sequence[float]]]) -> np.ndarray:

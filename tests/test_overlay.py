@@ -40,3 +40,45 @@ def test_atomic_writes_get_normal_permissions(tmp_path):
     mask = os.umask(0)
     os.umask(mask)
     assert (p.stat().st_mode & 0o777) == (0o666 & ~mask)
+
+
+def _drawn(colour, xy, size=(60, 120)):
+    from blinr.overlay import put_label
+
+    img = np.zeros((*size, 3), np.uint8)
+    put_label(img, "12", xy, colour)
+    return np.all(np.abs(img.astype(int) - colour) <= 40, axis=-1)
+
+
+def test_labels_stay_whole_inside_the_image():
+    middle = _drawn((255, 200, 0), (50, 30))
+    for xy in ((118, 30), (-20, 30), (50, 2), (50, 200)):  # past the right, left, top and bottom edges
+        edge = _drawn((255, 200, 0), xy)
+        assert edge.sum() == middle.sum(), xy  # no part cut off: as many label pixels as in the middle
+    assert _drawn((255, 200, 0), (118, 30)).nonzero()[1].max() < 118
+
+
+def test_replay_labels_are_drawn_in_their_boxs_colour_inside_the_image():
+    from blinr.blender.replay import draw_labels
+    from blinr.blender.scene import track_color
+    from blinr.scene import Scene, SceneObject
+
+    # a car 10 m ahead, its box centre 2.4 m left of the right image edge's ray: the label would pass the edge
+    objs = [SceneObject(0, np.array([10.0, -7.8, 0.75, 4, 2, 1.5, 0]), track_id=2),
+            SceneObject(1, np.array([-10.0, 0, 0.75, 4, 2, 1.5, 0]), track_id=3)]  # behind the camera: no label
+    img = draw_labels(np.zeros((120, 160, 3), np.uint8), Scene(0, 0.0, cameras=[CAM], objects=objs), CAM)  # a 50 % render
+    want = np.array([255 * c for c in track_color(2)[:3]])
+    ys, xs = np.nonzero(np.all(np.abs(img.astype(int) - want) <= 30, axis=-1))
+    assert len(xs) >= 5 and xs.max() < 160 and xs.min() > 130  # at the right edge, whole
+    far = np.array([255 * c for c in track_color(3)[:3]])
+    assert not np.all(np.abs(img.astype(int) - far) <= 30, axis=-1).any()
+
+
+def test_replay_defaults_to_half_resolution_and_says_how_to_draw_fitted_cars():
+    import argparse
+
+    from blinr.blender.replay import add_arguments
+
+    ap = add_arguments(argparse.ArgumentParser())
+    assert ap.parse_args(["run", "--out", "o"]).scale == 50
+    assert "boxes only" in next(a.help for a in ap._actions if a.dest == "generate")

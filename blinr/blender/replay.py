@@ -28,7 +28,9 @@ from blinr.blender.util import BlenderInputError, run_job  # noqa: E402
 
 
 def _add_labels(built, run, scene, camera_obj):
-    """A text label (track id) per track, above its box, facing the camera, keyframed with the track."""
+    """A text label (track id) per track, above its box, facing the camera, keyframed with the track: for the
+    .blend's viewport. Renders get flat labels drawn on the image instead (:func:`draw_labels`): in the box's
+    colour (Cycles' view transform turns bright emissive text pale) and kept inside the image."""
     import bpy
 
     from blinr.blender.mesh import flat_material
@@ -59,10 +61,33 @@ def _add_labels(built, run, scene, camera_obj):
             if o is not None:
                 ob.location = (float(o.box[0]), float(o.box[1]), float(o.box[2] + o.box[5] / 2 + 0.4))
                 ob.keyframe_insert("location", frame=s.frame_index)
-            ob.hide_render = ob.hide_viewport = o is None
-            ob.keyframe_insert("hide_render", frame=s.frame_index)
+            ob.hide_viewport = o is None
+            ob.hide_render = True
             ob.keyframe_insert("hide_viewport", frame=s.frame_index)
     return labels
+
+
+def draw_labels(rgb: np.ndarray, frame, camera, lost: set[int] = frozenset()) -> np.ndarray:
+    """Each track's id over its box in the rendered image ``rgb`` (in place) of ``frame`` (a :class:`blinr.scene.Scene`)
+    seen by ``camera`` (a :class:`blinr.scene.Camera`; the image may be a scaled render of it): in the track's
+    colour (:func:`blinr.blender.scene.track_color`, the box's), inside the image; small for a lost track."""
+    from blinr.blender.scene import track_color
+    from blinr.frames import box7_corners, project_points
+    from blinr.overlay import put_label
+
+    k = rgb.shape[1] / camera.width
+    for o in frame.objects:
+        if o.track_id is None:
+            continue
+        uv, z = project_points(camera.K, camera.T_world_to_cam, box7_corners(o.box[None])[0])
+        uv = uv[z > 0.5] * k
+        if not len(uv) or uv[:, 0].max() < 0 or uv[:, 0].min() > rgb.shape[1] or uv[:, 1].max() < 0 \
+                or uv[:, 1].min() > rgb.shape[0]:
+            continue  # behind the camera or outside the image
+        colour = tuple(int(round(255 * c)) for c in track_color(o.track_id)[:3])
+        scale = max(0.4, rgb.shape[0] / 600) * (0.6 if o.track_id in lost else 1.0)
+        put_label(rgb, str(o.track_id), (uv[:, 0].mean(), uv[:, 1].min() - 4), colour, scale)
+    return rgb
 
 
 def _style_states(built, run, labels) -> None:
@@ -86,7 +111,7 @@ def _style_states(built, run, labels) -> None:
                     mod.thickness = box["blinr_thickness"] * (0.35 if lost else 1.0)
                     box.keyframe_insert('modifiers["wire"].thickness', frame=fi)
                 lab = labels.get(tid)
-                if lab is not None:
+                if lab is not None:  # the .blend's label; renders draw theirs (draw_labels)
                     lab.scale = (0.6,) * 3 if lost else (1.0,) * 3
                     lab.keyframe_insert("scale", frame=fi)
     finally:
@@ -208,6 +233,11 @@ def _prepare(run_path, *, camera, meshes: bool = True, boxes: bool = True, label
         from blinr.blender.runs import generate_meshes
 
         generate_meshes(run.scenes, run.problems, prior=run.prior_spec)
+    elif meshes:
+        bare = sum(o.mesh is None and o.w_shape is not None for s in run.scenes for o in s.objects)
+        if bare:
+            run.problems.append(f"{bare} fitted object(s) have latents but no stored mesh (blinr track stores none): drawn "
+                                "as boxes only; --generate draws the fitted cars from their latents (about 3 s a car)")
     if reset:
         reset_blender()
         scene = bpy.context.scene
@@ -244,15 +274,19 @@ def _render_frames(rp: _Prepared, cam_name: str, fdir: Path, samples: int, seed:
         img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
         rgb = img[:, :, 2::-1] if img.shape[2] >= 3 else img
         if photos:
-            cam = next((c for c in s.cameras if c.name == cam_name), None)
-            bg = _photo(cam, img.shape[1], img.shape[0])
+            bg = _photo(next((c for c in s.cameras if c.name == cam_name), None), img.shape[1], img.shape[0])
             if bg is None:
                 bg = np.full_like(rgb, 40)
                 rp.run.problems.append(f"frame {s.frame_index}: no photo for camera {cam_name!r}")
             a = img[:, :, 3:4].astype(np.float32) / 255.0 if img.shape[2] == 4 else 1.0
             rgb = (rgb.astype(np.float32) * a + bg.astype(np.float32) * (1 - a) + 0.5).astype(np.uint8)
-        states = [t.get("state", "") for t in rp.run.records[s.frame_index]["tracks"]]
+        tracks = rp.run.records[s.frame_index]["tracks"]
+        states = [t.get("state", "") for t in tracks]
         n_ok = sum(st in ("tracked", "new") for st in states)
+        cam = next((c for c in s.cameras if c.name == cam_name), None)
+        if rp.labels and cam is not None:
+            rgb = draw_labels(np.ascontiguousarray(rgb), s, cam, {int(t["track_id"]) for t in tracks
+                                                                   if t.get("state") in ("lost", "removed")})
         rgb = _hud(rgb, f"frame {s.frame_index}  tracks {n_ok}  lost {len(states) - n_ok}")
         cv2.imwrite(str(p), rgb[:, :, ::-1])
         pngs.append(p)
@@ -317,11 +351,13 @@ def add_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
     ap.add_argument("--out", type=Path, required=True, help="output folder (frames/*.png, replay.mp4, replay.blend)")
     ap.add_argument("--camera", default=None, help="camera to render from (default: the first; 'all': every camera, as a mosaic)")
     ap.add_argument("--samples", type=int, default=8, help="Cycles samples per pixel")
-    ap.add_argument("--scale", type=int, default=100, help="resolution percentage")
+    ap.add_argument("--scale", type=int, default=50, help="resolution percentage of the camera's image (100: full size, "
+                    "about 4x the time)")
     ap.add_argument("--photos", action="store_true", help="composite over the camera photos")
     ap.add_argument("--no-meshes", action="store_true", help="boxes and labels only")
     ap.add_argument("--track-colors", action="store_true", help="paint fitted meshes in their track colour, not their texture")
-    ap.add_argument("--generate", action="store_true", help="meshes from the fitted latents (the prior) where no GLB was stored")
+    ap.add_argument("--generate", action="store_true", help="draw the fitted cars: meshes from the fitted latents (the prior) "
+                    "where no GLB was stored, as in runs of blinr track (about 3 s a car); without it those are boxes only")
     ap.add_argument("--max-frames", type=int, default=None, help="render only the first N frames (default all)")
     ap.add_argument("--threads", type=int, default=None, help="render threads (default: Blender's, all cores)")
     return ap
