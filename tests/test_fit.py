@@ -294,6 +294,11 @@ def test_fit_is_deterministic_and_writes_patches(synthetic, prior, tmp_path):
 
     strip = np.asarray(Image.open(a[0].patch_paths["stages"]))
     assert strip.shape[1] == 3 * strip.shape[0] and len(a[0].stage_renders) == 3
+    # every stage over the same photo (init and the final render were on black): the window's top and bottom
+    # rows, which no car reaches, are the photo's
+    for r in a:
+        for img in r.stage_renders:
+            assert np.abs(img[0] - r.patch_photo[0]).mean() < 0.02 and np.abs(img[-1] - r.patch_photo[-1]).mean() < 0.02
 
 
 def test_object_seen_by_two_cameras(prior):

@@ -183,7 +183,7 @@ class FitResult:
     in; ``patch_render`` (S, S, 3) float render over black, ``patch_mask`` (S, S) bool its own
     instance mask (after occlusion), ``patch_photo`` (S, S, 3) the same window of the photo, and
     ``patch_box`` that window (x0, y0, x1, y1, source pixels) in ``camera``; ``patch_paths`` if
-    written; ``stage_renders`` the same window rendered after each optimisation stage (``stage_labels``:
+    written; ``stage_renders`` the same window rendered over the photo after each optimisation stage (``stage_labels``:
     "init", "colour pre-fit", then what each run of schedule steps moved; the last is the final render)."""
 
     detection_index: int
@@ -534,6 +534,17 @@ class FitProblem:
     def primary_views(self) -> torch.Tensor:
         return torch.tensor([self.primary[j] for j in range(self.n)], dtype=torch.long)
 
+    @property
+    def background(self) -> torch.Tensor | None:
+        """What the renders of the loss are drawn over (``FitConfig.background``; None: black)."""
+        return {"plate": self.vs.plate, "photo": self.vs.photo}.get(self.cfg.background)
+
+    def over_photo(self, out, background: torch.Tensor | None) -> torch.Tensor:
+        """A render (drawn over ``background``, None: black) put over the photo instead: the optimisation strips show
+        every stage over the same photo."""
+        a, img = out.alpha.detach(), out.rgb.detach() + (1.0 - out.alpha.detach()) * self.vs.photo
+        return img if background is None else img - (1.0 - a) * background
+
     def losses(self, step):
         """Per-object total loss (n,), the per-object terms, the render and the mesh at the current parameters."""
         G, objs, vs, cfg, n, obj_of_view = self.G, self.objs, self.vs, self.cfg, self.n, self.obj_of_view
@@ -541,8 +552,7 @@ class FitProblem:
         mesh = _generate(G, objs, step, self.cache)
         t1 = time.perf_counter()
         R, t, s = objs.pose()
-        bg = {"plate": vs.plate, "photo": vs.photo}.get(cfg.background)
-        out = render_views(mesh, R, t, s, vs, background=bg, shading=cfg.shading, cull_backfaces=cfg.cull_backfaces)
+        out = render_views(mesh, R, t, s, vs, background=self.background, shading=cfg.shading, cull_backfaces=cfg.cull_backfaces)
         t2 = time.perf_counter()
         perc = self.metric(out.rgb, _metric_target(self.metric, vs.photo, step.layers, self.cache), layers=step.layers,
                            valid=vs.valid)
@@ -579,7 +589,7 @@ class FitProblem:
     def prefit_colours(self) -> torch.Tensor:
         """Move w_T to the photographed colours (:func:`blinr.fit.appearance.prefit_texture`) on the raster of
         the initial pose and shape; the extracted geometry goes into the cache (reused by a schedule whose first
-        steps leave w_S alone). Returns the initial render of every view (V, 3, S, S), before the pre-fit."""
+        steps leave w_S alone). Returns the initial render of every view over the photo (V, 3, S, S), before the pre-fit."""
         G, objs, vs, cfg = self.G, self.objs, self.vs, self.cfg
         ws, wt = objs.params["shape"], objs.params["texture"]
         geo = G.geometry(ws)
@@ -592,7 +602,7 @@ class FitProblem:
         with torch.enable_grad():
             new = prefit_texture(G, geo, ws, wt, w_avg, out, vs.photo, vs.valid, self.obj_of_view, **prefit_options(cfg))
         wt.copy_(new)
-        return out.rgb.detach()
+        return self.over_photo(out, None)
 
     @torch.no_grad()
     def flip_test(self) -> None:
@@ -752,9 +762,9 @@ def optimise(problem: FitProblem) -> None:
             objs.params[g].grad = None
         loss, terms, out, _ = p.losses(step)
         if k_step == 0:
-            p.stages.append(("colour pre-fit" if prefit else "init", out.rgb.detach()[primary_views]))
+            p.stages.append(("colour pre-fit" if prefit else "init", p.over_photo(out, p.background)[primary_views]))
         elif step.groups != sched.steps[k_step - 1].groups:
-            p.stages.append((stage_label(sched.steps[k_step - 1].groups), out.rgb.detach()[primary_views]))
+            p.stages.append((stage_label(sched.steps[k_step - 1].groups), p.over_photo(out, p.background)[primary_views]))
         if frozen is None:
             # objects (almost) hidden behind others in all their views get no updates: Adam would turn their
             # vanishing gradients into full-size random steps
@@ -800,7 +810,7 @@ def collect(problem: FitProblem) -> None:
         R, t, s = objs.pose()
         out = render_views(mesh, R, t, s, vs, background=None, shading=cfg.shading, cull_backfaces=cfg.cull_backfaces)
         if p.sched.steps:
-            p.stages.append((stage_label(p.sched.steps[-1].groups), out.rgb[p.primary_views]))
+            p.stages.append((stage_label(p.sched.steps[-1].groups), p.over_photo(out, None)[p.primary_views]))
         yaw = objs.yaw()
         extent = _mesh_extent(mesh, n) if cfg.size_from == "mesh" else None
     H = torch.stack(p.hist, 1).numpy()
