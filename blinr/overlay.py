@@ -67,11 +67,12 @@ def put_label(image: np.ndarray, text: str, xy: Sequence[float], colour: tuple[i
     cv2.putText(image, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale, colour, thick, cv2.LINE_AA)
 
 
-def draw_tracks(image: np.ndarray, camera: Camera, tracks: Iterable[tuple[int, Sequence[float]]]) -> np.ndarray:
+def draw_tracks(image: np.ndarray, camera: Camera, tracks: Iterable[tuple[int, Sequence[float]]], thickness: int = 2
+                ) -> np.ndarray:
     """Copy of ``image`` with every ``(track_id, box)`` drawn in its track colour and labelled with its id."""
     out = np.ascontiguousarray(image.copy())
     for track_id, box in tracks:
-        draw_box(out, camera, box, track_colour(track_id), label=str(track_id))
+        draw_box(out, camera, box, track_colour(track_id), label=str(track_id), thickness=thickness)
     return out
 
 

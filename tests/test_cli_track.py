@@ -385,3 +385,19 @@ def test_a_partial_run_is_scored_on_its_frames_by_eval_track_and_report(nuscenes
                  "--json", "--all-samples"]) == 0
     whole = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert whole["samples_scored"] == 41 and whole["recall"] < m["recall"]
+
+
+def test_report_of_a_nuscenes_run_links_the_cameras_at_full_size(nuscenes_scene_dir, tmp_path):
+    import cv2
+
+    from blinr.report import build_report
+
+    dets = nuscenes_scene_dir / "detections" / "centerpoint_val.json"
+    assert _track(nuscenes_scene_dir, dets, tmp_path / "r", "--method", "ab3dmot", "--cameras", "CAM_FRONT", "--frames",
+                  "0:2") == 0
+    build_report(tmp_path / "r", tmp_path / "rep")
+    assets = tmp_path / "rep" / "assets"
+    assert cv2.imread(str(assets / "mosaic_000001.jpg")).shape[1] == 1400  # the page's width
+    assert cv2.imread(str(assets / "mosaic_full_000001.jpg")).shape[1] == 1600  # the camera's own
+    page = (tmp_path / "rep" / "frames" / "000001.html").read_text()
+    assert '<a href="../assets/mosaic_full_000001.jpg"><img class="wide"' in page

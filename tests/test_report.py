@@ -159,3 +159,48 @@ def test_browser_check_catches_a_missing_image_and_a_broken_link(report, browser
     problems = check_pages(browser, broken)
     assert any("bev_000001.png" in p for p in problems), problems
     assert any("999999.html" in p for p in problems), problems
+
+
+def test_bird_eye_view_is_framed_on_the_objects_and_titled_by_what_it_draws():
+    from blinr.report.images import bev_frame, bev_title
+
+    rec = {"tracks": [_track(1, 110.0), _track(2, 118.0, reported=False)], "fits": [{"box": [112.0, 4, 0, 4, 2, 1.5, 0]}],
+           "detections": [{"box": [140.0, 0, 0, 4, 2, 1.5, 0]}]}
+    centre, half = bev_frame(rec, np.array([100.0, 0.0]))
+    assert 10 <= half <= 14 and abs(centre[0] - 106) < 1 and abs(centre[1] - 2) < 1  # camera, track 1 and the fit, 6 m margin
+    assert bev_frame({"tracks": []}, np.array([0.0, 0.0]))[1] == 10.0  # nothing: 10 m around the camera
+    assert bev_frame({"detections": [{"box": [300.0, 0, 0, 4, 2, 1.5, 0]}]}, np.zeros(2))[1] == 10.0  # beyond 50 m: left out
+    assert "GT" not in bev_title(rec, 3, None) and bev_title(rec, 3, [("a", np.zeros(7))]).startswith("frame 3: GT black")
+    assert "tracks coloured" in bev_title(rec, 3, None) and "tracks" not in bev_title({"tracks": []}, 3, None)
+
+
+def test_loss_curve_has_axes_and_the_timeline_fills_the_page(report):
+    from blinr.report.images import loss_svg
+    from blinr.report.pages import PAGE_WIDTH
+
+    svg = loss_svg([3.0, 2.0, 1.5])
+    assert "<path" in svg and ">3</text>" in svg and ">1.5</text>" in svg and ">step</text>" in svg and ">loss</text>" in svg
+    assert all(f">{k}</text>" in svg for k in range(3))
+    html = (report / "index.html").read_text()
+    assert re.search(rf'<svg class="timeline" width="{PAGE_WIDTH}"', html)
+
+
+def test_track_appearance_patches_are_over_the_photo(report):
+    import cv2
+
+    renders = sorted((report / "assets").glob("render_*.jpg"))
+    assert renders
+    for r in renders:
+        img = cv2.imread(str(r)).astype(float)
+        photo = cv2.imread(str(r.with_name(r.name.replace("render_", "photo_")))).astype(float)
+        # the window's corners hold no car: there the render shows the photo (it was black)
+        for y, x in ((1, 1), (1, -2), (-2, 1), (-2, -2)):
+            assert np.abs(img[y, x] - photo[y, x]).max() < 40, r.name
+
+
+def test_camera_views_fill_the_page_in_a_real_browser(report, browser):
+    browser.set_window_size(1400, 1000)
+    browser.get((report / "frames" / "000002.html").resolve().as_uri())
+    shown, page = browser.execute_script(
+        "const i = document.querySelector('img.wide'); return [i.getBoundingClientRect().width, document.body.clientWidth]")
+    assert shown >= 0.95 * page > 1000

@@ -12,7 +12,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, help="report folder (index.html; opens from disk)")
     p.add_argument("--dataroot", type=Path, default=None,
                    help="nuScenes dataroot, if not where the run found it (ground truth, metrics)")
-    p.add_argument("--camera-width", type=int, default=400, help="pixels per camera in the frame mosaics")
+    p.add_argument("--camera-width", type=int, default=None, help="pixels per camera in the frame mosaics (default: the "
+                   "page's 1400 px shared by up to 3 cameras a row; each mosaic links to one at the cameras' own size)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing report in --out")
     p.set_defaults(func=run)
 

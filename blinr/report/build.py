@@ -61,11 +61,17 @@ def _check_out(out: Path, overwrite: bool) -> None:
         raise OutputExistsError(f"{out} holds a report already; pass --overwrite to replace it or choose another --out folder")
 
 
-def _patch(src: Path | None, dst: Path, size: int = 64) -> str | None:
-    img = cv2.imread(str(src), cv2.IMREAD_COLOR) if src is not None and src.is_file() else None
+def _patch(src: Path | None, dst: Path, size: int = 64, photo: Path | None = None, mask: Path | None = None) -> str | None:
+    """A patch as a small JPEG; a render with its ``photo`` and ``mask`` is put over the photo (it was drawn on black)."""
+    img = images.read_rgb(src) if src is not None else None
     if img is None:
         return None
-    return _jpeg(dst, cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)[:, :, ::-1])
+    under = images.read_rgb(photo) if photo is not None else None
+    m = cv2.imread(str(mask), cv2.IMREAD_GRAYSCALE) if mask is not None and mask.is_file() else None
+    if under is not None and m is not None and under.shape == img.shape and m.shape == img.shape[:2]:
+        a = m.astype(np.float32)[..., None] / 255.0
+        img = (img * a + under * (1 - a) + 0.5).astype(np.uint8)
+    return _jpeg(dst, cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA))
 
 
 def _unmatched(rec: Mapping[str, Any], labels: tuple[str, ...] | None, min_score: float | None) -> list[tuple[int, str]]:
@@ -99,9 +105,10 @@ def _track_reason(t: Mapping[str, Any], fitted: bool) -> str:
 
 
 def build_report(run_path: str | os.PathLike, out: str | os.PathLike, *, dataroot: str | os.PathLike | None = None,
-                 overwrite: bool = False, progress: bool = False, mosaic_width: int = 400) -> Report:
+                 overwrite: bool = False, progress: bool = False, mosaic_width: int | None = None) -> Report:
     """Build the report of the run folder ``run_path`` into ``out``. ``dataroot``: the nuScenes dataroot, when
-    the run's own is not where it was (ground truth and metrics); ``mosaic_width``: pixels per camera."""
+    the run's own is not where it was (ground truth and metrics); ``mosaic_width``: pixels per camera (default: the
+    page's width shared by up to 3 cameras a row; each mosaic links to one at the cameras' own size)."""
     t0 = time.perf_counter()
     run_path, out = Path(run_path), Path(out)
     run = RunFolder.open(run_path)
@@ -139,7 +146,7 @@ def build_report(run_path: str | os.PathLike, out: str | os.PathLike, *, dataroo
 
 
 def _write_pages(root: Path, run_path: Path, records: Mapping[int, Mapping], tl, inputs, tracker_cfg: Mapping[str, Any],
-                 progress: bool, mosaic_width: int) -> None:
+                 progress: bool, mosaic_width: int | None) -> None:
     labels = tuple(tracker_cfg["labels"]) if tracker_cfg.get("labels") else None
     min_score = tracker_cfg.get("min_score")
     assets = root / "assets"
@@ -155,8 +162,13 @@ def _write_pages(root: Path, run_path: Path, records: Mapping[int, Mapping], tl,
         it = tqdm(frames, desc="report", unit="frame")
     for f in it:
         rec = records[f]
-        mosaic = images.camera_mosaic(rec, run_path, width=mosaic_width)
+        cams = rec.get("cameras", [])
+        full = max((int(c["width"]) for c in cams), default=0)  # the cameras' own size
+        per = mosaic_width or min(pages.PAGE_WIDTH // max(1, min(3, len(cams))), full or pages.PAGE_WIDTH)
+        mosaic = images.camera_mosaic(rec, run_path, width=per)
         _jpeg(assets / f"mosaic_{f:06d}.jpg", mosaic)
+        if full > per:  # a click opens the cameras at their own size
+            _jpeg(assets / f"mosaic_full_{f:06d}.jpg", images.camera_mosaic(rec, run_path, width=full), quality=70)
         thumb_w = 240
         _jpeg(assets / f"thumb_{f:06d}.jpg", cv2.resize(mosaic, (thumb_w, max(1, mosaic.shape[0] * thumb_w // mosaic.shape[1])),
                                                          interpolation=cv2.INTER_AREA), quality=70)
@@ -170,8 +182,10 @@ def _write_pages(root: Path, run_path: Path, records: Mapping[int, Mapping], tl,
             stem = f"{f:06d}_d{int(det):03d}"
             strip = images.object_strip(fit, run_path)
             losses = [x.get("total") if isinstance(x, dict) else x for x in fit.get("losses") or []]
-            written[(f, det)] = {kind: _patch(images.asset_path(run_path, fit.get(f"patch_{kind}")),
-                                              assets / f"{kind}_{stem}.jpg") for kind in ("render", "photo")}
+            photo, mask = images.asset_path(run_path, fit.get("patch_photo")), images.asset_path(run_path, fit.get("mask"))
+            written[(f, det)] = {"render": _patch(images.asset_path(run_path, fit.get("patch_render")),
+                                                  assets / f"render_{stem}.jpg", photo=photo, mask=mask),
+                                 "photo": _patch(photo, assets / f"photo_{stem}.jpg")}
             caption = (f"{len(losses) - 1} steps, loss {losses[0]:.3f} -> {losses[-1]:.3f}" if len(losses) > 1 and
                        None not in (losses[0], losses[-1]) else "")
             objects.append({"detection": det, "track": track_of.get(det), "caption": caption, "loss_svg": images.loss_svg(losses),
@@ -190,6 +204,7 @@ def _write_pages(root: Path, run_path: Path, records: Mapping[int, Mapping], tl,
             rows.append(row)
             if fit is not None and t.get("state") in ("tracked", "new"):
                 last_fit[tid] = (f, fit)
-        html = pages.frame_html(f, frames, f"../assets/mosaic_{f:06d}.jpg", f"../assets/bev_{f:06d}.png",
+        big = f"../assets/mosaic_full_{f:06d}.jpg" if (assets / f"mosaic_full_{f:06d}.jpg").is_file() else None
+        html = pages.frame_html(f, frames, (f"../assets/mosaic_{f:06d}.jpg", big), f"../assets/bev_{f:06d}.png",
                                 pages.decisions_html(rows, _unmatched(rec, labels, min_score)), pages.objects_html(objects))
         atomic_write_text(root / pages.frame_page(f), html)

@@ -25,7 +25,8 @@ from blinr.scene import Camera
 RENDER_ALPHA = 0.85  # opacity of a fitted render over the photo
 
 
-def _read_rgb(path: Path) -> np.ndarray | None:
+def read_rgb(path: Path) -> np.ndarray | None:
+    """An image file as RGB uint8, or None when it is missing or unreadable."""
     img = cv2.imread(str(path), cv2.IMREAD_COLOR) if path.is_file() else None
     return None if img is None else np.ascontiguousarray(img[:, :, ::-1])
 
@@ -54,7 +55,7 @@ def composite_fits(photo: np.ndarray, fits: Sequence[Mapping], run_path: Path) -
             fit.get("patch_box")
         if render is None or mask is None or box is None:
             continue
-        rgb, m = _read_rgb(render), cv2.imread(str(mask), cv2.IMREAD_GRAYSCALE) if mask.is_file() else None
+        rgb, m = read_rgb(render), cv2.imread(str(mask), cv2.IMREAD_GRAYSCALE) if mask.is_file() else None
         if rgb is None or m is None:
             continue
         x0, y0, x1, y1 = (float(v) for v in box)
@@ -80,7 +81,7 @@ def camera_view(rec: Mapping, cam: Mapping, run_path: Path, width: int) -> np.nd
     """One camera of a frame record at ``width`` pixels: photo, fitted renders, reported track boxes."""
     height = max(1, int(round(width * cam["height"] / cam["width"])))
     path = Path(cam["image_path"]) if cam.get("image_path") else None
-    photo = _read_rgb(path) if path is not None else None
+    photo = read_rgb(path) if path is not None else None
     if photo is None:
         return _placeholder(width, height, f"{cam['name']}: image not found")
     fits = [f for f in rec.get("fits", []) if f.get("camera") == cam["name"]]
@@ -92,7 +93,7 @@ def camera_view(rec: Mapping, cam: Mapping, run_path: Path, width: int) -> np.nd
     K[:2, 2] += 0.5 * s - 0.5  # pixel centres: (0, 0) is the centre of the top-left pixel at both sizes
     small = Camera(cam["name"], K, np.asarray(cam["T_world_to_cam"], float), width, height)
     tracks = [(int(t["track_id"]), t["box"]) for t in rec.get("tracks", []) if t.get("reported")]
-    img = draw_tracks(img, small, tracks)
+    img = draw_tracks(img, small, tracks, thickness=1 + width // 2400)  # thin: outline the car, not hide it
     (tw, th), _ = cv2.getTextSize(cam["name"], cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
     cv2.rectangle(img, (2, 2), (10 + tw, 8 + th), (0, 0, 0), -1)
     cv2.putText(img, cam["name"], (6, 4 + th), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
@@ -113,15 +114,37 @@ def _outline(ax, box, **kw) -> None:
     ax.plot(np.r_[c[:, 0], c[:1, 0]], np.r_[c[:, 1], c[:1, 1]], **kw)
 
 
+def bev_frame(rec: Mapping, centre: np.ndarray, radius: float = 50.0, margin: float = 6.0) -> tuple[np.ndarray, float]:
+    """The square (centre, half size in metres) a bird's-eye view shows: the camera and the reported tracks and fits,
+    with ``margin`` around; the detections when there are none; never more than ``radius`` around the camera."""
+    boxes = [t["box"] for t in rec.get("tracks", []) if t.get("reported")] + [f["box"] for f in rec.get("fits", [])]
+    if not boxes:
+        boxes = [d["box"] for d in rec.get("detections", [])]
+    pts = [np.asarray(centre, float)]
+    pts += [np.asarray(b[:2], float) for b in boxes if np.hypot(*(np.asarray(b[:2], float) - centre)) <= radius]
+    pts = np.array(pts)
+    lo, hi = pts.min(0) - margin, pts.max(0) + margin
+    half = min(radius, max(10.0, float((hi - lo).max()) / 2))
+    return (lo + hi) / 2, half
+
+
+def bev_title(rec: Mapping, frame: int, gt: Sequence | None) -> str:
+    """The bird's-eye view's title: what it draws, and only that."""
+    drawn = [("GT black", bool(gt)), ("detections grey", bool(rec.get("detections"))), ("fits dashed", bool(rec.get("fits"))),
+             ("tracks coloured", any(t.get("reported") for t in rec.get("tracks", [])))]
+    return f"frame {frame}: " + ", ".join([k for k, on in drawn if on] + ["camera red"])
+
+
 def bev_png(records: Mapping[int, Mapping], frame: int, gt: Sequence[tuple[str, np.ndarray]] | None = None,
-            history: int = 10, radius: float = 50.0, dpi: int = 72) -> bytes:
-    """PNG bird's-eye view of ``frame``, centred on its first camera, ``radius`` metres around: GT (black),
-    detections (grey), fitted boxes (dashed) and reported tracks in their colours with their last
-    ``history`` centres."""
+            history: int = 10, radius: float = 50.0, dpi: int = 100) -> bytes:
+    """PNG bird's-eye view of ``frame``, framed on its tracks and fits (:func:`bev_frame`, at most ``radius`` metres
+    around the first camera): GT (black), detections (grey), fitted boxes (dashed) and reported tracks in their
+    colours with their last ``history`` centres; the title names what is drawn."""
     rec = records[frame]
     cams = rec.get("cameras", [])
-    centre = np.linalg.inv(np.asarray(cams[0]["T_world_to_cam"], float))[:2, 3] if cams else np.zeros(2)
-    with png_figure((5, 5), dpi) as (_, ax, out):
+    camera = np.linalg.inv(np.asarray(cams[0]["T_world_to_cam"], float))[:2, 3] if cams else np.zeros(2)
+    centre, half = bev_frame(rec, camera, radius)
+    with png_figure((6, 6), dpi) as (_, ax, out):
         for _, box in gt or []:
             _outline(ax, box, color="black", lw=1.0)
         for d in rec.get("detections", []):
@@ -144,13 +167,13 @@ def bev_png(records: Mapping[int, Mapping], frame: int, gt: Sequence[tuple[str, 
             if len(path) > 1:
                 ax.plot(*np.array(path).T, color=col, lw=1.0, alpha=0.7)
             ax.text(t["box"][0], t["box"][1], str(tid), color=col, fontsize=7, clip_on=True)
-        ax.plot(*centre, marker="^", color="red", ms=6)
-        ax.set_xlim(centre[0] - radius, centre[0] + radius)
-        ax.set_ylim(centre[1] - radius, centre[1] + radius)
+        ax.plot(*camera, marker="^", color="red", ms=7)
+        ax.set_xlim(centre[0] - half, centre[0] + half)
+        ax.set_ylim(centre[1] - half, centre[1] + half)
         ax.set_aspect("equal")
         ax.set_xlabel("world x (m)")
         ax.set_ylabel("world y (m)")
-        ax.set_title(f"frame {frame}: GT black, detections grey, fits dashed, tracks coloured", fontsize=7)
+        ax.set_title(bev_title(rec, frame, gt), fontsize=9)
     return out["png"]
 
 
@@ -159,19 +182,19 @@ def object_strip(fit: Mapping, run_path: Path, size: int = 96) -> np.ndarray | N
     ``stage_labels``; runs without them: the final render), each ``size`` pixels, labelled below."""
     tiles: list[tuple[str, np.ndarray]] = []
     photo = asset_path(run_path, fit.get("patch_photo"))
-    img = _read_rgb(photo) if photo else None
+    img = read_rgb(photo) if photo else None
     if img is None:
         return None
     tiles.append(("photo", img))
     stages = asset_path(run_path, fit.get("patch_stages"))
-    strip = _read_rgb(stages) if stages else None
+    strip = read_rgb(stages) if stages else None
     labels = list(fit.get("stage_labels") or [])
     if strip is not None and labels:
         w = strip.shape[1] // len(labels)
         tiles += [(lab, strip[:, k * w:(k + 1) * w]) for k, lab in enumerate(labels)]
     else:
         final = asset_path(run_path, fit.get("patch_render"))
-        rgb = _read_rgb(final) if final else None
+        rgb = read_rgb(final) if final else None
         if rgb is not None:
             tiles.append(("final", rgb))
     bar = 14
@@ -182,15 +205,27 @@ def object_strip(fit: Mapping, run_path: Path, size: int = 96) -> np.ndarray | N
     return out
 
 
-def loss_svg(values: Sequence[float], width: int = 160, height: int = 40) -> str:
-    """Inline SVG polyline of ``values`` (e.g. a fit's total loss before each step and after the last)."""
+def loss_svg(values: Sequence[float], width: int = 300, height: int = 110) -> str:
+    """Inline SVG line chart of ``values`` (a fit's total loss before each step and of the returned parameters),
+    with axes: loss (its lowest and highest value) against the step."""
     v = np.asarray([x for x in values if x is not None and np.isfinite(x)], float)
     if len(v) < 2:
         return ""
     lo, hi = float(v.min()), float(v.max())
     span = hi - lo or 1.0
-    pts = " ".join(f"{2 + k * (width - 4) / (len(v) - 1):.1f},{height - 2 - (x - lo) / span * (height - 4):.1f}"
-                   for k, x in enumerate(v))
-    return (f'<svg class="loss" width="{width}" height="{height}" viewBox="0 0 {width} {height}">'
+    x0, x1, y0, y1 = 46, width - 8, 8, height - 26  # plot area: left, right, top, bottom
+
+    def xy(k: int, x: float) -> tuple[float, float]:
+        return x0 + k * (x1 - x0) / (len(v) - 1), y1 - (x - lo) / span * (y1 - y0)
+
+    pts = " ".join("{:.1f},{:.1f}".format(*xy(k, x)) for k, x in enumerate(v))
+    mid = (y0 + y1) / 2
+    ticks = "".join(f'<text x="{xy(k, lo)[0]:.1f}" y="{y1 + 12}" text-anchor="middle">{k}</text>' for k in range(len(v)))
+    return (f'<svg class="loss" width="{width}" height="{height}" viewBox="0 0 {width} {height}" font-size="10">'
             f'<title>total loss per step: {v[0]:.3f} -> {v[-1]:.3f}</title>'
+            f'<path d="M{x0},{y0}V{y1}H{x1}" fill="none" stroke="#444" stroke-width="1"/>'
+            f'<text x="{x0 - 3}" y="{y0 + 4}" text-anchor="end">{hi:.3g}</text>'
+            f'<text x="{x0 - 3}" y="{y1}" text-anchor="end">{lo:.3g}</text>'
+            f'<text x="10" y="{mid:.0f}" transform="rotate(-90 10 {mid:.0f})" text-anchor="middle">loss</text>'
+            f'{ticks}<text x="{(x0 + x1) / 2:.0f}" y="{height - 2}" text-anchor="middle">step</text>'
             f'<polyline fill="none" stroke="#c33" stroke-width="1.5" points="{pts}"/></svg>')

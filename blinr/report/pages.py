@@ -12,8 +12,11 @@ from typing import Any
 from blinr.overlay import track_colour
 from blinr.report.timeline import Event, Timeline
 
+PAGE_WIDTH = 1400  # px: the pages' width; the camera mosaics and the timeline fill it
+
 CSS = """
 body{font:14px/1.4 system-ui,sans-serif;margin:1.5em;color:#222;max-width:1400px}
+img.wide{width:100%;height:auto} svg.timeline{width:100%;height:auto}
 h1,h2,h3{font-weight:600} table{border-collapse:collapse;margin:.5em 0}
 td,th{border:1px solid #ccc;padding:2px 6px;text-align:left} th{background:#f3f3f3} img{max-width:100%}
 .sw{display:inline-block;width:.9em;height:.9em;border-radius:2px;vertical-align:middle}
@@ -55,26 +58,29 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
-def timeline_svg(tl: Timeline, prefix: str = "", px: int = 14, row: int = 12) -> str:
-    """Track ids (rows) over frames (columns): a bar where a track is reported (faint where only alive), a
-    mark per event linking to the frame's page (``prefix`` before the link, e.g. ``"../"``)."""
+def timeline_svg(tl: Timeline, prefix: str = "", width: int = PAGE_WIDTH, row: int = 14) -> str:
+    """Track ids (rows) over frames (columns) across ``width`` pixels: a bar where a track is reported (faint where
+    only alive), a mark per event linking to the frame's page (``prefix`` before the link, e.g. ``"../"``)."""
     tracks = sorted(tl.alive)
     col = {f: k for k, f in enumerate(tl.frames)}
-    left, top = 44, 16
-    w, h = left + px * len(tl.frames) + 8, top + row * len(tracks) + 8
-    parts = [f'<svg class="timeline" width="{w}" height="{h}" viewBox="0 0 {w} {h}" font-size="9">']
+    left, top = 44, 18
+    px = (width - left - 8) / max(1, len(tl.frames))
+    every = next(k for k in (1, 2, 5, 10, 20, 50, 100, 200, 500, 10**9) if k * px >= 28)  # frame numbers 28 px apart
+    w, h = width, top + row * len(tracks) + 8
+    parts = [f'<svg class="timeline" width="{w}" height="{h}" viewBox="0 0 {w} {h}" font-size="10">',
+             '<text x="2" y="10">track</text>']
     for k, f in enumerate(tl.frames):
-        if k % 5 == 0:
-            parts.append(f'<a href="{prefix}{frame_page(f)}"><text x="{left + k * px}" y="10">{f}</text></a>')
+        if k % every == 0:
+            parts.append(f'<a href="{prefix}{frame_page(f)}"><text x="{left + k * px:.1f}" y="12">{f}</text></a>')
     for r, tid in enumerate(tracks):
         y = top + r * row
         rgb = "rgb({},{},{})".format(*track_colour(tid))
-        parts.append(f'<text x="2" y="{y + 9}">{tid}</text>')
+        parts.append(f'<text x="2" y="{y + 10}">{tid}</text>')
         rep = set(tl.reported.get(tid, []))
         for f in tl.alive[tid]:
             opacity = 1.0 if f in rep else 0.25
-            parts.append(f'<a href="{prefix}{frame_page(f)}#track-{tid}"><rect x="{left + col[f] * px}" y="{y + 1}" '
-                         f'width="{px - 1}" height="{row - 3}" fill="{rgb}" opacity="{opacity}">'
+            parts.append(f'<a href="{prefix}{frame_page(f)}#track-{tid}"><rect x="{left + col[f] * px:.1f}" y="{y + 1}" '
+                         f'width="{max(1.0, px - 1):.1f}" height="{row - 3}" fill="{rgb}" opacity="{opacity}">'
                          f'<title>track {tid}, frame {f}{"" if f in rep else " (not reported)"}'
                          f'{" GT " + escape(tl.gt_of[(f, tid)][:8]) if (f, tid) in tl.gt_of else ""}</title></rect></a>')
     for r, tid in enumerate(tracks):
@@ -144,17 +150,22 @@ def index_html(meta: Mapping[str, Any], tl: Timeline, metrics: Mapping[str, Any]
     return _page(f"blinr report {meta.get('sequence')}", "\n".join(body))
 
 
-def frame_html(frame: int, frames: Sequence[int], mosaic: str, bev: str, decisions: str, objects: str) -> str:
-    """One frame's page (asset paths relative to the page)."""
+def frame_html(frame: int, frames: Sequence[int], mosaic: tuple[str, str | None], bev: str, decisions: str, objects: str
+               ) -> str:
+    """One frame's page (asset paths relative to the page); ``mosaic``: the cameras at the page's width and, if
+    any, the same at the cameras' own size, which a click opens."""
     k = frames.index(frame)
     nav = ['<a href="../index.html">index</a>']
     if k > 0:
         nav.append(f'<a href="{frames[k - 1]:06d}.html">&larr; frame {frames[k - 1]}</a>')
     if k + 1 < len(frames):
         nav.append(f'<a href="{frames[k + 1]:06d}.html">frame {frames[k + 1]} &rarr;</a>')
+    src, big = mosaic
+    cams = f'<img class="wide" src="{src}" alt="cameras">'
     body = (f"<nav>{''.join(nav)}</nav><h1>Frame {frame}</h1>"
-            "<h2>Cameras</h2><p>Fitted renders over the photos, reported tracks in their colours.</p>"
-            f'<img src="{mosaic}" alt="cameras">'
+            "<h2>Cameras</h2><p>Fitted renders over the photos, reported tracks in their colours"
+            + (" (click for full size)" if big else "") + ".</p>"
+            + (f'<a href="{big}">{cams}</a>' if big else cams) +
             f'<h2>Bird\'s-eye view</h2><img src="{bev}" alt="bird\'s-eye view">'
             f"<h2>Decisions</h2>{decisions}<h2>Objects</h2>{objects}<nav>{''.join(nav)}</nav>")
     return _page(f"frame {frame}", body)
