@@ -44,8 +44,8 @@ def test_gt_as_detections_scores_one(nuscenes_scene_dir, gt_file, tmp_path, caps
     out = tmp_path / "inr"
     assert _track(nuscenes_scene_dir, gt_file, out, "--method", "inr", "--fit", "none") == 0
     m = _eval(nuscenes_scene_dir, out / "tracking_results.json", capsys)
-    assert set(m) == {"amota", "amotp", "mota", "recall", "ids", "fp", "fn"}
-    assert m["amota"] >= 0.99 and m["ids"] == 0
+    assert set(m) == {"amota", "amotp", "mota", "recall", "ids", "fp", "fn", "samples_scored", "samples_in_scenes"}
+    assert m["amota"] >= 0.99 and m["ids"] == 0 and m["samples_scored"] == m["samples_in_scenes"] == 41
     # AB3DMOT reports each ended track's prediction for one more frame (max_age 2): a few FPs
     out = tmp_path / "ab"
     assert _track(nuscenes_scene_dir, gt_file, out, "--method", "ab3dmot") == 0
