@@ -44,8 +44,8 @@ def test_gt_as_detections_scores_one(nuscenes_scene_dir, gt_file, tmp_path, caps
     out = tmp_path / "inr"
     assert _track(nuscenes_scene_dir, gt_file, out, "--method", "inr", "--fit", "none") == 0
     m = _eval(nuscenes_scene_dir, out / "tracking_results.json", capsys)
-    assert set(m) == {"amota", "amotp", "mota", "recall", "ids", "fp", "fn"}
-    assert m["amota"] >= 0.99 and m["ids"] == 0
+    assert set(m) == {"amota", "amotp", "mota", "recall", "ids", "fp", "fn", "samples_scored", "samples_in_scenes"}
+    assert m["amota"] >= 0.99 and m["ids"] == 0 and m["samples_scored"] == m["samples_in_scenes"] == 41
     # AB3DMOT reports each ended track's prediction for one more frame (max_age 2): a few FPs
     out = tmp_path / "ab"
     assert _track(nuscenes_scene_dir, gt_file, out, "--method", "ab3dmot") == 0
@@ -344,3 +344,60 @@ def test_fit_settings_reach_the_fitter_and_bad_ones_fail_early(nuscenes_scene_di
     # a resume with other fitter settings is refused
     assert _track(nuscenes_scene_dir, gt_file, out, *base, "--fit-set", "preset=none", "steps=3") == 2
     assert "fit_set" in capsys.readouterr().err
+
+
+def test_unknown_scene_is_one_line_without_stray_quotes(nuscenes_scene_dir, gt_file, tmp_path, capsys):
+    assert main(["track", "nuscenes", "--dataroot", str(nuscenes_scene_dir), "--scene", "scene-0061", "--detections",
+                 str(gt_file), "--method", "ab3dmot", "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert err == "blinr: error: scene 'scene-0061' not in this nuScenes database (have scene-0916)\n"
+
+
+def test_a_partial_run_logs_the_frames_it_skips_and_refuses_an_empty_file(nuscenes_scene_dir, tmp_path, caplog, capsys):
+    dets = nuscenes_scene_dir / "detections" / "centerpoint_val.json"  # scene-0916 only: 41 samples
+    with caplog.at_level("INFO"):
+        assert _track(nuscenes_scene_dir, dets, tmp_path / "r", "--method", "ab3dmot", "--frames", "0:8") == 0
+    assert "33 sample(s) of scene-0916 outside the 8 frames run skipped" in caplog.text and "other scenes" not in caplog.text
+    empty = tmp_path / "empty.json"
+    empty.write_text(json.dumps({"meta": {}, "results": {}}))
+    capsys.readouterr()
+    assert _track(nuscenes_scene_dir, empty, tmp_path / "e", "--method", "ab3dmot") == 2
+    assert "empty.json: field 'results' is empty" in capsys.readouterr().err and not (tmp_path / "e").exists()
+
+
+def test_a_partial_run_is_scored_on_its_frames_by_eval_track_and_report(nuscenes_scene_dir, gt_file, tmp_path, capsys):
+    from blinr.report import build_report
+
+    out = tmp_path / "part"
+    assert _track(nuscenes_scene_dir, gt_file, out, "--method", "ab3dmot", "--frames", "0:8", "--eval") == 0
+    m = _eval(nuscenes_scene_dir, out / "tracking_results.json", capsys)
+    assert m["samples_scored"] == 8 and m["samples_in_scenes"] == 41
+    assert m["recall"] > 0.5 and m["amota"] > 0.3  # GT as detections, scored on the 8 frames run (was 0: 33 empty frames)
+    stored = json.loads((out / "metrics.json").read_text())
+    assert {k: stored[k] for k in m} == m
+    (out / "metrics.json").unlink()  # the report computes its own from the run's records and the GT
+    build_report(out, tmp_path / "rep")
+    html = (tmp_path / "rep" / "index.html").read_text()
+    assert f"<td>{m['amota']:.4g}</td>" in html and f"<td>{m['recall']:.4g}</td>" in html
+    assert "scored on the 8 of 41 samples" in html
+    capsys.readouterr()
+    assert main(["eval", "nuscenes", "--dataroot", str(nuscenes_scene_dir), "--results", str(out / "tracking_results.json"),
+                 "--json", "--all-samples"]) == 0
+    whole = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert whole["samples_scored"] == 41 and whole["recall"] < m["recall"]
+
+
+def test_report_of_a_nuscenes_run_links_the_cameras_at_full_size(nuscenes_scene_dir, tmp_path):
+    import cv2
+
+    from blinr.report import build_report
+
+    dets = nuscenes_scene_dir / "detections" / "centerpoint_val.json"
+    assert _track(nuscenes_scene_dir, dets, tmp_path / "r", "--method", "ab3dmot", "--cameras", "CAM_FRONT", "--frames",
+                  "0:2") == 0
+    build_report(tmp_path / "r", tmp_path / "rep")
+    assets = tmp_path / "rep" / "assets"
+    assert cv2.imread(str(assets / "mosaic_000001.jpg")).shape[1] == 1400  # the page's width
+    assert cv2.imread(str(assets / "mosaic_full_000001.jpg")).shape[1] == 1600  # the camera's own
+    page = (tmp_path / "rep" / "frames" / "000001.html").read_text()
+    assert '<a href="../assets/mosaic_full_000001.jpg"><img class="wide"' in page
