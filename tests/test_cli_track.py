@@ -255,6 +255,8 @@ def test_eval_kitti_cli(kitti_mini_dir, tmp_path, capsys):
         "--results",
         str(out / "tracking_results.txt"),
         "--json",
+        "--protocol",
+        "bev",
     ]
     assert main(args) == 0
     m = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

@@ -3,8 +3,11 @@
 - ``blinr eval nuscenes --dataroot DIR --version v1.0-mini --results FILE [--json] [--class car]``:
   nuscenes-devkit ``TrackingEvaluation`` (``blinr.metrics.nuscenes``); with ``--json`` the last
   stdout line is a JSON object with ``amota, amotp, mota, recall, ids, fp, fn``.
-- ``blinr eval kitti --root DIR --seq 0001 --results FILE [--json]``: MOTA, MOTP, IDF1, IDS, FP,
-  FN through motmetrics (``blinr.metrics.clear``), 2 m bird's-eye centre matching.
+- ``blinr eval kitti --root DIR --seq 0001 --results FILE [--json] [--protocol 2d|bev]``: ``2d``
+  (default) is KITTI's own: HOTA, DetA, AssA, LocA, MOTA, MOTP, IDF1, IDSW, FP, FN by TrackEval
+  on the 2D image boxes (``blinr.metrics.kitti2d``; printed as TrackEval prints them, JSON as
+  fractions); ``bev``: MOTA, MOTP, IDF1, IDS, FP, FN through motmetrics (``blinr.metrics.clear``),
+  2 m bird's-eye centre matching.
 """
 
 from __future__ import annotations
@@ -26,14 +29,21 @@ def register(subparsers) -> None:
     n.add_argument("--json", action="store_true", help="print the metrics as one JSON object on the last line")
     n.add_argument("--out", type=Path, default=None, help="also write all metrics to this JSON file")
     n.set_defaults(func=_nuscenes)
-    k = sub.add_parser("kitti", help="CLEAR MOT + IDF1 (motmetrics, 2 m bird's-eye match) of KITTI tracking results")
+    k = sub.add_parser("kitti", help="HOTA, CLEAR MOT, IDF1 of KITTI tracking results (TrackEval, 2D boxes)")
     k.add_argument("--root", type=Path, required=True, help="folder with training/label_02, training/calib")
     k.add_argument("--seq", required=True)
     k.add_argument(
         "--results", type=Path, required=True, help="tracking results in KITTI's format (blinr track kitti writes them)"
     )
     k.add_argument("--class", dest="class_name", default="car")
-    k.add_argument("--json", action="store_true")
+    k.add_argument(
+        "--protocol",
+        choices=("2d", "bev"),
+        default="2d",
+        help="2d (default): KITTI's benchmark, TrackEval on image boxes, IoU >= 0.5, DontCare removed; "
+        "bev: CLEAR MOT with a 2 m bird's-eye centre match (motmetrics)",
+    )
+    k.add_argument("--json", action="store_true", help="print the metrics as one JSON object on the last line")
     k.set_defaults(func=_kitti)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
@@ -60,10 +70,31 @@ def _nuscenes(args) -> int:
 
 
 def _kitti(args) -> int:
-    from blinr.datasets.kitti import read_kitti_sequence, read_label_file
-    from blinr.metrics.clear import evaluate_clear
+    from blinr.datasets.kitti import read_kitti_sequence
 
     seq = read_kitti_sequence(args.root, args.seq)
+    return (_kitti_2d if args.protocol == "2d" else _kitti_bev)(args, seq)
+
+
+def _kitti_2d(args, seq) -> int:
+    from blinr.metrics.kitti2d import SUMMARY, evaluate_kitti_2d, trackeval_format
+
+    labels = Path(args.root) / "training" / "label_02" / f"{args.seq}.txt"
+    m = evaluate_kitti_2d(labels, args.results, args.seq, len(seq.frames), args.class_name)
+    if args.json:
+        print(json.dumps(m))
+    else:
+        print(
+            f"KITTI {args.seq}, class {args.class_name} (TrackEval, 2D boxes): "
+            + ", ".join(f"{k} {trackeval_format(m[k])}" for k in SUMMARY)
+        )
+    return 0
+
+
+def _kitti_bev(args, seq) -> int:
+    from blinr.datasets.kitti import read_label_file
+    from blinr.metrics.clear import evaluate_clear
+
     res = read_label_file(args.results)
     bad = [f for f in res if not 0 <= f < len(seq.frames)]
     if bad:
