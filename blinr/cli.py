@@ -27,6 +27,7 @@ COMMAND_MODULES = [
     "blinr.commands.eval",
     "blinr.commands.explain",
     "blinr.commands.report",
+    "blinr.commands.export",
     "blinr.commands.ablate",
     "blinr.commands.synth",
     "blinr.commands.blender",

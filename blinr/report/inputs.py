@@ -63,20 +63,27 @@ def load_inputs(run: RunFolder, records: Mapping[int, Mapping], dataroot: Path |
     """Ground truth, metrics and timings of ``run``. An input that cannot be read is reported as the reason,
     not raised: the report still shows everything else."""
     metrics = load_metrics(run)
+    gt, why, frames, name = load_ground_truth(run, records, dataroot, label)
+    if gt and metrics is None:
+        metrics = _evaluate(name, frames, records, label)
+    return RunInputs(gt=gt, gt_reason=why, metrics=metrics, timings=load_timings(run))
+
+
+def load_ground_truth(run: RunFolder, records: Mapping[int, Mapping], dataroot: Path | None = None,
+                      label: str = "car") -> tuple[GroundTruth | None, str, dict[int, Any], str]:
+    """(ground truth of the ``label`` class, the reason when there is none, the input's frames joined to the
+    records on their token: frame index -> ``blinr.datasets.types.Frame``, with the ego pose, the input's name)."""
     try:
         seq, why = _sequence_of(run, dataroot)
     except (OSError, ValueError, KeyError) as exc:
         seq, why = None, f"ground truth unreadable: {exc}"
-    gt: GroundTruth | None = None
-    if seq is not None:
-        by_token = {f.token: f for f in seq.frames}
-        frames = {i: by_token[str(rec.get("token"))] for i, rec in records.items() if str(rec.get("token")) in by_token}
-        gt = {i: [(a.instance_id, np.asarray(a.box, float)) for a in f.annotations if a.label == label and a.num_pts != 0]
-              for i, f in frames.items()} or None
-        why = "" if gt else f"no frame of {seq.name} matches the run's tokens"
-        if gt and metrics is None:
-            metrics = _evaluate(seq.name, frames, records, label)
-    return RunInputs(gt=gt, gt_reason=why, metrics=metrics, timings=load_timings(run))
+    if seq is None:
+        return None, why, {}, ""
+    by_token = {f.token: f for f in seq.frames}
+    frames = {i: by_token[str(rec.get("token"))] for i, rec in records.items() if str(rec.get("token")) in by_token}
+    gt = {i: [(a.instance_id, np.asarray(a.box, float)) for a in f.annotations if a.label == label and a.num_pts != 0]
+          for i, f in frames.items()} or None
+    return gt, "" if gt else f"no frame of {seq.name} matches the run's tokens", frames, seq.name
 
 
 def _evaluate(name: str, frames: Mapping[int, Any], records: Mapping[int, Mapping], label: str) -> dict[str, Any] | None:

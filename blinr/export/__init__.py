@@ -1,0 +1,1 @@
+"""Exports of a run folder to other tools' formats (``blinr export ...``)."""
