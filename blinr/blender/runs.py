@@ -180,11 +180,12 @@ def load_run(path: str | Path, *, meshes: bool = True, frames: list[int] | None 
     return LoadedRun(path, meta, records, scenes, problems)
 
 
-def generate_meshes(scenes: list[Scene], problems: list[str], *, prior: str = "shipped", texture_size: int = 256) -> int:
+def generate_meshes(scenes: list[Scene], problems: list[str], *, prior: str = "shipped", texture_size: int = 256,
+                    textured: bool = True) -> int:
     """Give every object that has fitted latents but no mesh the mesh of those latents from ``prior`` (a prior
-    spec, the run's :attr:`LoadedRun.prior_spec`; ``blinr.prior.export.to_textured_mesh``; torch and the prior
-    load here). Returns how many were made; a prior that does not load is one entry in ``problems`` and no
-    meshes."""
+    spec, the run's :attr:`LoadedRun.prior_spec`; ``blinr.prior.export.to_textured_mesh``, or with ``textured``
+    False ``to_coloured_mesh``: vertex colours only, no UV unwrap or texture bake; torch and the prior load
+    here). Returns how many were made; a prior that does not load is one entry in ``problems`` and no meshes."""
     todo = [o for s in scenes for o in s.objects if o.mesh is None and o.w_shape is not None and o.w_texture is not None]
     if not todo:
         return 0
@@ -192,7 +193,7 @@ def generate_meshes(scenes: list[Scene], problems: list[str], *, prior: str = "s
         import torch
 
         from blinr.prior import load_prior_spec
-        from blinr.prior.export import to_textured_mesh
+        from blinr.prior.export import to_coloured_mesh, to_textured_mesh
 
         G = load_prior_spec(prior)
     except Exception as exc:  # noqa: BLE001 - no prior: boxes only, said so
@@ -202,7 +203,8 @@ def generate_meshes(scenes: list[Scene], problems: list[str], *, prior: str = "s
     for o in todo:
         key = (tuple(o.w_shape), tuple(o.w_texture))
         if key not in cache:
-            cache[key] = to_textured_mesh(G, torch.as_tensor(o.w_shape).float(), torch.as_tensor(o.w_texture).float(),
-                                          texture_size=texture_size, name=f"gen_{len(cache):04d}")
+            w_s, w_t, name = torch.as_tensor(o.w_shape).float(), torch.as_tensor(o.w_texture).float(), f"gen_{len(cache):04d}"
+            cache[key] = (to_textured_mesh(G, w_s, w_t, texture_size=texture_size, name=name) if textured
+                          else to_coloured_mesh(G, w_s, w_t, name=name))
         o.mesh = cache[key]
     return len(cache)

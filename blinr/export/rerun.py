@@ -136,49 +136,16 @@ def export_rerun(
 
 def _load(run_path, meshes: bool):
     """The run's scenes (tracks as objects, with the GLB meshes) and records; ExportError for a bad folder."""
-    from blinr.blender.runs import load_run
+    from blinr.blender.runs import generate_meshes, load_run
     from blinr.blender.util import BlenderInputError
 
     try:
         loaded = load_run(run_path, meshes=meshes, objects="tracks")
     except BlenderInputError as exc:
         raise ExportError(str(exc)) from None
-    if meshes:
-        _latent_meshes(loaded.scenes, loaded.prior_spec, loaded.problems)
+    if meshes:  # the GLBs the run wrote, else the prior's mesh of the fit's latents (vertex colours: fast)
+        generate_meshes(loaded.scenes, loaded.problems, prior=loaded.prior_spec, textured=False)
     return loaded
-
-
-def _latent_meshes(scenes, prior_spec: str, problems: list[str]) -> int:
-    """Give each object with fitted latents and no GLB the prior's mesh of them (vertex colours only: no
-    UV unwrap or texture bake, which the viewer does not need). A prior that does not load is a problem."""
-    from blinr.mesh import TexturedMesh
-
-    todo = [o for s in scenes for o in s.objects if o.mesh is None and o.w_shape is not None and o.w_texture is not None]
-    if not todo:
-        return 0
-    try:
-        import torch
-
-        from blinr.prior import load_prior_spec
-
-        G = load_prior_spec(prior_spec)
-    except Exception as exc:  # noqa: BLE001 - no prior: boxes only, said so
-        problems.append(f"cannot generate meshes from the fitted latents ({exc})")
-        return 0
-    cache: dict = {}
-    for o in todo:
-        key = (tuple(o.w_shape), tuple(o.w_texture))
-        if key not in cache:
-            try:
-                with torch.no_grad():
-                    m = G.generate(torch.as_tensor(o.w_shape).float()[None], torch.as_tensor(o.w_texture).float()[None])
-                    v, f, c = (None if x is None else x.cpu().numpy() for x in m.object_mesh(0))
-                cache[key] = TexturedMesh(v, f, vertex_colors=None if c is None else np.clip(c, 0, 1)) if len(f) else None
-            except (RuntimeError, ValueError) as exc:
-                problems.append(f"track {o.track_id}: no mesh from its latents ({exc})")
-                cache[key] = None
-        o.mesh = cache[key]
-    return len(cache)
 
 
 def _ground_truth(loaded, dataroot):

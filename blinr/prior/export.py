@@ -66,16 +66,28 @@ def dilate(image: np.ndarray, filled: np.ndarray) -> np.ndarray:
     return image[ri, ci]
 
 
+def _generated(G, w_s: torch.Tensor, w_t: torch.Tensor, name: str):
+    """(latents as (1, D) on G's device, vertices, faces, vertex colours) of one generated car."""
+    w_s = w_s.reshape(1, -1).to(G.device)
+    w_t = w_t.reshape(1, -1).to(G.device)
+    v, f, c = (x.cpu().numpy() for x in G.generate(w_s, w_t).object_mesh(0))
+    if len(f) == 0:
+        raise ValueError(f"{name}: the generator produced an empty mesh")
+    return w_s, w_t, v, f, c
+
+
+@torch.no_grad()
+def to_coloured_mesh(G, w_s: torch.Tensor, w_t: torch.Tensor, name: str = "car") -> TexturedMesh:
+    """One generated car with per-vertex colours only (no UVs, no baked texture: fast, for viewers)."""
+    _, _, v, f, c = _generated(G, w_s, w_t, name)
+    return TexturedMesh(v, f, vertex_colors=np.clip(c, 0, 1), name=name)
+
+
 @torch.no_grad()
 def to_textured_mesh(G, w_s: torch.Tensor, w_t: torch.Tensor, texture_size: int = 512, name: str = "car") -> TexturedMesh:
     """One generated car as a ``blinr.mesh.TexturedMesh`` in the prior's normalised canonical frame:
     xatlas UVs, texture baked from the texture field, per-vertex colours."""
-    w_s = w_s.reshape(1, -1).to(G.device)
-    w_t = w_t.reshape(1, -1).to(G.device)
-    m = G.generate(w_s, w_t)
-    v, f, c = (x.cpu().numpy() for x in m.object_mesh(0))
-    if len(f) == 0:
-        raise ValueError(f"{name}: the generator produced an empty mesh")
+    w_s, w_t, v, f, c = _generated(G, w_s, w_t, name)
     vmap, faces, uvs = uv_unwrap(v, f)
     verts = v[vmap]
     tri_img, bary = rasterize_uv(uvs, faces, texture_size)
