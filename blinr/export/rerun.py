@@ -9,8 +9,9 @@ z up; timelines ``frame`` = the frame index and ``time`` = seconds since the fir
 - ``world/cameras/NAME``: each camera per frame, ``Transform3D`` camera -> world (OpenCV axes) +
   ``Pinhole`` + its photo as ``EncodedImage`` read from the JPEG/PNG file (not decoded). Rerun puts
   pixel centres at +0.5 (blinr's at 0), so the exported principal point is blinr's + 0.5 px;
-- ``world/detections``, ``world/tracks``, ``world/gt``: ``Boxes3D`` per frame (tracks: ``class_ids`` =
-  track id, labels ``car 12`` (``(lost)`` when unmatched), the report's track colours);
+- ``world/detections`` (grey), ``world/tracks``, ``world/gt`` (white): wireframe ``Boxes3D`` per frame
+  (tracks: ``class_ids`` = track id, labels ``car 12`` (``(lost)`` when unmatched), the report's track
+  colours; detections and GT unlabelled, to keep the camera views readable);
 - ``world/meshes/track_ID``: the fitted mesh of the track's matched fit (the run's GLB, else generated
   from the fit's latents with the run's prior, vertex colours), placed by ``Transform3D`` = box pose x
   scale; cleared when the track ends;
@@ -73,6 +74,7 @@ def box_fields(boxes) -> dict[str, Any]:
 
     b = np.asarray(boxes, float).reshape(-1, 7)
     return {
+        "fill_mode": "majorwireframe",  # the mesh inside and the photo behind stay visible
         "centers": b[:, :3],
         "half_sizes": b[:, 3:6] / 2.0,
         "rotation_axis_angles": [rr.RotationAxisAngle(axis=[0.0, 0.0, 1.0], radians=float(y)) for y in b[:, 6]],
@@ -180,12 +182,10 @@ def _log_run(rec, loaded, gt, ego) -> int:
         dets = record.get("detections") or []
         rec.log(
             "world/detections",
-            rr.Boxes3D(**box_fields([d["box"] for d in dets]), labels=[f"{d.get('score', 0):.2f}" for d in dets],
-                       colors=[DETECTION_COLOUR] * len(dets)),
+            rr.Boxes3D(**box_fields([d["box"] for d in dets]), colors=[DETECTION_COLOUR] * len(dets)),
         )
         g = gt.get(fi, [])
-        rec.log("world/gt", rr.Boxes3D(**box_fields([b for _, b in g]), labels=[str(i)[:6] for i, _ in g],
-                                       colors=[GT_COLOUR] * len(g)))
+        rec.log("world/gt", rr.Boxes3D(**box_fields([b for _, b in g]), colors=[GT_COLOUR] * len(g)))
         _log_tracks(rec, scene, record)
         state.log(rec, scene, record)
     return state.meshes
