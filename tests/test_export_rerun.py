@@ -75,7 +75,7 @@ def test_entities_and_counts_per_timeline(exported, synthetic_run):
     paths = {c.entity_path for c in chunks}
     want = {"/world", "/world/ego", f"/world/cameras/{cam}", "/world/tracks", "/world/detections", "/world/gt"}
     assert want <= paths
-    assert any(p.startswith("/tracks/") and p.endswith("/affinity/total") for p in paths)
+    assert any(p.startswith("/series/affinity/total/track_") for p in paths)
     for entity in ("/world/tracks", "/world/detections", "/world/gt", "/world/ego", f"/world/cameras/{cam}"):
         rows = [r for r in _entity(chunks, entity) if "frame" in r]  # not the static rows
         assert sorted({r["frame"] for r in rows}) == sorted(records), entity
@@ -149,6 +149,7 @@ def test_meshes_fit_losses_and_latent_distance(tmp_path):
     from rerun.chunk import RrdReader
 
     from blinr.blender.testing import write_demo_run
+    from blinr.overlay import track_colour
 
     run = write_demo_run(tmp_path / "run", frames=3, image_dir=tmp_path / "img")
     out = tmp_path / "demo.rrd"
@@ -158,13 +159,15 @@ def test_meshes_fit_losses_and_latent_distance(tmp_path):
     assert [f for f, v in _column(mesh, "Mesh3D:vertex_positions")] == [0, 1, 2]
     assert "/world/meshes/track_2" not in {c.entity_path for c in chunks}  # track 2 has no fit
     records = _records(run)
-    loss = _entity(chunks, "/tracks/1/fit/total")
+    loss = _entity(chunks, "/series/fit/total/track_1")
     assert _at(loss, 2, "Scalars:scalars") == pytest.approx([records[2]["fits"][0]["losses"][-1]["total"]])
-    dist = _entity(chunks, "/tracks/1/latent_distance")
+    dist = _entity(chunks, "/series/latent_distance/track_1")
     w = [np.r_[r["fits"][0]["w_shape"], r["fits"][0]["w_texture"]] for r in (records[1], records[2])]
     assert _at(dist, 2, "Scalars:scalars") == pytest.approx([np.linalg.norm(w[1] - w[0])], rel=1e-5)
-    aff = _entity(chunks, "/tracks/2/affinity/iou")
+    aff = _entity(chunks, "/series/affinity/iou/track_2")
     assert [f for f, _ in _column(aff, "Scalars:scalars")] == [1, 2] and _at(aff, 1, "Scalars:scalars") == pytest.approx([0.6])
+    r, g, b = track_colour(2)
+    assert _column(aff, "SeriesLines:colors") == [(None, [(r << 24) | (g << 16) | (b << 8) | 255])]  # static, the track's
     boxes_only = tmp_path / "boxes.rrd"
     assert main(["export", "rerun", str(run), "--out", str(boxes_only), "--no-meshes"]) == 0
     assert not any(c.entity_path.startswith("/world/meshes") for c in RrdReader(boxes_only).stream())

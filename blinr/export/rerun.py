@@ -15,12 +15,14 @@ z up; timelines ``frame`` = the frame index and ``time`` = seconds since the fir
 - ``world/meshes/track_ID``: the fitted mesh of the track's matched fit (the run's GLB, else generated
   from the fit's latents with the run's prior, vertex colours), placed by ``Transform3D`` = box pose x
   scale; cleared when the track ends;
-- ``tracks/ID/affinity/{iou,latent,centroid,total}``, ``tracks/ID/fit/{total,rgb,...}`` (the last
-  optimisation step), ``tracks/ID/latent_distance`` (L2 between this and the previous fit's
-  ``w_shape ++ w_texture``): ``Scalars`` per frame.
+- per track ``ID``, ``Scalars`` per frame, one plot per quantity and one line per track in its colour:
+  ``series/affinity/{iou,latent,latent_cosine,centroid,total}/track_ID`` (the terms of its match),
+  ``series/fit/{total,rgb,...}/track_ID`` (its fit's last optimisation step) and
+  ``series/latent_distance/track_ID`` (L2 between this and the track's previous fit's ``w_shape ++ w_texture``).
 
-The default blueprint: the 3D view and the time series side by side over a grid of the camera views,
-each showing its photo with the tracks', detections' and GT boxes projected into it.
+The default blueprint: the 3D view beside tabs of plots (affinity total, each affinity term, latent
+distance, fit loss) over a grid of the camera views, each showing its photo with the tracks',
+detections' and GT boxes projected into it.
 """
 
 from __future__ import annotations
@@ -89,14 +91,25 @@ def rerun_intrinsics(K) -> np.ndarray:
     return k
 
 
+PLOTS = {  # tab name -> series entity (one line per track below it)
+    "affinity total": "/series/affinity/total",
+    "IoU": "/series/affinity/iou",
+    "latent": "/series/affinity/latent",
+    "centroid": "/series/affinity/centroid",
+    "latent distance": "/series/latent_distance",
+    "fit loss": "/series/fit/total",
+}
+
+
 def blueprint(cameras: list[str]):
-    """3D view + per-track time series above a grid of the camera views with the boxes projected."""
+    """3D view + per-track plots above a grid of the camera views with the boxes projected."""
     import rerun.blueprint as rrb
 
     boxes = ["/world/tracks", "/world/detections", "/world/gt"]
     views = [rrb.Spatial2DView(name=c, origin=f"/world/cameras/{c}", contents=["$origin/**", *boxes]) for c in cameras]
     view3d = rrb.Spatial3DView(name="3D", origin="/world")
-    top = rrb.Horizontal(view3d, rrb.TimeSeriesView(name="per track", origin="/tracks"), column_shares=[3, 2])
+    plots = rrb.Tabs(*(rrb.TimeSeriesView(name=name, origin=origin) for name, origin in PLOTS.items()))
+    top = rrb.Horizontal(view3d, plots, column_shares=[3, 2])
     return rrb.Blueprint(rrb.Vertical(top, rrb.Grid(*views), row_shares=[3, 2]) if views else top, collapse_panels=True)
 
 
@@ -223,6 +236,7 @@ class _TrackState:
     """Per-track state across frames: the last fit latent (for the latent distance), the live mesh entities."""
 
     latents: dict[int, np.ndarray] = field(default_factory=dict)
+    series: set[str] = field(default_factory=set)
     live: set[int] = field(default_factory=set)
     mesh_ids: dict[int, int] = field(default_factory=dict)
     meshes: int = 0
@@ -236,7 +250,7 @@ class _TrackState:
             tid = int(t["track_id"])
             for k, v in (t.get("affinity") or {}).items():
                 if isinstance(v, (int, float)) and np.isfinite(v):
-                    rec.log(f"tracks/{tid}/affinity/{k}", rr.Scalars(float(v)))
+                    self._scalar(rec, f"series/affinity/{k}", tid, float(v))
             fit = fits.get(t.get("detection_index")) if t.get("detection_index") is not None else None
             if fit:
                 self._fit_series(rec, tid, fit)
@@ -260,15 +274,25 @@ class _TrackState:
             self.mesh_ids.pop(tid, None)
         self.live = seen
 
+    def _scalar(self, rec, quantity: str, tid: int, value: float) -> None:
+        """One value of a track's line in the plot of ``quantity`` (the line named and coloured once, static)."""
+        import rerun as rr
+
+        path = f"{quantity}/track_{tid}"
+        if path not in self.series:
+            rec.log(path, rr.SeriesLines(colors=[track_colour(tid)], names=[f"track {tid}"]), static=True)
+            self.series.add(path)
+        rec.log(path, rr.Scalars(value))
+
     def _fit_series(self, rec, tid: int, fit: dict) -> None:
         import rerun as rr
 
         losses = fit.get("losses") or []
         for k, v in (losses[-1] if losses else {}).items():
             if k != "step" and isinstance(v, (int, float)) and np.isfinite(v):
-                rec.log(f"tracks/{tid}/fit/{k}", rr.Scalars(float(v)))
+                self._scalar(rec, f"series/fit/{k}", tid, float(v))
         if fit.get("w_shape") is not None and fit.get("w_texture") is not None:
             w = np.concatenate([np.asarray(fit["w_shape"], float), np.asarray(fit["w_texture"], float)])
             if tid in self.latents and self.latents[tid].shape == w.shape:
-                rec.log(f"tracks/{tid}/latent_distance", rr.Scalars(float(np.linalg.norm(w - self.latents[tid]))))
+                self._scalar(rec, "series/latent_distance", tid, float(np.linalg.norm(w - self.latents[tid])))
             self.latents[tid] = w
