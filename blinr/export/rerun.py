@@ -285,8 +285,6 @@ class _TrackState:
         rec.log(path, rr.Scalars(value))
 
     def _fit_series(self, rec, tid: int, fit: dict) -> None:
-        import rerun as rr
-
         losses = fit.get("losses") or []
         for k, v in (losses[-1] if losses else {}).items():
             if k != "step" and isinstance(v, (int, float)) and np.isfinite(v):
