@@ -227,3 +227,18 @@ def test_meshes_generated_from_a_real_inr_runs_latents_sit_in_their_boxes(tmp_pa
         box = np.asarray(track["box"])
         np.testing.assert_allclose((world.min(0) + world.max(0))[:2] / 2, box[:2], atol=0.5)
         assert abs(np.ptp(world[:, :2], axis=0).max() - box[3]) < 0.25 * box[3]  # about the box's length
+
+
+def test_report_links_the_recording(tmp_path, capsys):
+    from rerun.chunk import RrdReader
+
+    from blinr.blender.testing import write_demo_run
+
+    run = write_demo_run(tmp_path / "run", frames=2, image_dir=tmp_path / "img")
+    assert main(["report", str(run), "--out", str(tmp_path / "rep"), "--rerun"]) == 0
+    index = (tmp_path / "rep" / "index.html").read_text()
+    assert '<a href="run.rrd">' in index
+    assert "/world/tracks" in {c.entity_path for c in RrdReader(tmp_path / "rep" / "run.rrd").stream()}
+    assert main(["report", str(run), "--out", str(tmp_path / "rep2")]) == 0
+    assert "run.rrd" not in (tmp_path / "rep2" / "index.html").read_text()
+    assert not (tmp_path / "rep2" / "run.rrd").exists()

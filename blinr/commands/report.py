@@ -14,6 +14,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="nuScenes dataroot, if not where the run found it (ground truth, metrics)")
     p.add_argument("--camera-width", type=int, default=400, help="pixels per camera in the frame mosaics")
     p.add_argument("--overwrite", action="store_true", help="replace an existing report in --out")
+    p.add_argument("--rerun", action="store_true",
+                   help="also write the run's rerun recording into the report (run.rrd, linked from index.html; extra viewer)")
     p.set_defaults(func=run)
 
 
@@ -21,6 +23,6 @@ def run(args: argparse.Namespace) -> int:
     from blinr.report import build_report
 
     rep = build_report(args.run, args.out, dataroot=args.dataroot, overwrite=args.overwrite, progress=True,
-                       mosaic_width=args.camera_width)
+                       mosaic_width=args.camera_width, rerun=args.rerun)
     print(f"report of {rep.frames} frames, {rep.bytes / 1e6:.1f} MB, built in {rep.seconds:.1f} s -> {rep.path / 'index.html'}")
     return 0

@@ -99,9 +99,10 @@ def _track_reason(t: Mapping[str, Any], fitted: bool) -> str:
 
 
 def build_report(run_path: str | os.PathLike, out: str | os.PathLike, *, dataroot: str | os.PathLike | None = None,
-                 overwrite: bool = False, progress: bool = False, mosaic_width: int = 400) -> Report:
+                 overwrite: bool = False, progress: bool = False, mosaic_width: int = 400, rerun: bool = False) -> Report:
     """Build the report of the run folder ``run_path`` into ``out``. ``dataroot``: the nuScenes dataroot, when
-    the run's own is not where it was (ground truth and metrics); ``mosaic_width``: pixels per camera."""
+    the run's own is not where it was (ground truth and metrics); ``mosaic_width``: pixels per camera;
+    ``rerun``: also write the run's rerun recording (``blinr.export.rerun``) as ``run.rrd`` and link it."""
     t0 = time.perf_counter()
     run_path, out = Path(run_path), Path(out)
     run = RunFolder.open(run_path)
@@ -117,9 +118,14 @@ def build_report(run_path: str | os.PathLike, out: str | os.PathLike, *, dataroo
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp"))
     try:
         _write_pages(tmp, run_path, records, tl, inputs, tracker_cfg, progress, mosaic_width)
+        if rerun:
+            from blinr.export.rerun import export_rerun
+
+            export_rerun(run_path, tmp / "run.rrd", dataroot=dataroot)
         atomic_write_text(tmp / "index.html", pages.index_html(run.meta, tl, inputs.metrics, inputs.timings, inputs.gt_reason,
                                                                {f: f"assets/thumb_{f:06d}.jpg" for f in tl.frames},
-                                                               report_s=time.perf_counter() - t0))
+                                                               report_s=time.perf_counter() - t0,
+                                                               recording="run.rrd" if rerun else None))
         size = sum(p.stat().st_size for p in tmp.rglob("*") if p.is_file())
         seconds = time.perf_counter() - t0
         built = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")

@@ -101,8 +101,8 @@ def _mark(e: Event, x: float, y: float, prefix: str) -> str:
 
 
 def index_html(meta: Mapping[str, Any], tl: Timeline, metrics: Mapping[str, Any] | None, timings: Mapping[str, float],
-               gt_note: str, thumbs: Mapping[int, str], report_s: float | None = None) -> str:
-    """The report's front page."""
+               gt_note: str, thumbs: Mapping[int, str], report_s: float | None = None, recording: str | None = None) -> str:
+    """The report's front page; ``recording``: the file name of the run's rerun recording in the report folder."""
     summary = [("command", " ".join(meta.get("command_line") or [meta.get("command", "")])),
                ("method / preset", f"{meta.get('method')} / {meta.get('preset')}"),
                ("dataset / sequence", f"{meta.get('dataset')} / {meta.get('sequence')}"),
@@ -123,6 +123,9 @@ def index_html(meta: Mapping[str, Any], tl: Timeline, metrics: Mapping[str, Any]
         body.append("<h2>Time per stage</h2>" + _table(rows, ("stage", "total over the computed frames")))
     if report_s is not None:
         body.append(f"<p>This report took {report_s:.1f} s to build.</p>")
+    if recording:
+        body.append(f'<p>The run in the rerun viewer: <a href="{escape(recording)}">{escape(recording)}</a> '
+                    f"(open with <code>rerun {escape(recording)}</code>, rerun-sdk 0.46; docs/viewer.md).</p>")
     legend = ", ".join(f'<span style="color:{c}">{k.replace("_", " ")}</span>' for k, (_, c) in EVENT_MARK.items())
     body += [f"<h2>Track timeline</h2><p>Rows: track ids; bars: reported (faint: alive, not reported); marks: {legend}. "
              + ("" if tl.gt_of else f"No GT events ({escape(gt_note)}). ") + "Every bar and mark links to its frame.</p>",
