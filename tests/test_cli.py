@@ -75,8 +75,6 @@ def test_every_option_says_what_it_is_and_its_default():
 
     missing, no_default = [], []
     for path, parser in _parsers(build_parser()):
-        if path == ("eval", "kitti"):  # being rebuilt on TrackEval in parallel; covered once it lands
-            continue
         text = " ".join(parser.format_help().split())
         for a in parser._actions:
             if a.dest == "help" or isinstance(a, (argparse._VersionAction, argparse._SubParsersAction)):
