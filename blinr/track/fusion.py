@@ -28,7 +28,7 @@ import numpy as np
 from blinr.scene import Camera
 from blinr.track.kalman import BoxKalman
 from blinr.track.motion import MotionConfig, MotionMode
-from blinr.track.noise import NOISE_MODELS, NoiseModel, ObservationNoise, detection_noise, fuse_fit
+from blinr.track.noise import NOISE_MODELS, NoiseModel, ObservationNoise, camera_centre, detection_noise, fuse_fit
 from blinr.track.types import Observation
 
 DEFAULT_DT = 0.5  # s between frames when the tracker is given no timestamps (nuScenes keyframes)
@@ -44,7 +44,7 @@ class FusionConfig:
     detector: NoiseModel = field(default_factory=NoiseModel)
     fit_across_px: float | None = 12.0
     motion: MotionConfig = field(default_factory=MotionConfig)
-    init_speed: float = 20.0
+    init_speed: float = 10.0
     max_views: int = 30  # observations of a parked car in its joint estimate (the latest)
 
     def with_(self, **kw: Any) -> FusionConfig:
@@ -152,6 +152,20 @@ class TrackFusion:
         if self.motion.mode == "parked" and len(self.views) >= 2:
             centre, self.bias, cov = parked_estimate(list(self.views))
             kf.set_centre(centre, cov)
+
+    def expected_box(self, kf: BoxKalman, camera: str | None, cameras: Sequence[Camera] | None) -> np.ndarray:
+        """The predicted box where its next detection is expected: for a parked car with an estimated range bias b,
+        the centre moved by b x its ray from ``camera`` (its last camera, by name); otherwise the filter's box. The
+        detector misjudges the car the same way again, so association compares like with like."""
+        box = kf.box
+        if self.motion.mode != "parked" or not self.bias or not cameras:
+            return box
+        cam = next((c for c in cameras if c.name == camera), None)
+        if cam is None:
+            return box
+        box = box.copy()
+        box[:3] = box[:3] + self.bias * (box[:3] - camera_centre(cam))
+        return box
 
     def record(self, kf: BoxKalman) -> dict[str, Any]:
         """What the run folder keeps per track and frame: mode, window speed, the fused centre's standard deviations

@@ -199,7 +199,7 @@ class InrTracker:
             self.time = (self.time or 0.0) + self.dt
         obs, skipped = self._observations_to_track(observations, cameras)
         self._predict()
-        aff, matches = self._associate(obs)
+        aff, matches = self._associate(obs, cameras)
         self._update_matched(obs, aff, matches, cameras)
         matched_obs = {c for _, c in matches}
         self._age_unmatched({r for r, _ in matches})
@@ -236,10 +236,13 @@ class InrTracker:
             t.last_box = None
             t.age += 1
 
-    def _associate(self, obs: Sequence[Observation]) -> tuple[Affinity, list[tuple[int, int]]]:
-        """Affinity of every (track, observation) pair (latents centred on their running mean) and the matches."""
+    def _associate(self, obs: Sequence[Observation], cameras: Sequence[Camera] | None
+                   ) -> tuple[Affinity, list[tuple[int, int]]]:
+        """Affinity of every (track, observation) pair (latents centred on their running mean) and the matches. A
+        fused track is compared where its detection is expected: a parked car's estimated range bias applied."""
         cfg = self.config
-        pred = np.array([t.kf.box for t in self.tracks]).reshape(-1, 7)
+        pred = np.array([t.kf.box if t.fusion is None else t.fusion.expected_box(t.kf, t.camera, cameras)
+                         for t in self.tracks]).reshape(-1, 7)
         ob = np.array([o.box for o in obs]).reshape(-1, 7)
         track_emb = [t.embedding for t in self.tracks]
         obs_emb = [o.embedding for o in obs]
