@@ -94,7 +94,7 @@ def parked_estimate(views: Sequence[tuple[float, np.ndarray, ObservationNoise]])
     g = np.zeros(4)
     prior = 0.0
     for _, z, n in views:
-        w = np.linalg.inv(n.cov)
+        w = n.information
         col = np.zeros(3) if n.origin is None or n.bias_rel <= 0 else np.asarray(z[:3], dtype=float) - n.origin
         j = np.hstack([np.eye(3), col[:, None]])
         a += j.T @ w @ j

@@ -87,6 +87,13 @@ class ObservationNoise:
     bias_rel: float = 0.0
 
     @property
+    def information(self) -> np.ndarray:
+        """cov^-1 (m^-2), computed once: a parked car's joint estimate weighs every view by it at each update."""
+        if getattr(self, "_information", None) is None:
+            self._information = np.linalg.inv(self.cov)
+        return self._information
+
+    @property
     def total(self) -> np.ndarray:
         """The covariance of the centre's whole error (this frame's and the car's persistent one), m^2: what a
         filter that cannot tell the two apart weighs the observation by."""
