@@ -185,3 +185,26 @@ def test_explain_says_how_the_box_was_estimated():
     assert len(sig) == 3 and sig[0] >= sig[1] >= sig[2] > 0
     switched = [i for i in records if dict(explain_track(records, i, tracks[0].track_id)).get("motion switched")]
     assert switched == [next(i for i, t in enumerate(tracks) if t.motion["mode"] == "parked")]
+
+
+def test_reported_box_errors_set_the_track_beside_its_own_detection():
+    from blinr.datasets.types import Annotation, Detection, Frame, Sequence
+    from blinr.metrics.boxes import reported_box_errors, summarise_box_errors
+    from blinr.track.types import TrackOutput
+
+    frames, dets, reported = [], [], []
+    for i in range(4):
+        parked = np.array([10.0, 2.0, 0.8, 4.5, 1.9, 1.6, 0.0])
+        moving = np.array([20.0 + 5.0 * i, -2.0, 0.8, 4.5, 1.9, 1.6, 0.0])  # 10 m/s at 0.5 s a frame
+        frames.append(Frame(index=i, timestamp=0.5 * i, token=str(i),
+                            annotations=[Annotation(parked, "car", "p"), Annotation(moving, "car", "m")]))
+        dets.append([Detection(parked + [1.0, 0, 0, 0.45, 0, 0, 0], 0.9, "car"),
+                     Detection(moving + [0, 0.5, 0, 0, 0, 0, 0], 0.9, "car")])
+        reported.append([TrackOutput(1, parked + [0.25, 0, 0, 0, 0, 0, 0], 0.9, "car", "tracked", 1, 1, 0, True, 0, None),
+                         TrackOutput(2, moving, 0.9, "car", "tracked", 1, 1, 0, True, 1, None),
+                         TrackOutput(3, moving, 0.9, "car", "lost", 1, 1, 1, True, None, None)])  # not matched: no row
+    rows = reported_box_errors(Sequence("s", frames), dets, reported)
+    assert len(rows) == 8 and sum(r["moving"] for r in rows) == 4
+    s = summarise_box_errors(rows)
+    assert s["parked_ratio"] == 0.25 and s["moving_ratio"] == 0.0 and s["parked_size_ratio"] == 0.0
+    assert abs(s["parked_size_detection"] - 0.1 / 3) < 1e-4

@@ -62,3 +62,47 @@ def test_misses_grow_with_range_and_false_positives(scene):
     assert n_clean > n_default > n_short
     n_fp = sum(map(len, simulate_detections(scene, 0, SimulatorConfig(fp_rate=2.0))))
     assert n_fp > n_default + 41 * 6
+
+
+def _relative_range_errors(scene, cfg, seed=0):
+    """Per car (instance id): the detections' relative range errors along the camera ray and log size errors."""
+    per_car: dict[str, list[tuple[float, float]]] = {}
+    for frame, dets in zip(scene.frames, simulate_detections(scene, seed, cfg), strict=True):
+        gts = [a for a in frame.annotations if a.label == "car"]
+        if not gts:
+            continue
+        g = np.array([a.box for a in gts])
+        for d in dets:
+            d_xy = np.linalg.norm(g[:, :2] - d.box[:2], axis=1)
+            j = int(np.argmin(d_xy))
+            if d_xy[j] > 6.0:
+                continue  # a false positive
+            cam = next(c for c in frame.cameras if c.name == d.camera)
+            o = cam.T_cam_to_world[:3, 3]
+            r_true, r_det = np.linalg.norm(g[j, :3] - o), np.linalg.norm(d.box[:3] - o)
+            per_car.setdefault(gts[j].instance_id, []).append((r_det / r_true - 1.0, float(np.log(d.box[3] / g[j, 3]))))
+    return {k: np.array(v) for k, v in per_car.items() if len(v) >= 5}
+
+
+def test_persistent_errors_are_drawn_once_per_car_and_iid_streams_are_unchanged(scene):
+    from blinr.detections.simulate import persistent_errors, simulator_config
+
+    assert simulator_config("iid") == SimulatorConfig()
+    cfg = simulator_config("persistent")
+    assert cfg == persistent_errors() and cfg.sigma_size_bias == 0.08 and cfg.sigma_depth_bias == 0.08
+    with pytest.raises(ValueError, match="unknown detection error mode"):
+        simulator_config("gaussian")
+    # iid detections are what they were before the mode existed (the per-car size biases have their own stream)
+    assert _key(simulate_detections(scene, 4, SimulatorConfig(sigma_size_bias=0.0))) == _key(simulate_detections(scene, 4))
+    ratios = {}
+    for mode in ("persistent", "iid"):
+        cars = _relative_range_errors(scene, simulator_config(mode))
+        assert len(cars) >= 40
+        for k, what in ((0, "range"), (1, "size")):
+            within = float(np.median([np.std(v[:, k]) for v in cars.values()]))  # one car's jitter over its frames
+            between = float(np.std([np.mean(v[:, k]) for v in cars.values()]))  # spread of the cars' mean errors
+            ratios[mode, what] = between / within
+    # persistent: each car keeps its range and size error (measured 2.0 x and 2.6 x its own jitter); iid: mostly
+    # jitter (0.58 x and 0.29 x)
+    assert ratios["persistent", "range"] > 1.6 and ratios["persistent", "size"] > 2.0, ratios
+    assert ratios["iid", "range"] < 0.8 and ratios["iid", "size"] < 0.5, ratios
