@@ -158,6 +158,8 @@ def test_fusion_config_from_tracker_set_dicts_and_refusals():
     assert cfg.fusion.detector == NOISE_MODELS["lidar"] and cfg.fusion.motion.window == 8
     assert cfg.fusion.fit_across_px is None
     assert preset("paper", fusion=None).fusion is None
+    with pytest.raises(ValueError, match="fusion.motion has no field windw; fields: .*window"):
+        preset("paper").with_(fusion={"motion": {"windw": 8}})
     with pytest.raises(ValueError, match="unknown detector noise model"):
         FusionConfig().with_(detector="radar")
     with pytest.raises(ValueError, match="min_obs"):

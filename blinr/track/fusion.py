@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
@@ -49,7 +49,12 @@ class FusionConfig:
 
     def with_(self, **kw: Any) -> FusionConfig:
         """A copy with fields replaced; ``detector`` takes a noise-model name (``camera``, ``lidar``) or a dict of
-        fields, ``motion`` a dict of fields."""
+        fields, ``motion`` a dict of fields. An unknown field is refused, naming the known ones."""
+        _check_fields("fusion", kw, FusionConfig)
+        if isinstance(kw.get("detector"), dict):
+            _check_fields("fusion.detector", kw["detector"], NoiseModel)
+        if isinstance(kw.get("motion"), dict):
+            _check_fields("fusion.motion", kw["motion"], MotionConfig)
         if isinstance(kw.get("detector"), str):
             if kw["detector"] not in NOISE_MODELS:
                 raise ValueError(f"unknown detector noise model {kw['detector']!r}; choose from {', '.join(NOISE_MODELS)}")
@@ -59,6 +64,13 @@ class FusionConfig:
         if isinstance(kw.get("motion"), dict):
             kw["motion"] = replace(self.motion, **kw["motion"])
         return replace(self, **kw)
+
+
+def _check_fields(where: str, given: dict[str, Any], cls: type) -> None:
+    known = {f.name for f in fields(cls)}
+    bad = sorted(set(given) - known)
+    if bad:
+        raise ValueError(f"tracker setting {where} has no field {', '.join(bad)}; fields: {', '.join(sorted(known))}")
 
 
 def _camera(o: Observation, cameras: Sequence[Camera] | None) -> Camera | None:
