@@ -26,20 +26,27 @@ def test_seeded(scene):
     assert all(d.camera in {cam.name for cam in scene.frames[0].cameras} for f in a for d in f)
 
 
-def _matched(scene, cfg, seed=0):
-    """(range, centre error along the ray, heading error, score) of detections matched to their GT."""
-    out = []
+def _pairs(scene, cfg, seed=0):
+    """(detection, its nearest GT car annotation, their bird's-eye distance, the detection's camera) per detection."""
     for frame, dets in zip(scene.frames, simulate_detections(scene, seed, cfg), strict=True):
         gts = [a for a in frame.annotations if a.label == "car"]
         if not gts:
             continue
         g = np.array([a.box for a in gts])
         for d in dets:
-            j = int(np.argmin(np.linalg.norm(g[:, :2] - d.box[:2], axis=1)))
-            cam = next(c for c in frame.cameras if c.name == d.camera)
-            pc = cam.T_world_to_cam[:3, :3] @ g[j, :3] + cam.T_world_to_cam[:3, 3]
-            err = np.linalg.norm(d.box[:3] - g[j, :3])
-            out.append((pc[2], err, abs(wrap_angle(d.box[6] - g[j, 6])), d.score, d.box[3] / g[j, 3]))
+            dist = np.linalg.norm(g[:, :2] - d.box[:2], axis=1)
+            j = int(np.argmin(dist))
+            yield d, gts[j], float(dist[j]), next(c for c in frame.cameras if c.name == d.camera)
+
+
+def _matched(scene, cfg, seed=0):
+    """(range, centre error along the ray, heading error, score) of detections matched to their GT."""
+    out = []
+    for d, a, _, cam in _pairs(scene, cfg, seed):
+        g = np.asarray(a.box, dtype=float)
+        pc = cam.T_world_to_cam[:3, :3] @ g[:3] + cam.T_world_to_cam[:3, 3]
+        err = np.linalg.norm(d.box[:3] - g[:3])
+        out.append((pc[2], err, abs(wrap_angle(d.box[6] - g[6])), d.score, d.box[3] / g[3]))
     return np.array(out)
 
 
@@ -67,20 +74,12 @@ def test_misses_grow_with_range_and_false_positives(scene):
 def _relative_range_errors(scene, cfg, seed=0):
     """Per car (instance id): the detections' relative range errors along the camera ray and log size errors."""
     per_car: dict[str, list[tuple[float, float]]] = {}
-    for frame, dets in zip(scene.frames, simulate_detections(scene, seed, cfg), strict=True):
-        gts = [a for a in frame.annotations if a.label == "car"]
-        if not gts:
-            continue
-        g = np.array([a.box for a in gts])
-        for d in dets:
-            d_xy = np.linalg.norm(g[:, :2] - d.box[:2], axis=1)
-            j = int(np.argmin(d_xy))
-            if d_xy[j] > 6.0:
-                continue  # a false positive
-            cam = next(c for c in frame.cameras if c.name == d.camera)
-            o = cam.T_cam_to_world[:3, 3]
-            r_true, r_det = np.linalg.norm(g[j, :3] - o), np.linalg.norm(d.box[:3] - o)
-            per_car.setdefault(gts[j].instance_id, []).append((r_det / r_true - 1.0, float(np.log(d.box[3] / g[j, 3]))))
+    for d, a, dist, cam in _pairs(scene, cfg, seed):
+        if dist > 6.0:
+            continue  # a false positive
+        g, o = np.asarray(a.box, dtype=float), cam.T_cam_to_world[:3, 3]
+        r_true, r_det = np.linalg.norm(g[:3] - o), np.linalg.norm(d.box[:3] - o)
+        per_car.setdefault(a.instance_id, []).append((r_det / r_true - 1.0, float(np.log(d.box[3] / g[3]))))
     return {k: np.array(v) for k, v in per_car.items() if len(v) >= 5}
 
 
