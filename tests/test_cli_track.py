@@ -1,5 +1,6 @@
 """The whole CLI path: detections -> blinr track -> blinr eval (in-process)."""
 
+import dataclasses
 import json
 import sys
 
@@ -46,6 +47,11 @@ def test_gt_as_detections_scores_one(nuscenes_scene_dir, gt_file, tmp_path, caps
     m = _eval(nuscenes_scene_dir, out / "tracking_results.json", capsys)
     assert set(m) == {"amota", "amotp", "mota", "recall", "ids", "fp", "fn", "samples_scored", "samples_in_scenes"}
     assert m["amota"] >= 0.99 and m["ids"] == 0 and m["samples_scored"] == m["samples_in_scenes"] == 41
+    # ground truth is precise: the file says so (meta.blinr_gt), and the fusion weighs it with the lidar noise model
+    from blinr.track.noise import NOISE_MODELS
+
+    fusion = json.loads((out / "run.json").read_text())["config"]["tracker_config"]["fusion"]
+    assert fusion["detector"] == dataclasses.asdict(NOISE_MODELS["lidar"])
     # AB3DMOT reports each ended track's prediction for one more frame (max_age 2): a few FPs
     out = tmp_path / "ab"
     assert _track(nuscenes_scene_dir, gt_file, out, "--method", "ab3dmot") == 0

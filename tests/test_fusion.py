@@ -210,3 +210,21 @@ def test_reported_box_errors_set_the_track_beside_its_own_detection():
     s = summarise_box_errors(rows)
     assert s["parked_ratio"] == 0.25 and s["moving_ratio"] == 0.0 and s["parked_size_ratio"] == 0.0
     assert abs(s["parked_size_detection"] - 0.1 / 3) < 1e-4
+
+
+def test_pairs_further_apart_than_their_uncertainties_allow_are_not_matched():
+    sc = make_scenario(seed=0, frames=8)
+    cam = sc.camera(0)
+    box = sc.cars[0].box(0.0)
+    far = box.copy()
+    far[1] += 4.0  # 4 m to the side: the lidar preset's rules alone accept it (GIoU -0.35 >= -0.4)
+    results = {}
+    for label, fusion in (("gated", {}), ("old", None)):
+        tracker = InrTracker(preset("lidar", fusion=fusion) if fusion is None else preset("lidar"))
+        for i in range(6):  # a parked car, seen 6 times (parked, its estimate certain)
+            tracker.step([Observation(box=box, score=0.9, camera=cam.name)], [cam], timestamp=0.5 * i)
+        res = tracker.step([Observation(box=far, score=0.9, camera=cam.name)], [cam], timestamp=3.0)
+        results[label] = {t.track_id for t in res.tracks if t.state in ("tracked", "new")}
+    assert results["old"] == {1}  # the old filter takes it as the same car
+    assert results["gated"] == {2}  # LiDAR-precise track and box: 4 m is ~7 sigma, a new car
+    assert preset("paper").fusion.gate_nis == 30.0

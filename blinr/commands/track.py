@@ -270,7 +270,8 @@ def _check_settings(args, preset: str) -> dict:
     return overrides
 
 
-def _config(args, **extra) -> dict:
+def _config(args, tracker_overrides: dict | None = None, **extra) -> dict:
+    """The run folder's config; ``tracker_overrides``: the tracker settings in effect (default: ``--tracker-set``)."""
     cfg = {
         "method": args.method,
         "preset": args.preset,
@@ -284,8 +285,26 @@ def _config(args, **extra) -> dict:
     cfg.update(extra)
     from blinr.track.pipeline import tracker_config_record
 
-    cfg["tracker_config"] = tracker_config_record(args.method, cfg["preset"], parse_settings(args.tracker_set))
+    overrides = parse_settings(args.tracker_set) if tracker_overrides is None else tracker_overrides
+    cfg["tracker_config"] = tracker_config_record(args.method, cfg["preset"], overrides)
     return cfg
+
+
+def _noise_from_meta(args, overrides: dict, meta: dict, preset: str) -> dict:
+    """The INR tracker's detector noise model from what the detections file says it holds: LiDAR boxes
+    (``meta.use_lidar``) or ground truth (``meta.blinr_gt``) are precise, so a preset made for camera detections
+    weighs them with the ``lidar`` model (docs/tracking.md, "Fusion"). ``--tracker-set fusion=...`` decides instead."""
+    from blinr.track.noise import NOISE_MODELS
+    from blinr.track.pipeline import make_tracker
+
+    if args.method != "inr" or "fusion" in overrides or not (meta.get("use_lidar") is True or meta.get("blinr_gt")):
+        return overrides
+    fusion = make_tracker("inr", preset, overrides).config.fusion
+    if fusion is None or fusion.detector == NOISE_MODELS["lidar"]:
+        return overrides
+    log.info("%s holds %s: its boxes are weighed with the lidar noise model (--tracker-set fusion=... to choose)",
+             args.detections, "ground truth" if meta.get("blinr_gt") else "LiDAR detections")
+    return {**overrides, "fusion": {"detector": "lidar"}}
 
 
 def _done(seq, run, path) -> None:
@@ -326,12 +345,14 @@ def _nuscenes_run(args) -> None:
             args.detections,
             preset,
         )
+    overrides = _noise_from_meta(args, overrides, meta, preset)
     fit_fn = _fit_fn(args)  # fails early if the fitter is missing
     rf = RunFolder.create(
         args.out,
         command="track nuscenes",
         config=_config(
             args,
+            tracker_overrides=overrides,
             preset=preset,
             dataroot=str(args.dataroot.resolve()),
             version=args.version,

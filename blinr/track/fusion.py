@@ -39,13 +39,16 @@ class FusionConfig:
     """``detector``: the detections' :class:`NoiseModel`; ``fit_across_px``: the per-frame fit's error across the
     viewing ray, pixels (None: fits are not counted, only their detections); ``motion``: mode decision and process
     noise; ``init_speed``: standard deviation (m/s) of a new track's unknown velocity; ``max_views``: the most
-    observations a parked car's joint estimate (:func:`parked_estimate`) holds."""
+    observations a parked car's joint estimate (:func:`parked_estimate`) holds; ``gate_nis``: a track and an
+    observation whose bird's-eye centres differ by a squared Mahalanobis distance above it (2 dof; 30 is ~5.5 sigma)
+    are not matched (None: no such gate)."""
 
     detector: NoiseModel = field(default_factory=NoiseModel)
     fit_across_px: float | None = 12.0
     motion: MotionConfig = field(default_factory=MotionConfig)
     init_speed: float = 10.0
     max_views: int = 30  # observations of a parked car in its joint estimate (the latest)
+    gate_nis: float | None = 30.0  # pairs whose centres differ beyond their uncertainties (2-dof NIS) are not matched
 
     def with_(self, **kw: Any) -> FusionConfig:
         """A copy with fields replaced; ``detector`` takes a noise-model name (``camera``, ``lidar``) or a dict of
@@ -129,6 +132,7 @@ class TrackFusion:
         self.views: deque[tuple[float, np.ndarray, ObservationNoise]] = deque(maxlen=cfg.max_views)  # since parked
         self.recent: deque[tuple[float, np.ndarray, ObservationNoise]] = deque(maxlen=cfg.motion.window)
         self.bias: float | None = None  # the parked estimate's range bias
+        self.spread = np.zeros((2, 2))  # bird's-eye scatter (m^2) of a parked car's latest views about its estimate
         lay = kf.layout
         r = lay.obs_cov(noise.total, noise.var_yaw, noise.var_size, np.asarray(box, dtype=float))
         kf.kf.P[: lay.dim_z, : lay.dim_z] = r  # the first observation's own uncertainty
@@ -155,7 +159,8 @@ class TrackFusion:
             self.views.extend(self.recent)  # the decision window's views were of the parked car
         elif switched == "moving":  # it has left the parked position: start from this view and the window's velocity
             kf.set_centre(box[:3], noise.total)
-            kf.set_velocity(self.motion.velocity * dt, (self.cfg.motion.move_speed * dt) ** 2)
+            v = np.zeros(3) if self.motion.velocity is None else self.motion.velocity
+            kf.set_velocity(v * dt, (self.cfg.motion.move_speed * dt) ** 2)
             self.views.clear()
             self.bias = None
         elif self.motion.mode == "parked":
@@ -164,6 +169,10 @@ class TrackFusion:
         if self.motion.mode == "parked" and len(self.views) >= 2:
             centre, self.bias, cov = parked_estimate(list(self.views))
             kf.set_centre(centre, cov)
+            resid = np.array([z[:2] - self.expected_centre(centre, v[2])[:2] for v in list(self.views)[-3:] for z in [v[1]]])
+            self.spread = resid.T @ resid / len(resid)
+        else:
+            self.spread = np.zeros((2, 2))
 
     def expected_box(self, kf: BoxKalman, camera: str | None, cameras: Sequence[Camera] | None) -> np.ndarray:
         """The predicted box where its next detection is expected: for a parked car with an estimated range bias b,
@@ -178,6 +187,12 @@ class TrackFusion:
         box = box.copy()
         box[:3] = box[:3] + self.bias * (box[:3] - camera_centre(cam))
         return box
+
+    def expected_centre(self, centre: np.ndarray, noise: ObservationNoise) -> np.ndarray:
+        """Where a view with ``noise`` (its camera centre) sees a parked car at ``centre``: the range bias applied."""
+        if not self.bias or noise.origin is None:
+            return centre
+        return centre + self.bias * (centre - noise.origin)
 
     def record(self, kf: BoxKalman) -> dict[str, Any]:
         """What the run folder keeps per track and frame: mode, window speed, the fused centre's standard deviations

@@ -198,12 +198,14 @@ class InrTracker:
         else:
             self.time = (self.time or 0.0) + self.dt
         obs, skipped = self._observations_to_track(observations, cameras)
+        fused = [None] * len(obs) if self.config.fusion is None else [
+            observation_noise(o, cameras, self.config.fusion) for o in obs]  # (box, noise) each
         self._predict()
-        aff, matches = self._associate(obs, cameras)
-        self._update_matched(obs, aff, matches, cameras)
+        aff, matches = self._associate(obs, fused, cameras)
+        self._update_matched(obs, fused, aff, matches)
         matched_obs = {c for _, c in matches}
         self._age_unmatched({r for r, _ in matches})
-        self._start_tracks([o for c, o in enumerate(obs) if c not in matched_obs], cameras)
+        self._start_tracks([(o, fused[c]) for c, o in enumerate(obs) if c not in matched_obs])
         if cameras:
             self._remove_unseen(cameras)
         outputs = [self._output(t) for t in self.tracks]
@@ -236,10 +238,11 @@ class InrTracker:
             t.last_box = None
             t.age += 1
 
-    def _associate(self, obs: Sequence[Observation], cameras: Sequence[Camera] | None
+    def _associate(self, obs: Sequence[Observation], fused: Sequence[Any], cameras: Sequence[Camera] | None
                    ) -> tuple[Affinity, list[tuple[int, int]]]:
         """Affinity of every (track, observation) pair (latents centred on their running mean) and the matches. A
-        fused track is compared where its detection is expected: a parked car's estimated range bias applied."""
+        fused track is compared where its detection is expected (a parked car's estimated range bias applied), and
+        pairs further apart than their uncertainties allow are gated out (:meth:`_gate_by_uncertainty`)."""
         cfg = self.config
         pred = np.array([t.kf.box if t.fusion is None else t.fusion.expected_box(t.kf, t.camera, cameras)
                          for t in self.tracks]).reshape(-1, 7)
@@ -250,16 +253,35 @@ class InrTracker:
             self.latent_mean.add(obs_emb)
             track_emb, obs_emb = self.latent_mean.centre(track_emb), self.latent_mean.centre(obs_emb)
         aff: Affinity = affinity(pred, track_emb, ob, obs_emb, cfg.weights)
+        if cfg.fusion is not None and cfg.fusion.gate_nis is not None:
+            self._gate_by_uncertainty(aff, pred, obs, fused)
         return aff, _match(aff.total, aff.valid, cfg.accept)
 
-    def _update_matched(self, obs: Sequence[Observation], aff: Affinity, matches: list[tuple[int, int]],
-                        cameras: Sequence[Camera] | None) -> None:
-        fusion = self.config.fusion
+    def _gate_by_uncertainty(self, aff: Affinity, pred: np.ndarray, obs: Sequence[Observation], fused: Sequence[Any]
+                             ) -> None:
+        """Pairs whose bird's-eye centres differ by more than their uncertainties allow are gated out: squared
+        Mahalanobis distance y^T (P_xy + R_xy + A)^-1 y of the observed centre from the expected one, under the
+        track's centre covariance and the observation's (m^2), above ``fusion.gate_nis`` (2 dof). A = (creep speed x
+        frame gap)^2 I + the scatter of a parked car's latest views about its estimate: a parked car may have started
+        to roll, and one pulling out shows it in its latest views before its estimate follows."""
+        gate = self.config.fusion.gate_nis
+        allow = (self.config.fusion.motion.creep_speed * self.dt) ** 2 * np.eye(2)
+        for r, t in enumerate(self.tracks):
+            if t.fusion is None:
+                continue
+            p = t.kf.kf.P[:2, :2] + allow + t.fusion.spread
+            for c, o in enumerate(obs):
+                y = o.box[:2] - pred[r, :2]
+                if float(y @ np.linalg.solve(p + fused[c][1].total[:2, :2], y)) > gate:
+                    aff.valid[r, c] = False
+                    aff.total[r, c] = 0.0
+
+    def _update_matched(self, obs: Sequence[Observation], fused: Sequence[Any], aff: Affinity,
+                        matches: list[tuple[int, int]]) -> None:
         for r, c in matches:
             t, o = self.tracks[r], obs[c]
-            if fusion is not None and t.fusion is not None:
-                box, noise = observation_noise(o, cameras, fusion)
-                t.fusion.update(t.kf, box, noise, self.time, self.dt)
+            if fused[c] is not None and t.fusion is not None:
+                t.fusion.update(t.kf, *fused[c], self.time, self.dt)
             else:
                 t.kf.update(o.box)
             if self.config.output_box == "observation":
@@ -291,10 +313,10 @@ class InrTracker:
                 if t.lost_count > self.config.n_life:
                     t.state, t.removed_reason = "removed", "lost_too_long"
 
-    def _start_tracks(self, unmatched: Sequence[Observation], cameras: Sequence[Camera] | None) -> None:
+    def _start_tracks(self, unmatched: Sequence[tuple[Observation, Any]]) -> None:
         cfg = self.config
-        for o in unmatched:
-            box, noise = (o.box, None) if cfg.fusion is None else observation_noise(o, cameras, cfg.fusion)
+        for o, fo in unmatched:
+            box, noise = (o.box, None) if fo is None else fo
             kf = BoxKalman(box, cfg.kalman)
             t = Track(
                 track_id=self.next_id,
