@@ -18,6 +18,7 @@ single-scale fit, see :func:`apparent_size_ceiling`) and the settings used.
 
     python benchmarks/fit.py [--quick] [--cameras CAM_FRONT|all] [--frames 0:41:2] [--prior shipped|standin]
         [--preset blinr] [--repeat 1] [--perceptual gradpyr] [--set key=value ...]
+    python benchmarks/fit.py --ab OLD_TREE [--quick] [--threads 1]   # the 8-car step, paired against OLD_TREE's
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(1, str(Path(__file__).resolve().parent))
 
 from blinr.commands.track import parse_settings  # noqa: E402
 from blinr.detections.simulate import SimulatorConfig  # noqa: E402
@@ -213,6 +215,35 @@ def step_time_8obj(seq, dets, cfg: FitConfig, prior, reps: int = 3) -> float | N
     return None
 
 
+def ab_step_8obj(tree: str, seq, dets, cfg: FitConfig, prior, reps: int, rounds: int) -> dict:
+    """:func:`step_time_8obj` paired against ``tree``'s ``blinr/fit/render.py`` and diffrender (the old code):
+    after one warm-up fit each, ``rounds`` fits of ``reps`` + 1 steps each, alternating new / old; medians of the
+    per-fit median steps and of the per-pair ratios new / old."""
+    from abtree import load_from_tree
+
+    import blinr.fit.fitter as fitter
+
+    old_render = load_from_tree(tree, "blinr/fit/render.py", "blinr_fit_render_ab")
+    renders = {"new": fitter.render_views, "old": old_render.render_views}
+    times: dict = {"new": [], "old": []}
+    ratios = []
+    try:
+        for k in renders:  # warm-up (first-call costs of the prior and the allocator), not counted
+            fitter.render_views = renders[k]
+            step_time_8obj(seq, dets, cfg, prior, 1)
+        for i in range(rounds):
+            res = {}
+            for k in (("new", "old") if i % 2 == 0 else ("old", "new")):
+                fitter.render_views = renders[k]
+                res[k] = step_time_8obj(seq, dets, cfg, prior, reps)
+                times[k].append(res[k])
+            ratios.append(res["new"] / res["old"])
+    finally:
+        fitter.render_views = renders["new"]
+    return {"step_ms_8obj": round(statistics.median(times["new"]), 1),
+            "step_ms_8obj_old": round(statistics.median(times["old"]), 1), "step_ratio": round(statistics.median(ratios), 3)}
+
+
 def every_heading(perceptual: str) -> FitConfig:
     """Default settings with the heading refined for every size and view (the synthetic study)."""
     return FitConfig(perceptual=perceptual, min_rotation_px=0.0, rotation_max_view_deg=None, rotation_untruncated=False)
@@ -388,7 +419,14 @@ def main(argv=None) -> int:
     ap.add_argument("--rows", default=None, help="write per-detection rows as JSON here")
     ap.add_argument("--perceptual-study", action="store_true", help="only the synthetic pose-recovery comparison of the metrics")
     ap.add_argument("--scale-scan", action="store_true", help="only the loss landscape in the scale (see scale_scan)")
+    ap.add_argument("--ab", metavar="TREE", default=None,
+                    help="only the 8-car step, paired against the render path (blinr/fit/render.py, diffrender) of TREE")
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     args = ap.parse_args(argv)
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
     logging.basicConfig(level=logging.WARNING)
     if args.perceptual_study:
         table = perceptual_study()
@@ -415,6 +453,11 @@ def main(argv=None) -> int:
         frame_ids = list(range(16, 33, 8)) if args.quick else list(range(len(seq.frames)))
     if args.scale_scan:
         print(json.dumps(scale_scan(seq, dets, matches, frame_ids, cfg, prior)))
+        return 0
+    if args.ab:
+        load = round(os.getloadavg()[0], 2)
+        out = ab_step_8obj(args.ab, seq, dets, cfg, prior, reps=3 if args.quick else 5, rounds=6 if args.quick else 10)
+        print(json.dumps({**out, "load_avg_1m": load, "load_avg_1m_end": round(os.getloadavg()[0], 2), "old_tree": args.ab}))
         return 0
     step_ms = step_time_8obj(seq, dets, cfg, prior, reps=2 if args.quick else 4)
     rows, frame_times = evaluate(seq, dets, matches, frame_ids, cfg, prior)

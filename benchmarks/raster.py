@@ -26,6 +26,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(1, str(Path(__file__).resolve().parent))
 import diffrender as dr  # noqa: E402
 from diffrender.primitives import car_like, yaw_matrix  # noqa: E402
 
@@ -60,10 +61,12 @@ def pose_verts(v: torch.Tensor, yaw: torch.Tensor, trans: torch.Tensor, scale: t
 
 
 def render(vc, faces, face_image, face_object, K, size, colors, topology=None, aa=True):
+    """The fit's pipeline: rasterize, interpolate, Lambert shading, antialias (``aa``; else a hard composite)."""
     # closed, outward-wound cars: back faces are never visible (the fitter culls them too, blinr/fit/render.py)
     rast = dr.rasterize(vc, faces, face_image, face_object, K, size, cull_backfaces=True)
     normals = dr.vertex_normals(vc, faces)
-    attr = dr.interpolate(torch.cat([colors, normals], -1), rast, faces)  # albedo and normals in one pass
+    # albedo and normals in one pass; shaded on the covered pixels only (packed) when antialias composites
+    attr = dr.interpolate(torch.cat([colors, normals], -1), rast, faces, packed=aa)
     col = dr.shade_lambert(attr[..., :3], attr[..., 3:], LIGHT, 0.35)
     bg = torch.tensor(BG)
     if aa:
@@ -170,6 +173,44 @@ def grad_rel_err(shifts: int = 6, h: float = 0.01, ss: int = 4) -> float:
     return float((ga - gf).norm() / gf.norm())
 
 
+def ab_patches(other, batch: int, reps: int) -> dict:
+    """Paired A/B of one fwd+bwd step of ``batch`` patches: this tree's pipeline (new) against ``other``'s (old:
+    this benchmark module of that tree),
+    alternated step by step in one process. Medians of each and of the per-pair ratios new / old, and the largest
+    differences of the image and of the pose gradients between them."""
+    v, f, yaw, trans, K = patch_scene(batch)
+    faces, fimg, fobj = packed(v, f, batch)
+    colors = car_colors(v.shape[0], batch)
+    libs = {"new": sys.modules[__name__], "old": other}
+    topos = {k: m.dr.edge_topology(faces, fimg if batch > 1 else None) for k, m in libs.items()}
+    with torch.no_grad():
+        target = other.render(pose_verts(v, yaw + 0.1, trans + 0.05), faces, fimg, fobj, K, (RES, RES), colors,
+                              topos["old"])[0]
+
+    def step(k):
+        t, y = trans.clone().requires_grad_(True), yaw.clone().requires_grad_(True)
+        t0 = time.perf_counter()
+        img, _ = libs[k].render(pose_verts(v, y, t), faces, fimg, fobj, K, (RES, RES), colors, topos[k])
+        (img - target).square().mean().backward()
+        return (time.perf_counter() - t0) * 1e3, img.detach(), torch.cat([t.grad.flatten(), y.grad.flatten()])
+
+    times: dict = {"new": [], "old": []}
+    ratios, d_img, d_grad = [], 0.0, 0.0
+    for i in range(reps + 2):
+        order = ("new", "old") if i % 2 == 0 else ("old", "new")
+        res = {k: step(k) for k in order}
+        if i >= 2:
+            for k in libs:
+                times[k].append(res[k][0])
+            ratios.append(res["new"][0] / res["old"][0])
+        d_img = max(d_img, float((res["new"][1] - res["old"][1]).abs().max()))
+        gn, go = res["new"][2], res["old"][2]
+        d_grad = max(d_grad, float(((gn - go).abs() / go.abs().clamp_min(1e-3)).max()))
+    return {f"b{batch}_ms": round(statistics.median(times["new"]), 2),
+            f"b{batch}_old_ms": round(statistics.median(times["old"]), 2), f"b{batch}_ratio": round(statistics.median(ratios), 3),
+            f"b{batch}_max_img_diff": d_img, f"b{batch}_max_grad_rel_diff": d_grad}
+
+
 MITSUBA_PROBE = "import drjit, mitsuba as mi; mi.set_variant('llvm_ad_rgb'); mi.load_dict({'type': 'scene'})"
 
 
@@ -257,9 +298,13 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--quick", action="store_true", help="fewer repetitions (< 1 min)")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     ap.add_argument("--no-mitsuba", action="store_true")
+    ap.add_argument("--ab", metavar="TREE", default=None,
+                    help="only b1 and b8, paired against the diffrender of another checkout TREE (the old code)")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.ab:
+        return ab_main(args)
     reps = 5 if args.quick else 20
     out: dict = {"faces": int(car_like()[1].shape[0]), "res": RES, "threads": torch.get_num_threads(),
                  "load_avg_1m": round(os.getloadavg()[0], 2)}
@@ -285,6 +330,22 @@ def main(argv: list[str] | None = None) -> dict:
     for k, val in out.items():
         print(f"{k:>20}: {val}", file=sys.stderr)
     sys.stdout.flush()
+    print("\n" + json.dumps(out), flush=True)
+    return out
+
+
+def ab_main(args) -> dict:
+    """``--ab``: b1 and b8 of this tree and of ``args.ab`` alternated in one process (see :func:`ab_patches`)."""
+    from abtree import load_from_tree
+
+    other = load_from_tree(args.ab, "benchmarks/raster.py", "raster_bench_ab")
+    reps = 10 if args.quick else 40
+    out: dict = {"threads": torch.get_num_threads(), "load_avg_1m": round(os.getloadavg()[0], 2), "old_tree": args.ab}
+    for b in (1, 8):
+        out.update(ab_patches(other, b, reps if b == 1 else max(5, reps // 2)))
+    out["load_avg_1m_end"] = round(os.getloadavg()[0], 2)
+    for k, val in out.items():
+        print(f"{k:>20}: {val}", file=sys.stderr)
     print("\n" + json.dumps(out), flush=True)
     return out
 

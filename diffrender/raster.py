@@ -267,7 +267,7 @@ class _FaceRows:
     table (F', 20): see :func:`_row_table`; rows (F',) long: the pixel rows each face spans (0: skipped);
     rowbase (F',) long: the flat pixel index of (x = 0, first row); E (F', 3, 3): the sign-normalised edge
     functions of the pixel (u, v, 1), flat_edge (F', 3): which of them are horizontal, has_flat: any is;
-    gid (F',): the global face id of each scanned face (None: all faces, in order).
+    gid (F',): the global face id of each scanned face (None: all faces, in order; _face_rows always sets it).
     """
 
     table: torch.Tensor
@@ -299,7 +299,15 @@ def _face_rows(tri: torch.Tensor, C: torch.Tensor, nv0: torch.Tensor, sgn: torch
     size2 = (tri[:, 1:] - tri[:, :1]).square().sum((1, 2))
     ok = any_front & (C[:, 2].square().sum(-1) > 1e-14 * size2.square()) & (sgn != 0)
     y0 = torch.ceil(lo[:, 1]).clamp(0, h)
-    rows = torch.where(ok, (torch.floor(hi[:, 1]).clamp(-1, h - 1) - y0 + 1).clamp_min(0), 0).long()
+    rows = (torch.floor(hi[:, 1]).clamp(-1, h - 1) - y0 + 1).clamp_min(0)
+    # only the faces whose box holds a pixel centre get row constants: the rest (most faces of a finely meshed car
+    # at patch resolution) cover no pixel; the x test is the spans' own (a 1e-4 px tolerance), so none is lost
+    xs = lo[:, 0].clamp(-1, w), hi[:, 0].clamp(-1, w)
+    x_any = torch.ceil(xs[0] - 1e-4).clamp_min(0) <= torch.floor(xs[1] + 1e-4).clamp_max(w - 1)
+    keep = torch.nonzero(ok & (rows > 0) & x_any).flatten()
+    gid = keep if gid is None else gid[keep]
+    G, sgn, nv0, fimg, lo, hi, y0 = G[keep], sgn[keep], nv0[keep], fimg[keep], lo[keep], hi[keep], y0[keep]
+    rows = rows[keep].long()
     E, flat_edge = _edge_functions(G, sgn)
     inv_z = G[:, 2] / torch.where(sgn != 0, nv0, torch.ones_like(nv0))[:, None]
     table = _row_table(E, flat_edge, lo[:, :1].clamp(-1, w), hi[:, :1].clamp(-1, w), y0, inv_z)
@@ -433,9 +441,11 @@ def _barycentrics(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torc
     return torch.cat([1 - b12.sum(1, keepdim=True), b12], 1), gather(nv0, slot) / tn[:, 0]
 
 
-def interpolate(attr: torch.Tensor, rast: Raster, faces: torch.Tensor) -> torch.Tensor:
+def interpolate(attr: torch.Tensor, rast: Raster, faces: torch.Tensor, *, packed: bool = False) -> torch.Tensor:
     """Interpolate vertex attributes ``attr`` (V, C) over the covered pixels -> (B, H, W, C), 0 on background.
 
+    ``packed``: only the covered pixels, (M, C) in the order of ``rast.pix`` (what shading on the covered pixels
+    and :func:`antialias` take; about 4 x less work than dense images when a quarter of the pixels is covered).
     Differentiable w.r.t. ``attr`` and (through the barycentrics) the vertices.
     """
     if attr.dim() == 1:
@@ -444,5 +454,7 @@ def interpolate(attr: torch.Tensor, rast: Raster, faces: torch.Tensor) -> torch.
     faces = faces.to(device=attr.device, dtype=torch.long)
     a = gather(attr, gather(faces, rast.pix_face))  # (M, 3, C)
     vals = torch.bmm(rast.pix_bary[:, None, :].to(attr.dtype), a)[:, 0]
+    if packed:
+        return vals
     out = vals.new_zeros((nb * h * w, attr.shape[-1])).index_put_((rast.pix,), vals)
     return out.view(nb, h, w, attr.shape[-1])

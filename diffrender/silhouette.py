@@ -53,27 +53,27 @@ class EdgeTopology:
 def _unique_edges(faces: torch.Tensor, face_image: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Unique undirected edges (E, 2) of long ``faces`` (F, 3) and their first two faces (E,) each (-1: none)."""
     nf = faces.shape[0]
-    e = faces[:, [0, 1, 1, 2, 2, 0]].view(nf * 3, 2)
+    a, b = faces, faces.roll(-1, 1)  # the edges (0, 1), (1, 2), (2, 0) of every face, in that order
     nv = int(faces.max()) + 1 if nf else 1
-    key = torch.minimum(e[:, 0], e[:, 1]) * nv + torch.maximum(e[:, 0], e[:, 1])
+    key = torch.minimum(a, b).mul_(nv).add_(torch.maximum(a, b))
     if face_image is not None and nf:
-        key = key + face_image.long().repeat_interleave(3) * (nv * nv)
-    skey, order = torch.sort(key)
+        key.add_(face_image.long()[:, None] * (nv * nv))
+    skey, order = torch.sort(key.view(-1))
     first = torch.ones_like(skey, dtype=torch.bool)
-    first[1:] = skey[1:] != skey[:-1]
+    torch.ne(skey[1:], skey[:-1], out=first[1:])
     start = torch.nonzero(first).flatten()
-    uniq = skey[start]
+    uniq = skey.index_select(0, start)
     nxt = (start + 1).clamp_max(max(skey.numel() - 1, 0))
-    two = (skey[nxt] == uniq) & (nxt > start)
-    face_a = order[start] // 3
-    face_b = torch.where(two, order[nxt] // 3, -1)
+    two = (skey.index_select(0, nxt) == uniq) & (nxt > start)
+    face_a = order.index_select(0, start) // 3
+    face_b = torch.where(two, order.index_select(0, nxt) // 3, -1)
     return torch.stack([(uniq // nv) % nv, uniq % nv], -1), face_a, face_b
 
 
 def _third_vertex(faces: torch.Tensor, ev: torch.Tensor, fc: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The vertex of face ``fc`` (E,) that is not on edge ``ev`` (E, 2), and 1 where it exists (a degenerate or
     missing face has none: the edge's first vertex, 0)."""
-    fv = faces[fc.clamp_min(0)]
+    fv = faces.index_select(0, fc.clamp_min(0))
     om = (fv != ev[:, :1]) & (fv != ev[:, 1:])
     ok = (om.sum(1) == 1) & (fc >= 0)
     return torch.where(ok, (fv * om).sum(1), ev[:, 0]), ok.long()
@@ -121,6 +121,9 @@ def antialias(color: torch.Tensor, rast: Raster, verts_cam: torch.Tensor, faces:
               chunk: int = 1 << 20) -> torch.Tensor:
     """Blend ``color`` (B, H, W, C) across visible contour edges -> (B, H, W, C).
 
+    ``color`` may also be packed, (M, C) for the covered pixels ``rast.pix`` (``interpolate(..., packed=True)``
+    and shading on it): then ``background`` is required and fills the rest.
+
     ``rast`` from :func:`rasterize` with the same ``verts_cam``/``faces``; ``K`` defaults to ``rast.K``.
     ``background`` (broadcastable to color) replaces ``color`` where ``rast.mask`` is False (None: keep
     ``color`` there, e.g. when it is already composited). ``topology``: the :func:`edge_topology` of ``faces``
@@ -130,6 +133,7 @@ def antialias(color: torch.Tensor, rast: Raster, verts_cam: torch.Tensor, faces:
     (the edge positions).
     """
     base, flat, fresh = _base_image(color, rast, background)
+    shape = base.shape
     faces = faces.to(device=verts_cam.device, dtype=torch.long)
     if faces.shape[0] == 0 or rast.pix.numel() == 0:
         return base
@@ -145,7 +149,7 @@ def antialias(color: torch.Tensor, rast: Raster, verts_cam: torch.Tensor, faces:
         if win is None:
             return base
     dist = _winner_distance(verts_cam, Kb, rast.near, edges.clip, win).to(flat.dtype)[:, None]
-    return _blend(flat, dist, win, fresh, color.shape)
+    return _blend(flat, dist, win, fresh, shape)
 
 
 @dataclass
@@ -207,14 +211,19 @@ def _base_image(color: torch.Tensor, rast: Raster, background) -> tuple[torch.Te
     nb, (h, w) = rast.num_images, rast.size
     c_dim = color.shape[-1]
     fresh = background is not None
-    if fresh and rast.pix.numel():
+    is_packed = color.dim() == 2
+    if is_packed and (not fresh or color.shape[0] != rast.pix.numel()):
+        raise ValueError(f"antialias: a packed color must be (M, C) with M = {rast.pix.numel()} covered pixels and "
+                         f"needs a background, got {tuple(color.shape)}, background {'set' if fresh else 'None'}")
+    shape = torch.Size((nb, h, w, c_dim))
+    if fresh and (rast.pix.numel() or is_packed):
         # composite(color, rast.mask, background) as a fill and one scatter of the covered pixels (same values,
         # cheaper than a broadcasting where and its backward)
         bg = torch.as_tensor(background, dtype=color.dtype, device=color.device)
         flat = torch.empty((nb * h * w, c_dim), dtype=color.dtype, device=color.device)
-        flat.view(color.shape).copy_(bg.expand_as(color))
-        flat.index_put_((rast.pix,), gather(color.reshape(nb * h * w, c_dim), rast.pix))
-        return flat.view(color.shape), flat, fresh
+        flat.view(shape).copy_(bg.expand(shape))
+        flat.index_put_((rast.pix,), color if is_packed else gather(color.reshape(nb * h * w, c_dim), rast.pix))
+        return flat.view(shape), flat, fresh
     base = composite(color, rast.mask, background) if fresh else color
     return base, base.reshape(nb * h * w, c_dim), fresh
 

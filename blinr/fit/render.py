@@ -370,12 +370,13 @@ def _cull(g: _PairGeometry, vs: ViewSet, backfaces: bool, outside: bool) -> _Pai
 
 
 def _shaded_colour(g: _PairGeometry, rast, shading: float, light_dir) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
-    """(albedo x shading, the shading factor or None, coverage) per pixel (B, S, S, .): the vertex colours (and
-    normals) interpolated; with ``shading`` > 0 a two-sided Lambert factor ``1 - shading + shading |n . l|``."""
+    """(albedo x shading, the shading factor or None, coverage) per covered pixel (M, .) (packed, the order of
+    ``rast.pix``): the vertex colours (and normals) interpolated; with ``shading`` > 0 a two-sided Lambert factor
+    ``1 - shading + shading |n . l|``."""
     attr = g.colors
     if shading > 0:
         attr = torch.cat([g.colors, dr.vertex_normals(g.verts_cam, g.faces)], -1)
-    col = dr.interpolate(torch.cat([attr, torch.ones_like(attr[:, :1])], -1), rast, g.faces)  # (B, S, S, C+1)
+    col = dr.interpolate(torch.cat([attr, torch.ones_like(attr[:, :1])], -1), rast, g.faces, packed=True)  # (M, C+1)
     rgb, shade = col[..., :3], None
     if shading > 0:
         light = -torch.as_tensor(light_dir, dtype=col.dtype, device=col.device)
@@ -418,12 +419,14 @@ def render_views(
     g = _cull(_pair_geometry(mesh, R, t, s, vs), vs, cull_backfaces, cull_outside)
     K = vs.K.to(dev, dtype)
     rast = dr.rasterize(g.verts_cam, g.faces, g.face_image, g.face_object, K, size=(Hs, Ws), num_images=B)
-    rgb, shade, cov = _shaded_colour(g, rast, shading, light_dir)
+    rgb, shade, cov = _shaded_colour(g, rast, shading, light_dir)  # on the covered pixels only (packed)
     bg = background.permute(0, 2, 3, 1)
-    img = torch.cat([rgb + (1.0 - cov) * bg, cov], -1)  # background where uncovered
-    bg4 = torch.cat([bg, torch.zeros_like(bg[..., :1])], -1)
+    img = torch.cat([rgb + (1.0 - cov) * bg.reshape(-1, 3)[rast.pix], cov], -1)
+    bg4 = torch.cat([bg, torch.zeros_like(bg[..., :1])], -1)  # where uncovered
     topology = dr.edge_topology(g.faces, g.face_image if B > 1 else None)  # built per call: the culling changes the faces
     img = dr.antialias(img, rast, g.verts_cam, g.faces, K, bg4, topology=topology).permute(0, 3, 1, 2)
+    if shade is not None and keep_raster:  # as an image; uncovered pixels: the ambient term alone (zero normal)
+        shade = shade.new_full((B * Hs * Ws, 1), 1.0 - shading).index_put_((rast.pix,), shade).view(B, Hs, Ws, 1)
     own = rast.object == torch.tensor([v.obj for v in vs.views], device=dev)[:, None, None]
     kept = dict(raster=rast, faces=g.faces, vert_index=g.vert_index, shade=shade) if keep_raster else {}
     return Rendered(rgb=img[:, :3], alpha=img[:, 3:4], instance=rast.object, own=own & rast.mask, depth=rast.depth,
