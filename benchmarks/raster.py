@@ -23,7 +23,11 @@ import sys
 import time
 from pathlib import Path
 
-import torch
+# the fit runs under `import blinr`'s passive OpenMP wait policy; without it two spinning threads on a loaded 2-core
+# machine make every parallel op ~100 x slower (b1 ~0.5 s instead of ~12 ms at load 2); set before torch loads
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(1, str(Path(__file__).resolve().parent))

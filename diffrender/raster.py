@@ -249,9 +249,10 @@ def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Te
         facing = torch.zeros(faces.shape[0], dtype=dtype, device=device)
         if faces.shape[0]:
             tri = gather(verts_cam.detach(), faces)
-            C, nv0 = _plane_rows(tri)  # the plane rows of every face (culling needs n . v0 of all of them)
+            n = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # the last plane row of every face
+            nv0 = (n * tri[:, 0]).sum(-1)  # (culling and the contours need n . v0 of all of them)
             facing = torch.sign(nv0)
-            rows = _face_rows(tri, C, nv0, facing, face_image, K, Kinv, (h, w), near, cull_backfaces)
+            rows = _face_rows(tri, n, nv0, facing, face_image, K, Kinv, (h, w), near, cull_backfaces)
             _scan_rows(rows, buf, chunk, w, near)
         covered, pix, pix_face, face, obj = _resolve(buf, face_object)
     pix_bary, pix_depth = _barycentrics(verts_cam, faces, face_image, Kinv, pix, pix_face, nb, (h, w))
@@ -280,11 +281,12 @@ class _FaceRows:
 
 
 @torch.no_grad()
-def _face_rows(tri: torch.Tensor, C: torch.Tensor, nv0: torch.Tensor, sgn: torch.Tensor, face_image: torch.Tensor,
+def _face_rows(tri: torch.Tensor, n: torch.Tensor, nv0: torch.Tensor, sgn: torch.Tensor, face_image: torch.Tensor,
                K: torch.Tensor, Kinv: torch.Tensor, size: tuple[int, int], near: float, cull_backfaces: bool) -> _FaceRows:
     """Select the faces to scan (all, or those facing the camera) and set up their rows (:class:`_FaceRows`).
 
-    ``tri`` (F, 3, 3) camera-frame vertices, ``C``, ``nv0`` their :func:`_plane_rows`, ``sgn`` the sign of nv0
+    ``tri`` (F, 3, 3) camera-frame vertices, ``n`` (F, 3), ``nv0`` (F,) their normal e1 x e2 and n . v0 (the last
+    of their :func:`_plane_rows`, which are computed for the faces that may cover a pixel only), ``sgn`` the sign of nv0
     (F,). Zero-area faces
     (|n| = 2 area, relative to the squared edge length), faces seen edge-on and faces wholly behind ``near`` span
     no row.
@@ -293,11 +295,10 @@ def _face_rows(tri: torch.Tensor, C: torch.Tensor, nv0: torch.Tensor, sgn: torch
     fimg, gid = face_image, None
     if cull_backfaces:
         gid = torch.nonzero(sgn < 0).flatten()
-        tri, C, nv0, sgn, fimg = tri[gid], C[gid], nv0[gid], sgn[gid], face_image[gid]
-    G = apply_matrix(C, Kinv.transpose(1, 2), fimg)  # C @ Kinv per face
+        tri, n, nv0, sgn, fimg = tri[gid], n[gid], nv0[gid], sgn[gid], face_image[gid]
     lo, hi, any_front = clipped_bbox(tri, K, near, fimg)
     size2 = (tri[:, 1:] - tri[:, :1]).square().sum((1, 2))
-    ok = any_front & (C[:, 2].square().sum(-1) > 1e-14 * size2.square()) & (sgn != 0)
+    ok = any_front & (n.square().sum(-1) > 1e-14 * size2.square()) & (sgn != 0)
     y0 = torch.ceil(lo[:, 1]).clamp(0, h)
     rows = (torch.floor(hi[:, 1]).clamp(-1, h - 1) - y0 + 1).clamp_min(0)
     # only the faces whose box holds a pixel centre get row constants: the rest (most faces of a finely meshed car
@@ -306,8 +307,9 @@ def _face_rows(tri: torch.Tensor, C: torch.Tensor, nv0: torch.Tensor, sgn: torch
     x_any = torch.ceil(xs[0] - 1e-4).clamp_min(0) <= torch.floor(xs[1] + 1e-4).clamp_max(w - 1)
     keep = torch.nonzero(ok & (rows > 0) & x_any).flatten()
     gid = keep if gid is None else gid[keep]
-    G, sgn, nv0, fimg, lo, hi, y0 = G[keep], sgn[keep], nv0[keep], fimg[keep], lo[keep], hi[keep], y0[keep]
+    sgn, nv0, fimg, lo, hi, y0 = sgn[keep], nv0[keep], fimg[keep], lo[keep], hi[keep], y0[keep]
     rows = rows[keep].long()
+    G = apply_matrix(_plane_rows(tri[keep])[0], Kinv.transpose(1, 2), fimg)  # C @ Kinv per face
     E, flat_edge = _edge_functions(G, sgn)
     inv_z = G[:, 2] / torch.where(sgn != 0, nv0, torch.ones_like(nv0))[:, None]
     table = _row_table(E, flat_edge, lo[:, :1].clamp(-1, w), hi[:, :1].clamp(-1, w), y0, inv_z)
@@ -408,9 +410,9 @@ def _resolve(buf: torch.Tensor, face_object: torch.Tensor) -> tuple[torch.Tensor
     pix = torch.nonzero(covered).flatten()
     pix_face = buf[pix] & 0xFFFFFFFF
     face = torch.full(buf.shape, -1, dtype=torch.long, device=buf.device)
-    face[pix] = pix_face
+    face.index_copy_(0, pix, pix_face)
     obj = torch.full(buf.shape, -1, dtype=torch.long, device=buf.device)
-    obj[pix] = face_object[pix_face]
+    obj.index_copy_(0, pix, face_object.index_select(0, pix_face))
     return covered, pix, pix_face, face, obj
 
 
@@ -433,7 +435,8 @@ def _barycentrics(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torc
     C, nv0 = _plane_rows(gather(verts_cam, gather(faces, vis)))
     G = apply_matrix(C, Kinv.transpose(1, 2), gather(face_image, vis), batched=True)  # C @ Kinv per face
     # t = G (u, v, 1) = C d for the ray d = Kinv (u, v, 1) of each pixel centre: (b1, b2, 1) n.d
-    rem = pix % (h * w) if nb > 1 else pix
+    rem = pix.int() if nb * h * w < 2**31 else pix  # (int32 division is several times faster)
+    rem = rem % (h * w) if nb > 1 else rem
     p = torch.stack([rem % w, rem // w, torch.ones_like(rem)], -1).to(dtype)
     t = torch.bmm(gather(G, slot), p[:, :, None])[:, :, 0]
     tn = t[:, 2:]

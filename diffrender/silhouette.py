@@ -55,19 +55,20 @@ def _unique_edges(faces: torch.Tensor, face_image: torch.Tensor | None) -> tuple
     nf = faces.shape[0]
     a, b = faces, faces.roll(-1, 1)  # the edges (0, 1), (1, 2), (2, 0) of every face, in that order
     nv = int(faces.max()) + 1 if nf else 1
-    key = torch.minimum(a, b).mul_(nv).add_(torch.maximum(a, b))
+    lo, hi = torch.minimum(a, b).view(-1), torch.maximum(a, b).view(-1)
+    key = lo * nv + hi
     if face_image is not None and nf:
-        key.add_(face_image.long()[:, None] * (nv * nv))
-    skey, order = torch.sort(key.view(-1))
+        key.view(nf, 3).add_(face_image.long()[:, None] * (nv * nv))
+    skey, order = torch.sort(key)
     first = torch.ones_like(skey, dtype=torch.bool)
     torch.ne(skey[1:], skey[:-1], out=first[1:])
     start = torch.nonzero(first).flatten()
     uniq = skey.index_select(0, start)
     nxt = (start + 1).clamp_max(max(skey.numel() - 1, 0))
     two = (skey.index_select(0, nxt) == uniq) & (nxt > start)
-    face_a = order.index_select(0, start) // 3
+    entry_a = order.index_select(0, start)  # the edge's first entry (no integer division to decode its vertices)
     face_b = torch.where(two, order.index_select(0, nxt) // 3, -1)
-    return torch.stack([(uniq // nv) % nv, uniq % nv], -1), face_a, face_b
+    return torch.stack([lo.index_select(0, entry_a), hi.index_select(0, entry_a)], -1), entry_a // 3, face_b
 
 
 def _third_vertex(faces: torch.Tensor, ev: torch.Tensor, fc: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
