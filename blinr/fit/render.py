@@ -359,7 +359,7 @@ def _cull(g: _PairGeometry, vs: ViewSet, backfaces: bool, outside: bool) -> _Pai
     faces, face_image, face_object = g.faces, g.face_image, g.face_object
     if backfaces:
         with torch.no_grad():
-            tri = g.verts_cam.detach()[faces]
+            tri = g.verts_cam.detach().index_select(0, faces.reshape(-1)).view(-1, 3, 3)  # (cheaper than [faces])
             front = (torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]) * tri[:, 0]).sum(-1) < 0
         faces, face_image, face_object = faces[front], face_image[front], face_object[front]
     if outside:
@@ -438,10 +438,10 @@ def _outside_window(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: to
                     margin: float = 1.5) -> torch.Tensor:
     """(F,) True for faces whose three vertices are in front of the camera and beyond the same side of
     their image's pixel-centre window [0, W-1] x [0, H-1] by more than ``margin`` pixels."""
-    tri = verts_cam[faces]  # (F, 3, 3) camera frame
+    tri = verts_cam.index_select(0, faces.reshape(-1)).view(-1, 3, 3)  # (F, 3, 3) camera frame
     z = tri[..., 2]
     ahead = (z > 1e-3).all(1)
-    p = torch.einsum("fij,fvj->fvi", K[face_image], tri)  # (F, 3, 3) homogeneous pixels
+    p = torch.bmm(tri, K.index_select(0, face_image).transpose(1, 2))  # (F, 3, 3) homogeneous pixels (einsum: ~2 x slower)
     u, v = p[..., 0] / z.clamp_min(1e-3), p[..., 1] / z.clamp_min(1e-3)
     out = (u < -margin).all(1) | (u > W - 1 + margin).all(1) | (v < -margin).all(1) | (v > H - 1 + margin).all(1)
     return ahead & out
