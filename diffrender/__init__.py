@@ -8,6 +8,9 @@ nvdiffrast-like composable ops on packed meshes (all meshes of all images in one
     col = dr.interpolate(colors, rast, faces)
     img = dr.antialias(col, rast, verts_cam, faces, K, background, topology=topo)
 
+``interpolate(..., packed=True)`` gives the covered pixels only, (M, C) in ``rast.pix`` order; shading works on
+it as on images and ``antialias`` takes it (with a background): ~4 x less work when a quarter is covered.
+
 Imports nothing from blinr.
 """
 
