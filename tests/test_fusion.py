@@ -228,3 +228,19 @@ def test_pairs_further_apart_than_their_uncertainties_allow_are_not_matched():
     assert results["old"] == {1}  # the old filter takes it as the same car
     assert results["gated"] == {2}  # LiDAR-precise track and box: 4 m is ~7 sigma, a new car
     assert preset("paper").fusion.gate_nis == 30.0
+
+
+def test_the_report_draws_each_fused_centre_with_its_uncertainty():
+    from blinr.report.images import bev_png, bev_title, sigma_ellipse
+
+    cov = np.array([[4.0, 0.0], [0.0, 0.25]])  # 2 m along x, 0.5 m along y
+    pts = sigma_ellipse([10.0, 5.0], cov)
+    d = pts - [10.0, 5.0]
+    assert np.allclose(np.einsum("ni,ij,nj->n", d, np.linalg.inv(cov), d), 4.0)  # every point at 2 sigma
+    assert np.isclose(np.abs(d[:, 0]).max(), 4.0, atol=0.05) and np.isclose(np.abs(d[:, 1]).max(), 1.0, atol=0.05)
+    tracks, _, cams = _street_track(6, depth_bias=0.1, seed=0)
+    rec = {"tracks": [t.to_record() for t in tracks[-1:]], "detections": [], "fits": [],
+           "cameras": [{"T_world_to_cam": cams[-1].T_world_to_cam.tolist()}]}
+    assert len(rec["tracks"][0]["motion"]["centre_cov_xy"]) == 2
+    assert bev_title(rec, 5, None).endswith("\nfused centres: 2-sigma ellipses, P = parked")
+    assert bev_png({5: rec}, 5)[:8] == b"\x89PNG\r\n\x1a\n"

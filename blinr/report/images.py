@@ -114,6 +114,15 @@ def _outline(ax, box, **kw) -> None:
     ax.plot(np.r_[c[:, 0], c[:1, 0]], np.r_[c[:, 1], c[:1, 1]], **kw)
 
 
+def sigma_ellipse(centre: Sequence[float], cov_xy: Sequence[Sequence[float]], k: float = 2.0, n: int = 48) -> np.ndarray:
+    """(n, 2) points of the k-sigma ellipse of a bird's-eye covariance (m^2) about ``centre``: every point has
+    squared Mahalanobis distance k^2."""
+    w, v = np.linalg.eigh(np.asarray(cov_xy, dtype=float))
+    a = np.linspace(0.0, 2.0 * np.pi, n)
+    unit = np.stack([np.cos(a), np.sin(a)], 1)
+    return np.asarray(centre, dtype=float)[:2] + k * (unit * np.sqrt(np.clip(w, 0.0, None))) @ v.T
+
+
 def bev_frame(rec: Mapping, centre: np.ndarray, radius: float = 50.0, margin: float = 6.0) -> tuple[np.ndarray, float]:
     """The square (centre, half size in metres) a bird's-eye view shows: the camera and the reported tracks and fits,
     with ``margin`` around; the detections when there are none; never more than ``radius`` around the camera."""
@@ -130,16 +139,21 @@ def bev_frame(rec: Mapping, centre: np.ndarray, radius: float = 50.0, margin: fl
 
 def bev_title(rec: Mapping, frame: int, gt: Sequence | None) -> str:
     """The bird's-eye view's title: what it draws, and only that."""
+    reported = [t for t in rec.get("tracks", []) if t.get("reported")]
     drawn = [("GT black", bool(gt)), ("detections grey", bool(rec.get("detections"))), ("fits dashed", bool(rec.get("fits"))),
-             ("tracks coloured", any(t.get("reported") for t in rec.get("tracks", [])))]
-    return f"frame {frame}: " + ", ".join([k for k, on in drawn if on] + ["camera red"])
+             ("tracks coloured", bool(reported))]
+    title = f"frame {frame}: " + ", ".join([k for k, on in drawn if on] + ["camera red"])
+    if any(t.get("motion") for t in reported):
+        title += "\nfused centres: 2-sigma ellipses, P = parked"
+    return title
 
 
 def bev_png(records: Mapping[int, Mapping], frame: int, gt: Sequence[tuple[str, np.ndarray]] | None = None,
             history: int = 10, radius: float = 50.0, dpi: int = 100) -> bytes:
     """PNG bird's-eye view of ``frame``, framed on its tracks and fits (:func:`bev_frame`, at most ``radius`` metres
     around the first camera): GT (black), detections (grey), fitted boxes (dashed) and reported tracks in their
-    colours with their last ``history`` centres; the title names what is drawn."""
+    colours with their last ``history`` centres, the 2-sigma ellipse of each fused centre and P on parked ones
+    (``tracks[].motion``); the title names what is drawn."""
     rec = records[frame]
     cams = rec.get("cameras", [])
     camera = np.linalg.inv(np.asarray(cams[0]["T_world_to_cam"], float))[:2, 3] if cams else np.zeros(2)
@@ -166,7 +180,11 @@ def bev_png(records: Mapping[int, Mapping], frame: int, gt: Sequence[tuple[str, 
                     for i in earlier if any(int(u["track_id"]) == tid for u in records[i]["tracks"])]
             if len(path) > 1:
                 ax.plot(*np.array(path).T, color=col, lw=1.0, alpha=0.7)
-            ax.text(t["box"][0], t["box"][1], str(tid), color=col, fontsize=7, clip_on=True)
+            motion = t.get("motion") or {}
+            if motion.get("centre_cov_xy"):
+                ax.plot(*sigma_ellipse(t["box"][:2], motion["centre_cov_xy"]).T, color=col, lw=0.7, alpha=0.8)
+            label = f"{tid} P" if motion.get("mode") == "parked" else str(tid)
+            ax.text(t["box"][0], t["box"][1], label, color=col, fontsize=7, clip_on=True)
         ax.plot(*camera, marker="^", color="red", ms=7)
         ax.set_xlim(centre[0] - half, centre[0] + half)
         ax.set_ylim(centre[1] - half, centre[1] + half)

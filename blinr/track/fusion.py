@@ -196,12 +196,15 @@ class TrackFusion:
 
     def record(self, kf: BoxKalman) -> dict[str, Any]:
         """What the run folder keeps per track and frame: mode, window speed, the fused centre's standard deviations
-        (the principal axes of its covariance, m, largest first), the last observation's noise, the views and range
+        (the principal axes of its covariance, m, largest first) and its bird's-eye covariance (m^2), the last
+        observation's noise, the views and range
         bias of a parked car's joint estimate, and ``switched`` (the mode it switched to in this frame, or None)."""
         sig = np.sqrt(np.clip(np.linalg.eigvalsh(kf.centre_cov), 0.0, None))[::-1]
         sp = self.motion.speed, self.motion.speed_sigma
         return {"mode": self.motion.mode, "speed": None if sp[0] is None else round(sp[0], 3),
                 "speed_sigma": None if sp[1] is None else round(sp[1], 3),
-                "centre_sigma": [round(float(s), 4) for s in sig], "observation": self.last_noise.to_record(),
+                "centre_sigma": [round(float(s), 4) for s in sig],
+                "centre_cov_xy": np.asarray(kf.centre_cov[:2, :2]).round(6).tolist(),
+                "observation": self.last_noise.to_record(),
                 "views": len(self.views), "range_bias": None if self.bias is None else round(self.bias, 4),
                 "switched": self.switched}
