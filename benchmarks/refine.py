@@ -97,36 +97,28 @@ def _synth_set(name: str, work: Path) -> tuple[Any, Path, str | None]:
     return seq, fit_run(seq, dets, work / f"inr_synth{mode}{seed}", None, config), None
 
 
-def _stored_detections(run: Path, frames) -> list[list[Any]]:
-    from blinr.datasets.types import Detection
-
-    out = []
-    for f in frames:
-        rec = json.loads((run / "frames" / f"{f.index:06d}.json").read_text())
-        out.append([Detection(box=np.asarray(d["box"], float), score=d["score"], label=d["label"], camera=d.get("camera"))
-                    for d in rec["detections"]])
-    return out
-
-
 def replay(seq, run: Path, method: str, preset: str | None, overrides: dict[str, Any]) -> tuple[list, list, float]:
     """The tracker over the run's stored fits (INR) or raw detections (AB3DMOT): (reported per frame, detections per
     frame, seconds)."""
+    from blinr.datasets.types import Detection
     from blinr.track.affinity import best_camera
-    from blinr.track.pipeline import _unfitted, make_tracker, observations_from_detections, observations_from_fits
+    from blinr.track.pipeline import make_tracker, observations_from_detections, observations_from_record
 
     tracker = make_tracker(method, preset, overrides)
-    dets = _stored_detections(run, seq.frames)
-    reported, seconds = [], 0.0
-    for frame, fd in zip(seq.frames, dets, strict=True):
+    reported, dets, seconds = [], [], 0.0
+    for frame in seq.frames:
         rec = json.loads((run / "frames" / f"{frame.index:06d}.json").read_text())
+        fd = [Detection(box=np.asarray(d["box"], float), score=d["score"], label=d["label"], camera=d.get("camera"))
+              for d in rec["detections"]]
         if method == "inr":
-            obs = observations_from_fits(rec["fits"], fd, _unfitted(rec.get("skipped", [])))
+            obs = observations_from_record(rec, fd)
         else:
             obs = [o for o in observations_from_detections(fd) if best_camera(o.box[:3], frame.cameras)[1] >= 0]
         t0 = time.perf_counter()
         res = tracker.step(obs, frame.cameras if method == "inr" else None, timestamp=frame.timestamp)
         seconds += time.perf_counter() - t0
         reported.append(res.reported)
+        dets.append(fd)
     return reported, dets, seconds
 
 

@@ -54,17 +54,15 @@ class FusionConfig:
         """A copy with fields replaced; ``detector`` takes a noise-model name (``camera``, ``lidar``) or a dict of
         fields, ``motion`` a dict of fields. An unknown field is refused, naming the known ones."""
         _check_fields("fusion", kw, FusionConfig)
-        if isinstance(kw.get("detector"), dict):
-            _check_fields("fusion.detector", kw["detector"], NoiseModel)
-        if isinstance(kw.get("motion"), dict):
-            _check_fields("fusion.motion", kw["motion"], MotionConfig)
         if isinstance(kw.get("detector"), str):
             if kw["detector"] not in NOISE_MODELS:
                 raise ValueError(f"unknown detector noise model {kw['detector']!r}; choose from {', '.join(NOISE_MODELS)}")
             kw["detector"] = NOISE_MODELS[kw["detector"]]
         elif isinstance(kw.get("detector"), dict):
+            _check_fields("fusion.detector", kw["detector"], NoiseModel)
             kw["detector"] = replace(self.detector, **kw["detector"])
         if isinstance(kw.get("motion"), dict):
+            _check_fields("fusion.motion", kw["motion"], MotionConfig)
             kw["motion"] = replace(self.motion, **kw["motion"])
         return replace(self, **kw)
 
@@ -124,7 +122,8 @@ def parked_estimate(views: Sequence[tuple[float, np.ndarray, ObservationNoise]])
 class TrackFusion:
     """One track's fusion state: its motion mode and what the filter was last told (see the module docstring)."""
 
-    def __init__(self, kf: BoxKalman, noise: ObservationNoise, box: np.ndarray, time: float, cfg: FusionConfig):
+    def __init__(self, kf: BoxKalman, noise: ObservationNoise, box: np.ndarray, time: float, dt: float,
+                 cfg: FusionConfig):
         self.cfg = cfg
         self.motion = MotionMode(cfg.motion)
         self.switched: str | None = None  # the mode this step switched to
@@ -136,7 +135,7 @@ class TrackFusion:
         lay = kf.layout
         r = lay.obs_cov(noise.total, noise.var_yaw, noise.var_size, np.asarray(box, dtype=float))
         kf.kf.P[: lay.dim_z, : lay.dim_z] = r  # the first observation's own uncertainty
-        kf.set_velocity(np.zeros(3), (cfg.init_speed * DEFAULT_DT) ** 2)
+        kf.set_velocity(np.zeros(3), (cfg.init_speed * dt) ** 2)  # per frame of dt seconds
         self.recent.append((float(time), np.asarray(box, dtype=float)[:3].copy(), noise))
         self.motion.observe(time, box[:3], noise.total)
 
@@ -169,7 +168,7 @@ class TrackFusion:
         if self.motion.mode == "parked" and len(self.views) >= 2:
             centre, self.bias, cov = parked_estimate(list(self.views))
             kf.set_centre(centre, cov)
-            resid = np.array([z[:2] - self.expected_centre(centre, v[2])[:2] for v in list(self.views)[-3:] for z in [v[1]]])
+            resid = np.array([z[:2] - self.expected_centre(centre, n)[:2] for _, z, n in list(self.views)[-3:]])
             self.spread = resid.T @ resid / len(resid)
         else:
             self.spread = np.zeros((2, 2))
@@ -197,8 +196,8 @@ class TrackFusion:
     def record(self, kf: BoxKalman) -> dict[str, Any]:
         """What the run folder keeps per track and frame: mode, window speed, the fused centre's standard deviations
         (the principal axes of its covariance, m, largest first) and its bird's-eye covariance (m^2), the last
-        observation's noise, the views and range
-        bias of a parked car's joint estimate, and ``switched`` (the mode it switched to in this frame, or None)."""
+        observation's noise, the views and range bias of a parked car's joint estimate, and ``switched`` (the mode it
+        switched to in this frame, or None)."""
         sig = np.sqrt(np.clip(np.linalg.eigvalsh(kf.centre_cov), 0.0, None))[::-1]
         sp = self.motion.speed, self.motion.speed_sigma
         return {"mode": self.motion.mode, "speed": None if sp[0] is None else round(sp[0], 3),

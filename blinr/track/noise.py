@@ -20,10 +20,10 @@ Sources (:class:`NoiseModel`, standard deviations in metres, radians and pixels)
   covariance (information form).
 
 The defaults are the error models of the detectors they stand for: the camera model is blinr's simulated monocular
-detector (:mod:`blinr.detections.simulate`: 0.2 m + 5 % of the range along the ray, 3 px across; 6 % here, to cover
-a per-car bias), the fit's across-ray error is the one measured on fits of simulated and CenterPoint detections of
-scene-0916 and on synthetic streets (docs/benchmarks.md, "Joint estimate"). A user with another detector sets its
-own (``--tracker-set noise=...``).
+detector (:mod:`blinr.detections.simulate`: 0.2 m + 4 % of the range along the ray per frame, a 6 % per-car range
+bias, 3 px across), the LiDAR model CenterPoint's error by range on scene-0916, and the fit's across-ray error the
+one measured on the fits of scene-0916's simulated detections (10.4 px median; docs/tracking.md, "Fusion"). A user
+with another detector sets its own (``--tracker-set 'fusion={"detector": {"across_px": 8}}'``).
 """
 
 from __future__ import annotations
@@ -85,11 +85,12 @@ class ObservationNoise:
     origin: np.ndarray | None = None
     bias_cov: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
     bias_rel: float = 0.0
+    _information: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def information(self) -> np.ndarray:
         """cov^-1 (m^-2), computed once: a parked car's joint estimate weighs every view by it at each update."""
-        if getattr(self, "_information", None) is None:
+        if self._information is None:
             self._information = np.linalg.inv(self.cov)
         return self._information
 
@@ -139,12 +140,9 @@ def detection_noise(box: np.ndarray, model: NoiseModel, camera: Camera | None = 
         bias = ray_covariance(box[:3], origin, model.bias_rel * rng, 0.0)
         return ObservationNoise(cov=cov, var_yaw=model.yaw**2, var_size=model.size_rel**2, origin=origin, bias_cov=bias,
                                 bias_rel=model.bias_rel)
-    else:
-        origin = None
-        rng = 0.0 if ego_origin is None else float(np.linalg.norm(box[:3] - np.asarray(ego_origin, dtype=float)[:3]))
-        sigma = max(model.along_abs + model.along_rel * rng, model.across_abs + model.across_rel * rng)
-        cov = np.eye(3) * sigma**2
-    return ObservationNoise(cov=cov, var_yaw=model.yaw**2, var_size=model.size_rel**2, origin=origin)
+    rng = 0.0 if ego_origin is None else float(np.linalg.norm(box[:3] - np.asarray(ego_origin, dtype=float)[:3]))
+    sigma = max(model.along_abs + model.along_rel * rng, model.across_abs + model.across_rel * rng)
+    return ObservationNoise(cov=np.eye(3) * sigma**2, var_yaw=model.yaw**2, var_size=model.size_rel**2)
 
 
 def information_fuse(means: list[np.ndarray], covs: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:

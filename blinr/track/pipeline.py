@@ -269,6 +269,12 @@ def fit_frame_observations(
     return fits, observations_from_fits(fits, dets, _unfitted(skipped)), skipped
 
 
+def observations_from_record(rec: dict[str, Any], dets: Sequence[Detection]) -> list[Observation]:
+    """The observations a stored frame record gave the tracker (its fits, and the detections it skipped as not
+    fitted): what a resume replays, and what a replay of the tracker over stored fits feeds it."""
+    return observations_from_fits(rec["fits"], dets, _unfitted(rec.get("skipped", [])))
+
+
 def _unfitted(skipped: Sequence[dict[str, Any]]) -> list[int]:
     return [int(s["detection_index"]) for s in skipped if str(s.get("reason", "")).startswith("not fitted")]
 
@@ -370,7 +376,7 @@ def _frame_observations(
             obs = [o for o in obs if best_camera(o.box[:3], cams, tolerance)[1] >= 0]
         return [], obs, []
     if rec is not None:
-        return rec["fits"], observations_from_fits(rec["fits"], dets, _unfitted(rec.get("skipped", []))), []
+        return rec["fits"], observations_from_record(rec, dets), []
     wanted, own_box, unseen = _wanted(tracker, dets, cams)
     wanted, own_box = _cap_fits(frame, dets, wanted, own_box, tracker.config.fit_max_per_frame)
     why = "not fitted: score {:.3f} < fit_min_score"

@@ -264,17 +264,19 @@ class InrTracker:
         track's centre covariance and the observation's (m^2), above ``fusion.gate_nis`` (2 dof). A = (creep speed x
         frame gap)^2 I + the scatter of a parked car's latest views about its estimate: a parked car may have started
         to roll, and one pulling out shows it in its latest views before its estimate follows."""
-        gate = self.config.fusion.gate_nis
+        if not obs:
+            return
         allow = (self.config.fusion.motion.creep_speed * self.dt) ** 2 * np.eye(2)
+        r_obs = np.array([f[1].total[:2, :2] for f in fused])  # (O, 2, 2)
+        centres = np.array([o.box[:2] for o in obs])
         for r, t in enumerate(self.tracks):
             if t.fusion is None:
                 continue
-            p = t.kf.kf.P[:2, :2] + allow + t.fusion.spread
-            for c, o in enumerate(obs):
-                y = o.box[:2] - pred[r, :2]
-                if float(y @ np.linalg.solve(p + fused[c][1].total[:2, :2], y)) > gate:
-                    aff.valid[r, c] = False
-                    aff.total[r, c] = 0.0
+            y = centres - pred[r, :2]  # (O, 2)
+            s = t.kf.kf.P[:2, :2] + allow + t.fusion.spread + r_obs
+            far = np.einsum("oi,oi->o", y, np.linalg.solve(s, y[..., None])[..., 0]) > self.config.fusion.gate_nis
+            aff.valid[r, far] = False
+            aff.total[r, far] = 0.0
 
     def _update_matched(self, obs: Sequence[Observation], fused: Sequence[Any], aff: Affinity,
                         matches: list[tuple[int, int]]) -> None:
@@ -326,7 +328,7 @@ class InrTracker:
                 embedding=None if o.embedding is None else o.embedding.copy(),
                 camera=o.camera,
                 detection_index=o.detection_index,
-                fusion=None if noise is None else TrackFusion(kf, noise, box, self.time, cfg.fusion),
+                fusion=None if noise is None else TrackFusion(kf, noise, box, self.time, self.dt, cfg.fusion),
             )
             if cfg.output_box == "observation":
                 t.last_box = o.box.copy()
