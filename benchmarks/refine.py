@@ -16,7 +16,10 @@ this issue) and ``new`` (the defaults: each observation's own covariance, parked
 Sets: ``centerpoint`` (scene-0916, LiDAR boxes, ``--preset lidar``), ``persistent:S`` / ``iid:S`` (scene-0916,
 simulated camera detections, seed S, per-car or independent errors: ``blinr detections simulate --errors``),
 ``synth-persistent:S`` / ``synth-iid:S`` (a built-in synthetic street of seed S with ego motion, parked and moving
-cars; detections simulated with seed S).
+cars; detections simulated with seed S). ``NAME+vel``: the same set's detections given velocities, their car's true
+one plus noise (0.4 m/s per axis for CenterPoint, as the ``lidar`` noise model says; 1.5 for camera detections, whose
+velocities the default ``camera`` model does not use: ``--tracker-set`` style overrides in ``VELOCITY_CAMERA`` below
+turn them on for the ``new+vel`` row), since the files here carry none.
 
     python benchmarks/refine.py [--sets centerpoint,persistent:0,...] [--work runs/refine] [--quick]
 
@@ -38,7 +41,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 DATA = Path(os.environ.get("BLINR_SHARED_DATA", REPO.parent / "shared" / "data")) / "nuscenes" / "scene-0916"
-DEFAULT_SETS = ("centerpoint,persistent:0,persistent:1,persistent:2,iid:0,"
+DEFAULT_SETS = ("centerpoint,centerpoint+vel,persistent:0,persistent:1,persistent:2,iid:0,persistent:0+vel,"
                 "synth-persistent:1,synth-persistent:2,synth-persistent:3,synth-persistent:4,synth-persistent:5,"
                 "synth-iid:1,synth-iid:2,synth-iid:3,synth-iid:4,synth-iid:5")
 QUICK_SETS = "synth-persistent:1,synth-iid:1"
@@ -97,19 +100,30 @@ def _synth_set(name: str, work: Path) -> tuple[Any, Path, str | None]:
     return seq, fit_run(seq, dets, work / f"inr_synth{mode}{seed}", None, config), None
 
 
-def replay(seq, run: Path, method: str, preset: str | None, overrides: dict[str, Any]) -> tuple[list, list, float]:
-    """The tracker over the run's stored fits (INR) or raw detections (AB3DMOT): (reported per frame, detections per
-    frame, seconds)."""
+def replay(seq, run: Path, method: str, preset: str | None, overrides: dict[str, Any], joint: Any = None,
+           velocities: list | None = None) -> tuple[list, list, float, float]:
+    """The tracker over the run's stored fits (INR) or raw detections (AB3DMOT), with ``joint`` (a JointConfig) the
+    joint fit of its parked tracks after each step (the default fitter's): (reported per frame, detections per frame,
+    tracking seconds, joint-fit seconds). ``velocities``: per frame and detection, the velocity to give it."""
     from blinr.datasets.types import Detection
     from blinr.track.affinity import best_camera
     from blinr.track.pipeline import make_tracker, observations_from_detections, observations_from_record
 
     tracker = make_tracker(method, preset, overrides)
-    reported, dets, seconds = [], [], 0.0
+    window = None
+    if joint is not None:
+        from blinr.track.pipeline import _make_window, load_fitter
+
+        window = _make_window(joint, method, load_fitter())
+    reported, dets, seconds, joint_s = [], [], 0.0, 0.0
     for frame in seq.frames:
         rec = json.loads((run / "frames" / f"{frame.index:06d}.json").read_text())
-        fd = [Detection(box=np.asarray(d["box"], float), score=d["score"], label=d["label"], camera=d.get("camera"))
+        fd = [Detection(box=np.asarray(d["box"], float), score=d["score"], label=d["label"], camera=d.get("camera"),
+                        velocity=None if d.get("velocity") is None else np.asarray(d["velocity"], float))
               for d in rec["detections"]]
+        if velocities is not None:  # the same detections, with the velocities a detector would give them
+            for d, v in zip(fd, velocities[frame.index], strict=True):
+                d.velocity = v
         if method == "inr":
             obs = observations_from_record(rec, fd)
         else:
@@ -117,9 +131,13 @@ def replay(seq, run: Path, method: str, preset: str | None, overrides: dict[str,
         t0 = time.perf_counter()
         res = tracker.step(obs, frame.cameras if method == "inr" else None, timestamp=frame.timestamp)
         seconds += time.perf_counter() - t0
+        if window is not None:
+            t0 = time.perf_counter()
+            window.after_step(tracker, frame, frame.cameras, res)
+            joint_s += time.perf_counter() - t0
         reported.append(res.reported)
         dets.append(fd)
-    return reported, dets, seconds
+    return reported, dets, seconds, joint_s
 
 
 def _metrics(seq, reported, nuscenes: bool) -> dict[str, Any]:
@@ -136,19 +154,51 @@ def _metrics(seq, reported, nuscenes: bool) -> dict[str, Any]:
     return {k: None if m.get(k) is None else round(float(m[k]), 4) for k in ("amota", "amotp", "ids", "recall")}
 
 
-def evaluate_set(name: str, work: Path) -> dict[str, Any]:
+def evaluate_set(name: str, work: Path, joint: bool = False) -> dict[str, Any]:
+    from blinr.fit.joint import JointConfig
     from blinr.metrics.boxes import reported_box_errors, summarise_box_errors
 
-    seq, run, preset = (_synth_set if name.startswith("synth") else _nuscenes_set)(name, work)
+    base, with_velocities, _ = name.partition("+vel")
+    seq, run, preset = (_synth_set if name.startswith("synth") else _nuscenes_set)(base, work)
+    velocities = _velocities(seq, run, 0.4 if base == "centerpoint" else 1.5) if with_velocities else None
     out: dict[str, Any] = {}
-    for label, method, overrides in (("old", "inr", {"fusion": None}), ("new", "inr", {}), ("ab3dmot", "ab3dmot", {})):
-        reported, dets, seconds = replay(seq, run, method, preset if method == "inr" else None, overrides)
+    variants = [("old", "inr", {"fusion": None}, None), ("new", "inr", {}, None), ("ab3dmot", "ab3dmot", {}, None)]
+    if joint:
+        variants.insert(2, ("joint", "inr", {}, JointConfig()))
+    if with_velocities and base != "centerpoint":  # the camera model leaves velocities out: also with them counted
+        variants.insert(2, ("new+vel", "inr", VELOCITY_CAMERA, None))
+    for label, method, overrides, jc in variants:
+        reported, dets, seconds, joint_s = replay(seq, run, method, preset if method == "inr" else None, overrides, jc,
+                                                  velocities)
         out[label] = {**summarise_box_errors(reported_box_errors(seq, dets, reported)),
-                      **_metrics(seq, reported, not name.startswith("synth")), "track_s": round(seconds, 3)}
+                      **_metrics(seq, reported, not name.startswith("synth")), "track_s": round(seconds, 3),
+                      "joint_s": round(joint_s, 1), "fit_s": round(_fit_seconds(run), 1)}
     return out
 
 
-KEYS = ("all_ratio", "parked_ratio", "moving_ratio", "all_size_ratio", "amota", "amotp", "ids")
+VELOCITY_CAMERA = {"fusion": {"detector": {"velocity": 1.5}}}  # camera detections' velocities counted at 1.5 m/s
+
+
+def _velocities(seq, run: Path, sigma: float) -> list:
+    """Per frame and stored detection of ``run``, a velocity: its car's true one plus N(0, sigma^2) per axis (m/s;
+    blinr.detections.simulate.add_velocities). The detection files here carry none (CenterPoint's are [0, 0])."""
+    from blinr.datasets.types import Detection
+    from blinr.detections.simulate import add_velocities
+
+    dets = []
+    for frame in seq.frames:
+        rec = json.loads((run / "frames" / f"{frame.index:06d}.json").read_text())
+        dets.append([Detection(box=np.asarray(d["box"], float), score=d["score"], label=d["label"]) for d in rec["detections"]])
+    add_velocities(seq, dets, sigma)
+    return [[d.velocity for d in f] for f in dets]
+
+
+def _fit_seconds(run: Path) -> float:
+    """The per-frame fits' seconds of a run folder (its timing records)."""
+    return sum(json.loads(p.read_text()).get("fit_s", 0.0) for p in (run / "timing").glob("*.json"))
+
+
+KEYS = ("all_ratio", "parked_ratio", "moving_ratio", "all_size_ratio", "amota", "amotp", "ids", "joint_s", "fit_s")
 
 
 def main() -> int:
@@ -156,12 +206,14 @@ def main() -> int:
     ap.add_argument("--sets", default=None, help=f"comma-separated (default: {DEFAULT_SETS})")
     ap.add_argument("--work", type=Path, default=REPO / "runs" / "refine", help="fitted run folders (kept, resumed)")
     ap.add_argument("--quick", action="store_true", help=f"only {QUICK_SETS}")
+    ap.add_argument("--joint", action="store_true", help="also the new tracker with the joint fit of parked tracks "
+                    "(blinr.fit.joint, JointConfig defaults; fits over the photos, so it takes minutes a set)")
     args = ap.parse_args()
     sets = (args.sets or (QUICK_SETS if args.quick else DEFAULT_SETS)).split(",")
     args.work.mkdir(parents=True, exist_ok=True)
     results = {}
     for name in sets:
-        results[name] = evaluate_set(name, args.work)
+        results[name] = evaluate_set(name, args.work, args.joint)
         for label, r in results[name].items():
             print(f"{name:22s} {label:8s} " + " ".join(f"{k} {r.get(k)}" for k in KEYS), flush=True)
     print(json.dumps(results))

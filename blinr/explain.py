@@ -97,9 +97,40 @@ def explain_track(records: Mapping[int, dict], frame_index: int, track_id: int) 
         if fit.get("patch_render"):
             lines.append(("detection fit (render)", fit["patch_render"]))
     lines += fusion_lines(track)
+    lines += joint_lines(records, int(frame_index), int(track_id))
     if track.get("removed_reason"):
         lines.append(("removed because", track["removed_reason"]))
     return lines
+
+
+def latest_joint_fit(records: Mapping[int, dict], frame_index: int, track_id: int) -> tuple[int, dict] | None:
+    """(frame, record) of the track's latest joint fit (docs/run_format.md ``joint_fits``) at or before
+    ``frame_index``, or None."""
+    for fi in sorted((i for i in records if i <= frame_index), reverse=True):
+        jf = next((j for j in records[fi].get("joint_fits", []) if int(j["track_id"]) == track_id), None)
+        if jf is not None:
+            return fi, jf
+    return None
+
+
+def joint_lines(records: Mapping[int, dict], frame_index: int, track_id: int) -> list[tuple[str, str]]:
+    """The track's latest joint fit (blinr.track.joint_window): when, over which frames and views, how well each
+    view is explained (median own-mask RGB residual), and the strip of its views (photos above, the fit below)."""
+    found = latest_joint_fit(records, frame_index, track_id)
+    if found is None:
+        return []
+    fi, jf = found
+    if not jf.get("fitted", True):
+        return [("joint fit", f"frame {fi}: not fitted ({jf.get('skip_reason') or '-'})")]
+    views = jf.get("views") or []
+    res = [v["residual"] for v in views if v.get("residual") is not None]
+    cams = sorted({v["camera"] for v in views})
+    out = [("joint fit", f"frame {fi}: frames {', '.join(str(f) for f in jf.get('frames', []))}; {len(views)} views "
+                         f"({', '.join(cams)})"),
+           ("joint fit residual (median RGB MSE)", _fmt(float(np.median(res)) if res else None))]
+    if jf.get("strip"):
+        out.append(("joint fit views (photos / fit)", jf["strip"]))
+    return out
 
 
 def fusion_lines(track: Mapping) -> list[tuple[str, str]]:

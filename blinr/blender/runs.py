@@ -107,10 +107,22 @@ class _Assets:
         return self.cache[str(mp)]
 
 
+def track_mesh_latents(records) -> dict[int, tuple[list[float], list[float]]]:
+    """Track id -> (w_S, w_T) of its last joint fit in the run (docs/run_format.md ``joint_fits``): the track's one
+    fitted car, drawn in every frame of the track."""
+    out: dict[int, tuple[list[float], list[float]]] = {}
+    for rec in sorted(records, key=lambda r: int(r.get("frame_index", 0))):
+        for jf in rec.get("joint_fits", []):
+            if jf.get("fitted", True) and jf.get("w_shape") is not None and jf.get("w_texture") is not None:
+                out[int(jf["track_id"])] = (jf["w_shape"], jf["w_texture"])
+    return out
+
+
 def load_run(path: str | Path, *, meshes: bool = True, frames: list[int] | None = None, objects: str = "tracks") -> LoadedRun:
     """Read ``run.json`` and the frame records of a run folder into per-frame scenes. ``objects``:
     ``"tracks"``: the tracker's tracks of each frame (object id = track id; a removed track shows on
-    its last frame), with the mesh and scale of the fit matched to it; ``"fits"``: the fitted
+    its last frame), with the mesh and scale of the fit matched to it, or, for a track with a joint fit, the latents
+    of its last one (:func:`track_mesh_latents`: one car for the whole track); ``"fits"``: the fitted
     objects of each frame (object id = the fit's ``object_id``; ``track_id`` = the track that
     matched its detection, if any)."""
     if objects not in ("tracks", "fits"):
@@ -131,8 +143,10 @@ def load_run(path: str | Path, *, meshes: bool = True, frames: list[int] | None 
     records, scenes, problems = {}, [], []
     mesh_cache: dict[str, TexturedMesh | None] = {}
     last_scale: dict[int, float] = {}
+    read = {p: _read_json(p, "frame record") for p in files}
+    joint = track_mesh_latents(read.values())
     for p in files:
-        rec = _read_json(p, "frame record")
+        rec = read[p]
         for key in ("frame_index", "timestamp", "cameras", "tracks"):
             if key not in rec:
                 raise BlenderInputError(f"{p}: field {key!r} missing")
@@ -167,12 +181,12 @@ def load_run(path: str | Path, *, meshes: bool = True, frames: list[int] | None 
             default_scale = last_scale.get(tid, float(box[3]) / DEFAULT_CANONICAL_EXTENT)
             scale = float(fit["scale"]) if fit and fit.get("scale") else default_scale
             last_scale[tid] = scale
-            mesh = assets.mesh(fit, f"track {tid}", f"track_{tid:04d}_f{fi:06d}")
+            mesh = None if tid in joint else assets.mesh(fit, f"track {tid}", f"track_{tid:04d}_f{fi:06d}")
+            w_s, w_t = joint.get(tid) or ((fit.get("w_shape"), fit.get("w_texture")) if fit else (None, None))
             try:
                 objs.append(SceneObject(object_id=tid, box=box, scale=scale, label=t.get("label", "car"),
                                         score=float(t.get("score", 1.0)), detection_index=t.get("detection_index"),
-                                        track_id=tid, mesh=mesh, w_shape=fit.get("w_shape") if fit else None,
-                                        w_texture=fit.get("w_texture") if fit else None))
+                                        track_id=tid, mesh=mesh, w_shape=w_s, w_texture=w_t))
             except ValueError as exc:
                 raise BlenderInputError(f"{p}: track {tid}: {exc}") from None
         scenes.append(Scene(fi, float(rec["timestamp"]), cams, objs))

@@ -33,6 +33,9 @@ def register(subparsers) -> None:
     s.add_argument("--errors", choices=("iid", "persistent"), default="iid",
                    help="iid: mostly independent noise per frame (default); persistent: each car's depth and size errors "
                         "drawn once per car plus a small jitter per frame, as real monocular detectors err")
+    s.add_argument("--velocity-sigma", type=float, default=None, metavar="M_PER_S",
+                   help="give each detection its car's true velocity plus this noise (m/s per axis), as detectors that "
+                        "estimate velocity do (default: no velocities)")
     s.add_argument("--config", type=Path, default=None, help="JSON object overriding SimulatorConfig fields (after --errors)")
     s.set_defaults(func=_simulate)
     g = sub.add_parser("gt", help="ground truth as detections")
@@ -69,6 +72,10 @@ def _simulate(args) -> int:
         for k in ("labels", "fp_size"):
             if k in overrides:
                 overrides[k] = tuple(overrides[k])
+    if args.velocity_sigma is not None:
+        if not args.velocity_sigma >= 0:
+            raise ValueError(f"--velocity-sigma must be >= 0, got {args.velocity_sigma}")
+        overrides.setdefault("sigma_velocity", args.velocity_sigma)
     cfg = simulator_config(args.errors, **{"labels": _labels(args.labels), **overrides})
     seq = read_scene(args.dataroot, args.scene, args.version, cameras=args.cameras)
     dets = simulate_detections(seq, seed=args.seed, config=cfg)

@@ -10,6 +10,7 @@ Re-running the same command on the same ``--out`` resumes an interrupted run.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 from pathlib import Path
@@ -79,6 +80,21 @@ def _add_run_options(q, methods=("inr", "ab3dmot")) -> None:
         metavar="KEY=VALUE",
         help="inr: override fitter settings (fields of blinr.fit.FitConfig), VALUE as JSON (e.g. "
         "perceptual=lpips vgg_weights=vgg16.pth, preset=paper, mesh_cells=[32,16,16]); see docs/tracking.md",
+    )
+    q.add_argument(
+        "--joint",
+        choices=("on", "off"),
+        default="on",
+        help="inr: fit each parked track jointly over a window of keyframes (its one shape and texture over all its "
+        "views; docs/tracking.md, 'The joint fit')",
+    )
+    q.add_argument(
+        "--joint-set",
+        nargs="+",
+        default=None,
+        metavar="KEY=VALUE",
+        help="inr: override the joint fit's settings (fields of blinr.fit.joint.JointConfig: window, stride, every, "
+        "min_frames, fit), VALUE as JSON",
     )
     q.add_argument("--progress", action="store_true", help="show a progress bar")
 
@@ -231,6 +247,23 @@ def _fit_settings(args) -> dict:
     return settings
 
 
+def _joint_config(args):
+    """The joint fit of an ``--method inr --fit full`` run (:class:`blinr.fit.joint.JointConfig` with the
+    ``--joint-set`` overrides), or None (``--joint off``, or nothing is fitted); bad settings fail here."""
+    settings = parse_settings(getattr(args, "joint_set", None), "--joint-set")
+    fitted = args.method == "inr" and getattr(args, "fit", "full") == "full"
+    if getattr(args, "joint", "on") == "off" or not fitted:
+        if settings:
+            raise ValueError("--joint-set: only with --method inr, --fit full and --joint on")
+        return None
+    from blinr.fit.joint import JointConfig
+
+    try:
+        return JointConfig(**settings)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"--joint-set: {exc}") from exc
+
+
 def parse_settings(items: list[str] | None, option: str = "--tracker-set") -> dict:
     """``KEY=VALUE`` items -> dict; VALUE parsed as JSON, else kept as a string."""
     out: dict = {}
@@ -267,6 +300,7 @@ def _check_settings(args, preset: str) -> dict:
     overrides = parse_settings(args.tracker_set)
     make_tracker(args.method, preset, overrides)
     _fit_settings(args)
+    _joint_config(args)
     return overrides
 
 
@@ -281,6 +315,7 @@ def _config(args, tracker_overrides: dict | None = None, **extra) -> dict:
         "seed": args.seed,
         "fit": args.fit if args.method == "inr" else None,
         "prior": args.prior if args.method == "inr" and args.fit == "full" else None,
+        "joint": None if (jc := _joint_config(args)) is None else dataclasses.asdict(jc),
     }
     cfg.update(extra)
     from blinr.track.pipeline import tracker_config_record
@@ -381,6 +416,7 @@ def _nuscenes_run(args) -> None:
         fit_fn=fit_fn,
         progress=args.progress,
         tracker_overrides=overrides,
+        joint=_joint_config(args),
         source=str(args.detections),
     )
     det_meta = {k: bool(meta.get(k, False)) for k in ("use_camera", "use_lidar", "use_radar", "use_map", "use_external")}
@@ -434,6 +470,7 @@ def _kitti_run(args) -> None:
         use_cameras_for_removal=False,
         progress=args.progress,
         tracker_overrides=overrides,
+        joint=_joint_config(args),
         source=str(det_path),
     )
     path = write_kitti_tracking(rf.path / "tracking_results.txt", seq, run.reported)
@@ -491,6 +528,7 @@ def _sequence_run(args) -> None:
         fit_fn=_fit_fn(args, rf),
         progress=args.progress,
         tracker_overrides=overrides,
+        joint=_joint_config(args),
         source=str(args.detections if args.detections is not None else Path(args.path) / "sequence.json"),
     )
     path = rf.write_json("tracking_results.json", nuscenes_results(seq, run.reported))

@@ -19,6 +19,9 @@ def _common_argv(args: argparse.Namespace) -> list[str]:
         argv += ["--tracker-set", *args.tracker_set]
     if args.fit_set:
         argv += ["--fit-set", *args.fit_set]
+    argv += ["--joint", args.joint]
+    if args.joint_set:
+        argv += ["--joint-set", *args.joint_set]
     return argv
 
 

@@ -152,7 +152,11 @@ def _detection(path: Path, w: str, d: dict) -> Detection:
         raise SequenceFormatError(f"{path}: {w}: field 'score' missing or not finite")
     score = _float(path, w, "score", d["score"])
     camera = _optional_str(path, w, "camera", d.get("camera"))
-    return Detection(_box(path, w, d.get("box")), score, str(d.get("label", "car")), camera=camera)
+    vel = d.get("velocity")
+    if vel is not None and (not isinstance(vel, list) or len(vel) != 2):
+        raise SequenceFormatError(f"{path}: {w}: field 'velocity' must be [vx, vy] (m/s) or absent, got {vel!r}")
+    velocity = None if vel is None else np.array([_float(path, w, "velocity", v) for v in vel])
+    return Detection(_box(path, w, d.get("box")), score, str(d.get("label", "car")), velocity=velocity, camera=camera)
 
 
 def _frame(path: Path, k: int, f: Any, folder: Path) -> tuple[Frame, list[Detection] | None]:

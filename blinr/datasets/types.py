@@ -43,10 +43,12 @@ class Detection:
 
 def detection_record(d: Detection) -> dict[str, Any]:
     """The JSON record of a detection (run folders, sequence folders): ``box`` (BOX7), ``score``, ``label``,
-    ``camera`` when known."""
+    ``camera`` and ``velocity`` (vx, vy, m/s, world) when known."""
     rec = {"box": [float(v) for v in d.box], "score": float(d.score), "label": d.label}
     if d.camera:
         rec["camera"] = d.camera
+    if d.velocity is not None:
+        rec["velocity"] = [float(v) for v in np.asarray(d.velocity).reshape(-1)[:2]]
     return rec
 
 

@@ -13,6 +13,8 @@ Validation (errors name the file and the field):
   otherwise it is an unknown sample token (error);
 - non-finite or malformed numbers, non-positive sizes, a zero quaternion: error; a quaternion whose norm is
   not 1 (beyond 1e-3) is normalised, with a log line;
+- ``velocity`` [vx, vy] (m/s, global) is kept for the tracker; [NaN, NaN] means unknown; a file whose every velocity
+  is [0, 0] carries none (logged, dropped);
 - a key given twice in one object (e.g. a sample token in ``results``): error;
 - samples of the sequence without an entry, or with an empty list: empty frames (logged).
 """
@@ -77,10 +79,10 @@ def parse_detection(path, where: str, d: Any) -> Detection:
     vel = d.get("velocity")
     velocity = None
     if vel is not None:
-        v = _numbers(path, where, "velocity", list(vel)[:2], 2) if isinstance(vel, (list, tuple)) and len(vel) >= 2 else None
-        if v is None:
+        if not isinstance(vel, (list, tuple)) or len(vel) < 2:
             raise DetectionFileError(f"{path}: {where}: field 'velocity' must be [vx, vy], got {vel!r}")
-        velocity = np.asarray(v)
+        if not all(isinstance(v, float) and math.isnan(v) for v in vel[:2]):  # [NaN, NaN]: the devkit's "unknown"
+            velocity = np.asarray(_numbers(path, where, "velocity", list(vel)[:2], 2))
     name = d["detection_name"]
     if not isinstance(name, str) or not name:
         raise DetectionFileError(f"{path}: {where}: field 'detection_name' must be a non-empty string")
@@ -108,6 +110,17 @@ def _check_tokens(path: Path, sequence: Sequence, results: dict, in_seq: list[st
         f"{path}: field 'results': none of its {len(results)} sample tokens belongs to sequence {sequence.name!r} "
         f"(first: {next(iter(results))!r}); is this a detections file for another scene?"
     )
+
+
+def _drop_placeholder_velocities(path: Path, per_frame: list[list[Detection]]) -> None:
+    """A file whose every velocity is exactly [0, 0] carries none (a detector without velocity head, or velocities
+    stripped): they are dropped, with a log line, so that the tracker does not take every car to stand still."""
+    dets = [d for frame in per_frame for d in frame]
+    with_v = [d for d in dets if d.velocity is not None]
+    if with_v and all(not np.any(d.velocity) for d in with_v):
+        log.info("%s: every field 'velocity' is [0, 0]: the file carries no velocities; they are not used", path)
+        for d in with_v:
+            d.velocity = None
 
 
 def read_detection_results(
@@ -157,6 +170,7 @@ def read_detection_results(
             if abs(math.hypot(*(float(v) for v in d["rotation"])) - 1.0) > 1e-3:  # (v ** 2 overflows at 1e155)
                 non_unit.append(where)
         per_frame[index[tok]] = dets
+    _drop_placeholder_velocities(path, per_frame)
     if non_unit:
         log.warning("%s: field 'rotation' is not a unit quaternion in %d detection(s), e.g. %s; normalised",
                     path, len(non_unit), non_unit[0])

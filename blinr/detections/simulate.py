@@ -42,6 +42,7 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
+from blinr.datasets.motion import annotation_velocities
 from blinr.datasets.types import Detection, Sequence
 from blinr.frames import transform_points, wrap_angle
 from blinr.scene import Camera
@@ -73,6 +74,7 @@ class SimulatorConfig:
     score_noise: float = 0.08
     fp_score_base: float = 0.05
     fp_score_gain: float = 0.45
+    sigma_velocity: float | None = None  # m/s: detections carry the truth's velocity plus this noise (None: no velocity)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -206,4 +208,23 @@ def simulate_detections(sequence: Sequence, seed: int = 0, config: SimulatorConf
         dets.extend(_false_positives(frame, cfg, rng))
         dets.sort(key=lambda d: -d.score)
         out.append(dets)
+    if cfg.sigma_velocity is not None:
+        add_velocities(sequence, out, cfg.sigma_velocity, seed, cfg.labels)
     return out
+
+
+def add_velocities(sequence: Sequence, detections: list[list[Detection]], sigma: float, seed: int = 0,
+                   labels: tuple[str, ...] = ("car",)) -> None:
+    """Give every detection (in place) a velocity (vx, vy, world, m/s): its car's true velocity (the nearest
+    annotation of ``labels`` in the frame within 3 m; none: a false positive, at rest) plus N(0, ``sigma``^2) per
+    axis, from a stream of its own (seed ``[seed, 2]``: the boxes and their other errors stay the same)."""
+    rng = np.random.default_rng([seed, 2])
+    truth = annotation_velocities(sequence, None)
+    for frame, dets in zip(sequence.frames, detections, strict=True):
+        anns = [a for a in frame.annotations if a.label in labels]
+        for d in dets:
+            dist = [float(np.linalg.norm(np.asarray(a.box[:2]) - d.box[:2])) for a in anns]
+            v = np.zeros(2)
+            if dist and min(dist) < 3.0:
+                v = truth[(frame.index, anns[int(np.argmin(dist))].instance_id)]
+            d.velocity = v + rng.normal(0.0, sigma, size=2)

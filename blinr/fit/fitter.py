@@ -521,6 +521,7 @@ class FitProblem:
     occluded: dict[int, str] = field(default_factory=dict)
     best: BestIterate | None = None  # filled by optimise() when the schedule has steps
     start_loss: torch.Tensor | None = None
+    final_render: object = None  # filled by collect(): the final render of every view, over black
 
     @property
     def n(self) -> int:
@@ -808,7 +809,8 @@ def collect(problem: FitProblem) -> None:
         for k, v in terms.items():
             p.terms_hist[k].append(v)
         R, t, s = objs.pose()
-        out = render_views(mesh, R, t, s, vs, background=None, shading=cfg.shading, cull_backfaces=cfg.cull_backfaces)
+        out = p.final_render = render_views(mesh, R, t, s, vs, background=None, shading=cfg.shading,
+                                            cull_backfaces=cfg.cull_backfaces)
         if p.sched.steps:
             p.stages.append((stage_label(p.sched.steps[-1].groups), p.over_photo(out, None)[p.primary_views]))
         yaw = objs.yaw()

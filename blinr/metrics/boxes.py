@@ -17,26 +17,14 @@ from typing import Any
 
 import numpy as np
 
+from blinr.datasets.motion import annotation_velocities
 from blinr.datasets.types import Detection, Sequence
 
 
 def gt_speeds(sequence: Sequence, label: str = "car") -> dict[tuple[int, str], float]:
     """Speed (m/s, bird's-eye) of every annotation of ``label``, keyed by (frame index, instance id): the centre's
     displacement to the neighbouring frames where the instance is annotated."""
-    where: dict[str, dict[int, np.ndarray]] = {}
-    times = {f.index: f.timestamp for f in sequence.frames}
-    for f in sequence.frames:
-        for a in f.annotations:
-            if a.label == label:
-                where.setdefault(a.instance_id, {})[f.index] = np.asarray(a.box[:2], dtype=float)
-    out = {}
-    for inst, pos in where.items():
-        idx = sorted(pos)
-        for k, i in enumerate(idx):
-            lo, hi = idx[max(k - 1, 0)], idx[min(k + 1, len(idx) - 1)]
-            dt = times[hi] - times[lo]
-            out[(i, inst)] = float(np.linalg.norm(pos[hi] - pos[lo]) / dt) if dt > 0 else 0.0
-    return out
+    return {k: float(np.linalg.norm(v)) for k, v in annotation_velocities(sequence, label).items()}
 
 
 def _size_error(box: np.ndarray, gt: np.ndarray) -> float:

@@ -152,6 +152,20 @@ def build_report(run_path: str | os.PathLike, out: str | os.PathLike, *, dataroo
     return Report(path=out, seconds=seconds, bytes=size, frames=len(tl.frames))
 
 
+def _joint_rows(rec: Mapping[str, Any], run_path: Path, assets: Path, frame: int) -> list[dict[str, Any]]:
+    """The frame's joint fits (docs/run_format.md ``joint_fits``) for :func:`pages.joint_html`, their strips copied."""
+    rows = []
+    for jf in rec.get("joint_fits", []):
+        tid = int(jf["track_id"])
+        src = images.asset_path(run_path, jf.get("strip"))
+        img = images.read_rgb(src) if src else None
+        res = [v["residual"] for v in jf.get("views") or [] if v.get("residual") is not None]
+        rows.append({"track": tid, "frames": jf.get("frames", []), "views": len(jf.get("views") or []),
+                     "residual": float(np.median(res)) if res else None, "fitted": jf.get("fitted", True),
+                     "strip": None if img is None else "../assets/" + _jpeg(assets / f"joint_{frame:06d}_t{tid:04d}.jpg", img)})
+    return rows
+
+
 def _write_pages(root: Path, run_path: Path, records: Mapping[int, Mapping], tl, inputs, tracker_cfg: Mapping[str, Any],
                  progress: bool, mosaic_width: int | None) -> None:
     labels = tuple(tracker_cfg["labels"]) if tracker_cfg.get("labels") else None
@@ -213,5 +227,6 @@ def _write_pages(root: Path, run_path: Path, records: Mapping[int, Mapping], tl,
                 last_fit[tid] = (f, fit)
         big = f"../assets/mosaic_full_{f:06d}.jpg" if (assets / f"mosaic_full_{f:06d}.jpg").is_file() else None
         html = pages.frame_html(f, frames, (f"../assets/mosaic_{f:06d}.jpg", big), f"../assets/bev_{f:06d}.png",
-                                pages.decisions_html(rows, _unmatched(rec, labels, min_score)), pages.objects_html(objects))
+                                pages.decisions_html(rows, _unmatched(rec, labels, min_score)),
+                                pages.objects_html(objects) + pages.joint_html(_joint_rows(rec, run_path, assets, f)))
         atomic_write_text(root / pages.frame_page(f), html)

@@ -206,3 +206,18 @@ def objects_html(rows: Sequence[Mapping[str, Any]]) -> str:
                    f'{" &rarr; track " + _swatch(r["track"]) + " " + str(r["track"]) if r.get("track") is not None else ""}'
                    f'<br>{escape(r.get("caption", ""))}</div>{strip}{r.get("loss_svg", "")}</div>')
     return "".join(out)
+
+
+def joint_html(rows: Sequence[Mapping[str, Any]]) -> str:
+    """Per joint fit of this frame (blinr.track.joint_window): the track, its window's frames and views, the median
+    own-mask residual, and the strip of its views (photos above, the track's one fitted car over them below)."""
+    if not rows:
+        return ""
+    out = ["<h3>Joint fits (a parked track's one car over its window of views)</h3>"]
+    for r in rows:
+        strip = f'<img src="{escape(r["strip"])}" alt="joint fit views">' if r.get("strip") else "(no strip)"
+        what = (f"frames {', '.join(str(f) for f in r['frames'])}, {r['views']} views, median residual "
+                f"{_fmt(r.get('residual'))}" if r.get("fitted", True) else "not fitted")
+        out.append(f'<div class="obj" id="joint-{r["track"]}"><div>track {_swatch(r["track"])} {r["track"]}<br>'
+                   f'{escape(what)}</div>{strip}</div>')
+    return "".join(out)

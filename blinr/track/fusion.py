@@ -89,13 +89,21 @@ def _camera(o: Observation, cameras: Sequence[Camera] | None) -> Camera | None:
 def observation_noise(o: Observation, cameras: Sequence[Camera] | None, cfg: FusionConfig
                       ) -> tuple[np.ndarray, ObservationNoise]:
     """The box the filter is updated with and its uncertainty: the detection's noise model, seen from the camera
-    that saw it (the best-placed one when unnamed); a fit (``o.detection_box`` set) adds its centre across the ray."""
+    that saw it (the best-placed one when unnamed); a fit (``o.detection_box`` set) adds its centre across the ray;
+    a detector's velocity counts with the model's ``velocity`` standard deviation."""
     cam = _camera(o, cameras)
     det_box = o.box if o.detection_box is None else o.detection_box
     noise = detection_noise(det_box, cfg.detector, cam)
     if o.detection_box is None or cam is None or cfg.fit_across_px is None:
-        return (o.box if cfg.fit_across_px is not None else det_box), noise
-    return fuse_fit(det_box, noise, o.box, cam, cfg.fit_across_px)
+        box = o.box if cfg.fit_across_px is not None else det_box
+    else:
+        box, noise = fuse_fit(det_box, noise, o.box, cam, cfg.fit_across_px)
+    return box, noise.with_velocity(o.velocity, cfg.detector.velocity)
+
+
+def _velocity(noise: ObservationNoise) -> tuple[np.ndarray, float] | None:
+    """An observed velocity for the motion decision: (vx, vy m/s, variance), or None."""
+    return None if noise.velocity is None else (noise.velocity, noise.var_velocity)
 
 
 def parked_estimate(views: Sequence[tuple[float, np.ndarray, ObservationNoise]]) -> tuple[np.ndarray, float, np.ndarray]:
@@ -135,9 +143,12 @@ class TrackFusion:
         lay = kf.layout
         r = lay.obs_cov(noise.total, noise.var_yaw, noise.var_size, np.asarray(box, dtype=float))
         kf.kf.P[: lay.dim_z, : lay.dim_z] = r  # the first observation's own uncertainty
-        kf.set_velocity(np.zeros(3), (cfg.init_speed * dt) ** 2)  # per frame of dt seconds
+        if noise.velocity is None:
+            kf.set_velocity(np.zeros(3), (cfg.init_speed * dt) ** 2)  # per frame of dt seconds
+        else:  # the detector's own velocity
+            kf.set_velocity(np.array([*noise.velocity, 0.0]) * dt, noise.var_velocity * dt * dt)
         self.recent.append((float(time), np.asarray(box, dtype=float)[:3].copy(), noise))
-        self.motion.observe(time, box[:3], noise.total)
+        self.motion.observe(time, box[:3], noise.total, _velocity(noise))
 
     def predict(self, kf: BoxKalman, dt: float) -> None:
         """Set the process noise of the track's mode for a step of ``dt`` seconds, then predict."""
@@ -149,10 +160,12 @@ class TrackFusion:
         """Robust Kalman update with the observation's own covariance; then the mode decision, and on a switch the
         velocity it implies (zero for parked, the window's for moving, per frame of ``dt`` s)."""
         kf.update(box, noise=noise, robust_nis=self.cfg.motion.robust_nis)
+        if noise.velocity is not None and self.motion.mode == "moving":
+            kf.update_velocity(noise.velocity * dt, noise.var_velocity * dt * dt)
         self.last_noise = noise
         view = (float(time), np.asarray(box, dtype=float)[:3].copy(), noise)
         self.recent.append(view)
-        switched = self.motion.observe(time, box[:3], noise.total)
+        switched = self.motion.observe(time, box[:3], noise.total, _velocity(noise))
         if switched == "parked":
             kf.set_velocity(np.zeros(3), 1e-8)
             self.views.extend(self.recent)  # the decision window's views were of the parked car

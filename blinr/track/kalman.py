@@ -173,6 +173,19 @@ class BoxKalman:
             self._size = box[3:6].copy()
         return self.box
 
+    def update_velocity(self, velocity: np.ndarray, var: float) -> None:
+        """Kalman update with an observed bird's-eye velocity (vx, vy) in metres per frame, variance ``var`` per axis
+        (a detector that estimates velocity; Joseph form, so P stays symmetric and positive)."""
+        n = self.layout.dim_x
+        h = np.zeros((2, n))
+        h[0, n - 3] = h[1, n - 2] = 1.0
+        p = self.kf.P
+        r = np.eye(2) * float(var)
+        k = p @ h.T @ np.linalg.inv(h @ p @ h.T + r)
+        self.kf.x = self.kf.x + k @ (np.asarray(velocity, dtype=float)[:2, None] - h @ self.kf.x)
+        a = np.eye(n) - k @ h
+        self.kf.P = a @ p @ a.T + k @ r @ k.T
+
     def centre_nis(self, centre: np.ndarray, cov: np.ndarray) -> float:
         """Normalised innovation squared of an observed centre (3,) with covariance ``cov`` (m^2):
         y^T (P_pos + cov)^-1 y, y = centre - predicted centre (chi-square with 3 dof when both are right)."""

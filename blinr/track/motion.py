@@ -72,9 +72,11 @@ class MotionConfig:
         return self.moving_q_pos * root, self.moving_q_acc * dt * dt, self.moving_q_yaw * root, self.q_size_rel * root
 
 
-def window_velocity(times: np.ndarray, centres: np.ndarray, covs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def window_velocity(times: np.ndarray, centres: np.ndarray, covs: np.ndarray,
+                    velocities: list[tuple[np.ndarray, float] | None] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Generalised least squares fit of p_i = p0 + v (t_i - t_mean) to observed centres (N, 3) at ``times`` (N,) s
-    with covariances (N, 3, 3) m^2. Returns v (3,) in m/s and its covariance (3, 3)."""
+    with covariances (N, 3, 3) m^2, and of v_xy = u_i to the observed bird's-eye velocities ``velocities`` (per
+    observation (u_i m/s, variance (m/s)^2 per axis), or None). Returns v (3,) in m/s and its covariance (3, 3)."""
     t = np.asarray(times, dtype=float)
     t = t - t.mean()
     a = np.zeros((6, 6))
@@ -84,6 +86,10 @@ def window_velocity(times: np.ndarray, centres: np.ndarray, covs: np.ndarray) ->
         j = np.hstack([np.eye(3), ti * np.eye(3)])  # d p_i / d (p0, v)
         a += j.T @ w @ j
         b += j.T @ w @ p
+    for vel in velocities or []:
+        if vel is not None:
+            a[3:5, 3:5] += np.eye(2) / vel[1]
+            b[3:5] += np.asarray(vel[0], dtype=float)[:2] / vel[1]
     cov = np.linalg.pinv(a)
     x = cov @ b
     return x[3:], cov[3:, 3:]
@@ -95,19 +101,23 @@ class MotionMode:
     def __init__(self, config: MotionConfig):
         self.config = config
         self.mode = "moving"
-        self._window: deque[tuple[float, np.ndarray, np.ndarray]] = deque(maxlen=config.window)
+        self._window: deque[tuple[float, np.ndarray, np.ndarray, tuple[np.ndarray, float] | None]] = deque(
+            maxlen=config.window)
         self.speed: float | None = None  # the window's bird's-eye speed, m/s (None: too few observations)
         self.speed_sigma: float | None = None  # its standard deviation, m/s
         self.velocity: np.ndarray | None = None  # the window's velocity, m/s
 
-    def observe(self, time: float, centre: np.ndarray, cov: np.ndarray) -> str | None:
-        """Add an observation; returns the new mode when it switches, else None."""
-        self._window.append((float(time), np.asarray(centre, dtype=float)[:3].copy(), np.asarray(cov, dtype=float)))
+    def observe(self, time: float, centre: np.ndarray, cov: np.ndarray,
+                velocity: tuple[np.ndarray, float] | None = None) -> str | None:
+        """Add an observation (and the detector's velocity with its variance, if it has one); returns the new mode when
+        it switches, else None."""
+        self._window.append((float(time), np.asarray(centre, dtype=float)[:3].copy(), np.asarray(cov, dtype=float),
+                             velocity))
         cfg = self.config
         if len(self._window) < cfg.min_obs or self._window[-1][0] - self._window[0][0] <= 0:
             return None
-        times, centres, covs = (np.array(x) for x in zip(*self._window, strict=True))
-        v, cv = window_velocity(times, centres, covs)
+        times, centres, covs = (np.array([w[k] for w in self._window]) for k in range(3))
+        v, cv = window_velocity(times, centres, covs, [w[3] for w in self._window])
         self.velocity = v
         self.speed = float(np.hypot(v[0], v[1]))
         self.speed_sigma = float(np.sqrt(max(np.linalg.eigvalsh(cv[:2, :2]).max(), 0.0)))

@@ -29,7 +29,7 @@ with another detector sets its own (``--tracker-set 'fusion={"detector": {"acros
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -41,8 +41,10 @@ class NoiseModel:
     """Standard deviations of an observation source: ``along_abs`` (m) + ``along_rel`` x range along the viewing ray
     per frame, and a per-car relative range bias ``bias_rel`` (persists over the car's frames); ``across_abs`` (m)
     + ``across_rel`` x range + ``across_px`` pixels (at the camera's focal length) across the ray, ``yaw`` (rad),
-    ``size_rel`` (relative, each of l, w, h). Without a camera (no ray), the larger of the two at the box's distance
-    from the ego origin is used in every direction."""
+    ``size_rel`` (relative, each of l, w, h), ``velocity`` (m/s per axis, of a detection that carries a velocity;
+    None: detections' velocities are not used).
+    Without a camera (no ray), the larger of the two at the box's distance from the ego origin is used in every
+    direction."""
 
     along_abs: float = 0.2
     along_rel: float = 0.04
@@ -52,9 +54,11 @@ class NoiseModel:
     across_px: float = 3.0
     yaw: float = 0.12
     size_rel: float = 0.08
+    velocity: float | None = None
 
     def __post_init__(self) -> None:
-        for name in ("along_abs", "along_rel", "bias_rel", "across_abs", "across_rel", "across_px", "yaw", "size_rel"):
+        for name in ("along_abs", "along_rel", "bias_rel", "across_abs", "across_rel", "across_px", "yaw", "size_rel",
+                     *(("velocity",) if self.velocity is not None else ())):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"NoiseModel.{name} must be a finite number >= 0, got {v!r}")
@@ -63,12 +67,14 @@ class NoiseModel:
 
 
 NOISE_MODELS: dict[str, NoiseModel] = {
-    # monocular camera detections (blinr's simulator's model, REFERENCE 10)
+    # monocular camera detections (blinr's simulator's model, REFERENCE 10). Their velocities are not used: at monocular
+    # detectors' ~1.5 m/s error (FCOS3D's nuScenes mAVE ~1.4) they changed AMOTA by -0.17..+0.12 on 10 synthetic
+    # streets (mean -0.015) and -0.008..+0.030 on scene-0916 (docs/benchmarks.md); {"velocity": 1.5} uses them
     "camera": NoiseModel(),
     # LiDAR boxes: ~0.1 m near, growing with range as the points thin out (0.22 m at 10 m, 0.4 m at 25 m), the same in
-    # every direction; headings and sizes from the points
+    # every direction; headings and sizes from the points; velocity from two sweeps (CenterPoint's nuScenes mAVE ~0.3)
     "lidar": NoiseModel(along_abs=0.1, along_rel=0.012, bias_rel=0.0, across_abs=0.1, across_rel=0.012, across_px=0.0,
-                        yaw=0.08, size_rel=0.05),
+                        yaw=0.08, size_rel=0.05, velocity=0.4),
 }
 
 
@@ -77,7 +83,9 @@ class ObservationNoise:
     """The uncertainty of one observation: ``cov`` (3, 3) of its centre's error of this frame, world frame, m^2;
     ``bias_cov`` (3, 3) of the part that persists per car (along the ray: (bias_rel x range)^2 u u^T); ``var_yaw``
     (rad^2); ``var_size`` ((sigma / size)^2 per dimension); ``origin`` (3,) the camera centre the range is measured
-    from (None: no ray); ``bias_rel`` the relative standard deviation of that persistent range bias."""
+    from (None: no ray); ``bias_rel`` the relative standard deviation of that persistent range bias; ``velocity`` the
+    observed bird's-eye velocity (vx, vy, m/s; None: not observed) and ``var_velocity`` its variance per axis
+    ((m/s)^2)."""
 
     cov: np.ndarray
     var_yaw: float
@@ -85,6 +93,8 @@ class ObservationNoise:
     origin: np.ndarray | None = None
     bias_cov: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
     bias_rel: float = 0.0
+    velocity: np.ndarray | None = None
+    var_velocity: float = 0.0
     _information: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
@@ -106,7 +116,17 @@ class ObservationNoise:
                "sigma_size_rel": round(math.sqrt(self.var_size), 5)}
         if self.origin is not None:
             rec["origin"] = [round(float(v), 4) for v in self.origin]
+        if self.velocity is not None:
+            rec["velocity"] = [round(float(v), 4) for v in self.velocity]
+            rec["sigma_velocity"] = round(math.sqrt(self.var_velocity), 4)
         return rec
+
+    def with_velocity(self, velocity: np.ndarray | None, sigma: float | None) -> ObservationNoise:
+        """This noise with an observed velocity (vx, vy, m/s) of standard deviation ``sigma`` per axis (either None:
+        no velocity is counted)."""
+        if velocity is None or sigma is None:
+            return self
+        return replace(self, velocity=np.asarray(velocity, dtype=float)[:2].copy(), var_velocity=float(sigma) ** 2)
 
 
 def ray_covariance(point: np.ndarray, origin: np.ndarray, sigma_along: float, sigma_across: float) -> np.ndarray:

@@ -82,7 +82,8 @@ def default_preset(method: str, dataset: str) -> str:
 
 
 def observations_from_detections(dets: Sequence[Detection]) -> list[Observation]:
-    return [Observation(box=d.box, score=d.score, label=d.label, camera=d.camera, detection_index=i) for i, d in enumerate(dets)]
+    return [Observation(box=d.box, score=d.score, label=d.label, camera=d.camera, detection_index=i, velocity=d.velocity)
+            for i, d in enumerate(dets)]
 
 
 # ----------------------------------------------------------------------------- the fitter boundary
@@ -188,13 +189,14 @@ def observations_from_fits(
         obs.append(
             Observation(
                 box=box, score=d.score, label=d.label, embedding=emb, camera=f.get("camera"),
-                detection_index=f["detection_index"], detection_box=d.box,
+                detection_index=f["detection_index"], detection_box=d.box, velocity=d.velocity,
             )
         )
     fitted = {f["detection_index"] for f in fits}
     for i in sorted(set(unfitted) - fitted):
         d = dets[i]
-        obs.append(Observation(box=d.box, score=d.score, label=d.label, camera=d.camera, detection_index=i))
+        obs.append(Observation(box=d.box, score=d.score, label=d.label, camera=d.camera, detection_index=i,
+                               velocity=d.velocity))
     return obs
 
 
@@ -244,6 +246,13 @@ def load_fitter(options: dict[str, Any] | None = None, patch_dir: str | Path | N
         sub = dataclasses.replace(frame, cameras=list(cameras))
         return fit_frame(sub, dets, config=cfg, prior=state["prior"])
 
+    def window(frames: list[Frame], boxes: list[np.ndarray], latents: list[np.ndarray | None],
+               overrides: dict[str, Any]) -> list[Any]:
+        from blinr.fit.joint import fit_window
+
+        return fit_window(frames, boxes, dataclasses.replace(cfg, **{**overrides, "patch_dir": None}), state["prior"], latents)
+
+    fn.window = window  # type: ignore[attr-defined]  # the joint fit over a window of frames (blinr.fit.joint)
     return fn
 
 
@@ -387,8 +396,60 @@ def _frame_observations(
     return fits, obs, skipped
 
 
+def _make_window(joint, method: str, fit_fn: FitFn | None):
+    """The joint-fit window of an INR run (None: no joint fit), fitting with ``fit_fn.window`` where it has one."""
+    if joint is None or method != "inr":
+        return None
+    import functools
+
+    from blinr.track.joint_window import JointWindow
+
+    if isinstance(joint, str):
+        if joint != "default":
+            raise ValueError(f"joint must be a JointConfig, 'default' or None, got {joint!r}")
+        from blinr.fit.joint import JointConfig
+
+        joint = JointConfig()
+
+    window_fn = getattr(fit_fn, "window", None)
+    return JointWindow(joint, None if window_fn is None else functools.partial(window_fn, overrides=joint.fit))
+
+
+def _joint_step(window, tracker, frame: Frame, cams: list[Camera], result, rec: dict[str, Any] | None,
+                run: RunFolder | None) -> list[dict[str, Any]]:
+    """The joint fits after a tracker step (replayed from a stored record ``rec``); their records, each with the
+    strip of its views (photos above, the fit over them below) written to the run's patches."""
+    from blinr.track.joint_window import joint_record
+
+    if rec is not None:
+        window.replay(tracker, frame, cams, result, rec.get("joint_fits", []))
+        return rec.get("joint_fits", [])
+    frames, fits = window.after_step(tracker, frame, cams, result)
+    out = []
+    for tid, jf in fits:
+        strip = None
+        if run is not None and jf.view_renders:
+            strip = _write_strip(run, f"joint_{frame.index:06d}_track{tid:04d}.jpg", jf.view_photos, jf.view_renders)
+        out.append(joint_record(tid, jf, frames, strip))
+    return out
+
+
+def _write_strip(run: RunFolder, name: str, top: list[np.ndarray], bottom: list[np.ndarray]) -> str:
+    """Two rows of patches side by side as a JPEG in the run's patches folder; its path relative to the run."""
+    from PIL import Image
+
+    img = np.concatenate([np.concatenate(top, axis=1), np.concatenate(bottom, axis=1)], axis=0)
+    path = Path(run.patches_dir) / name
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.jpg")
+    Image.fromarray((np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)).save(tmp, quality=90)
+    tmp.replace(path)
+    return str(path.relative_to(run.path))
+
+
 def _write_frame(run: RunFolder, frame: Frame, cams: list[Camera], dets: Sequence[Detection], fits: list[dict[str, Any]],
-                 result, skipped: list[dict[str, Any]], seconds: dict[str, float]) -> None:
+                 result, skipped: list[dict[str, Any]], seconds: dict[str, float],
+                 joint_fits: list[dict[str, Any]] | None = None) -> None:
     """The frame's timing, then its record (which marks the frame done)."""
     # seconds per stage beside the records (they differ run to run; the records do not). Written before the
     # record: a run killed between the two recomputes the frame (and rewrites its timing) instead of resuming a
@@ -404,6 +465,7 @@ def _write_frame(run: RunFolder, frame: Frame, cams: list[Camera], dets: Sequenc
             "fits": fits,
             "tracks": [t.to_record() for t in result.tracks],
             "skipped": skipped,
+            **({"joint_fits": joint_fits} if joint_fits else {}),
         }
     )
 
@@ -421,10 +483,13 @@ def run_tracking(
     progress: bool = False,
     tracker_overrides: dict[str, Any] | None = None,
     source: str | None = None,
+    joint: Any = "default",
 ) -> TrackingRun:
     """Track ``sequence`` with per-frame ``detections``; writes one record per frame to ``run``.
     ``tracker_overrides``: settings replacing the preset's (see :func:`make_tracker`); ``source``: where the
-    detections came from (a file), for messages."""
+    detections came from (a file), for messages; ``joint``: a :class:`blinr.fit.joint.JointConfig` (INR only: the
+    joint fit of parked tracks over a window of keyframes, :mod:`blinr.track.joint_window`; ``"default"``: the
+    default JointConfig), None for none."""
     t0 = time.perf_counter()
     if len(detections) != len(sequence.frames):
         raise ValueError(f"{len(detections)} frames of detections for {len(sequence.frames)} frames")
@@ -434,6 +499,7 @@ def run_tracking(
         fit_fn = load_fitter(patch_dir=None if run is None else run.patches_dir)
     if use_cameras_for_removal is None:
         use_cameras_for_removal = method == "inr"
+    window = _make_window(joint, method, fit_fn)
     done = set(run.completed_frames()) if run is not None else set()
     reported: list[list[TrackOutput]] = []
     resumed = 0
@@ -452,6 +518,8 @@ def run_tracking(
         t_fit = time.perf_counter()
         result = tracker.step(obs, cams if use_cameras_for_removal else None, timestamp=frame.timestamp)
         t_track = time.perf_counter()
+        joint_fits = [] if window is None else _joint_step(window, tracker, frame, cams, result, rec, run)
+        t_joint = time.perf_counter()
         reported.append(result.reported)
         if rec is not None:
             resumed += 1
@@ -460,8 +528,9 @@ def run_tracking(
         if n_unseen:
             log.info("frame %d: %d detection(s) %s are not tracked", frame.index, n_unseen, OUTSIDE_VIEW)
         if run is not None:
-            seconds = {"fit_s": round(t_fit - t_frame, 4), "track_s": round(t_track - t_fit, 4)}
-            _write_frame(run, frame, cams, dets, fits, result, fit_skipped + result.skipped, seconds)
+            seconds = {"fit_s": round(t_fit - t_frame, 4), "track_s": round(t_track - t_fit, 4),
+                       "joint_s": round(t_joint - t_track, 4)}
+            _write_frame(run, frame, cams, dets, fits, result, fit_skipped + result.skipped, seconds, joint_fits)
     return TrackingRun(reported=reported, seconds=time.perf_counter() - t0, frames_resumed=resumed)
 
 

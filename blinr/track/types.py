@@ -25,7 +25,8 @@ class Observation:
     camera the object was fitted in (optional); ``detection_index``: index of the detection in
     the frame's detection list it came from (-1 if none); ``detection_box``: the detection's own BOX7 when ``box`` is
     a fit's refinement of it (None: ``box`` is the detection's), which the tracker's fusion weighs with the fit by
-    their uncertainties (:func:`blinr.track.noise.fuse_fit`).
+    their uncertainties (:func:`blinr.track.noise.fuse_fit`); ``velocity``: the detector's bird's-eye velocity (vx, vy,
+    m/s, world) when it estimates one (None: unknown).
     """
 
     box: np.ndarray
@@ -35,6 +36,7 @@ class Observation:
     camera: str | None = None
     detection_index: int = -1
     detection_box: np.ndarray | None = None
+    velocity: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.box = np.asarray(self.box, dtype=float).reshape(-1)
@@ -51,6 +53,10 @@ class Observation:
             if self.embedding.size == 0 or not np.isfinite(self.embedding).all():
                 raise ValueError(f"{where}: embedding must be a non-empty finite 1-D vector")
         self.detection_index = int(self.detection_index)
+        if self.velocity is not None:
+            self.velocity = np.asarray(self.velocity, dtype=float).reshape(-1)
+            if self.velocity.shape != (2,) or not np.isfinite(self.velocity).all():
+                raise ValueError(f"{where}: velocity must be 2 finite numbers (vx, vy, m/s), got {self.velocity.tolist()}")
         if self.detection_box is not None:
             self.detection_box = np.asarray(self.detection_box, dtype=float).reshape(-1)
             if self.detection_box.shape != (7,) or not np.isfinite(self.detection_box).all():
