@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 #: file pattern -> the wall-clock keys it holds (they differ run to run; nothing else may)
-TIME_FIELDS = {"run.json": ("created",), "timing/*.json": ("fit_s", "track_s")}
+TIME_FIELDS = {"run.json": ("created",), "timing/*.json": ("fit_s", "track_s", "joint_s")}
 
 
 def run_folder_files(folder: Path) -> dict[str, bytes]:

@@ -5,7 +5,7 @@ blinr has no thread option for ``blinr track``: torch uses ``OMP_NUM_THREADS`` t
 and blinr only sets ``OMP_WAIT_POLICY=PASSIVE`` (blinr/__init__.py). The runs here set ``OMP_NUM_THREADS``.
 Each run has its own working directory and the same relative ``--out``, so ``run.json``'s ``command_line`` is
 the same. The fields that are wall-clock times: ``run.json``'s ``created`` and ``timing/NNNNNN.json``'s
-``fit_s`` and ``track_s`` (frame records' ``timestamp`` is the frame's time in the sequence: data).
+``fit_s``, ``track_s`` and ``joint_s`` (frame records' ``timestamp`` is the frame's time in the sequence: data).
 """
 
 from __future__ import annotations

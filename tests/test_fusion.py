@@ -242,5 +242,17 @@ def test_the_report_draws_each_fused_centre_with_its_uncertainty():
     rec = {"tracks": [t.to_record() for t in tracks[-1:]], "detections": [], "fits": [],
            "cameras": [{"T_world_to_cam": cams[-1].T_world_to_cam.tolist()}]}
     assert len(rec["tracks"][0]["motion"]["centre_cov_xy"]) == 2
-    assert bev_title(rec, 5, None).endswith("\nfused centres: 2-sigma ellipses, P = parked")
+    assert bev_title(rec, 5, None).endswith("\nfused centres: 2-sigma ellipses, P = parked; x: each track's detections")
     assert bev_png({5: rec}, 5)[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_bird_s_eye_trail_shows_the_refined_track_beside_its_detections():
+    from blinr.report.images import track_trail
+
+    dets = [{"box": [float(i), 1.0, 0, 4, 2, 1.5, 0]} for i in range(3)]
+    records = {i: {"tracks": [{"track_id": 7, "box": [float(i), 0.0, 0, 4, 2, 1.5, 0], "detection_index": None if i == 1 else i}],
+                   "detections": dets} for i in range(3)}
+    path, seen = track_trail(records, [0, 1, 2], 7)
+    assert path.tolist() == [[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]
+    assert seen.tolist() == [[0.0, 1.0], [2.0, 1.0]]  # frame 1: the track was not matched
+    assert track_trail(records, [0, 1, 2], 8)[0].shape == (0, 2)

@@ -144,16 +144,33 @@ def bev_title(rec: Mapping, frame: int, gt: Sequence | None) -> str:
              ("tracks coloured", bool(reported))]
     title = f"frame {frame}: " + ", ".join([k for k, on in drawn if on] + ["camera red"])
     if any(t.get("motion") for t in reported):
-        title += "\nfused centres: 2-sigma ellipses, P = parked"
+        title += "\nfused centres: 2-sigma ellipses, P = parked; x: each track's detections"
     return title
+
+
+def track_trail(records: Mapping[int, Mapping], frames: Sequence[int], track_id: int) -> tuple[np.ndarray, np.ndarray]:
+    """A track's bird's-eye trail over ``frames``: its reported centres (N, 2) and the centres of the detections it
+    was matched to (M, 2): the refined trajectory beside what the detector said."""
+    path, seen = [], []
+    for i in frames:
+        rec = records[i]
+        t = next((u for u in rec.get("tracks", []) if int(u["track_id"]) == track_id), None)
+        if t is None:
+            continue
+        path.append(np.asarray(t["box"][:2], float))
+        det = t.get("detection_index")
+        if det is not None and 0 <= int(det) < len(rec.get("detections", [])):
+            seen.append(np.asarray(rec["detections"][int(det)]["box"][:2], float))
+    return np.array(path).reshape(-1, 2), np.array(seen).reshape(-1, 2)
 
 
 def bev_png(records: Mapping[int, Mapping], frame: int, gt: Sequence[tuple[str, np.ndarray]] | None = None,
             history: int = 10, radius: float = 50.0, dpi: int = 100) -> bytes:
     """PNG bird's-eye view of ``frame``, framed on its tracks and fits (:func:`bev_frame`, at most ``radius`` metres
     around the first camera): GT (black), detections (grey), fitted boxes (dashed) and reported tracks in their
-    colours with their last ``history`` centres, the 2-sigma ellipse of each fused centre and P on parked ones
-    (``tracks[].motion``); the title names what is drawn."""
+    colours with their last ``history`` centres and the detections they were matched to (x, :func:`track_trail`),
+    the 2-sigma ellipse of each fused centre and P on parked ones (``tracks[].motion``); the title names what is
+    drawn."""
     rec = records[frame]
     cams = rec.get("cameras", [])
     camera = np.linalg.inv(np.asarray(cams[0]["T_world_to_cam"], float))[:2, 3] if cams else np.zeros(2)
@@ -176,10 +193,11 @@ def bev_png(records: Mapping[int, Mapping], frame: int, gt: Sequence[tuple[str, 
             tid = int(t["track_id"])
             col = np.array(track_colour(tid)) / 255.0
             _outline(ax, t["box"], color=col, lw=1.6)
-            path = [next(np.asarray(u["box"][:2], float) for u in records[i]["tracks"] if int(u["track_id"]) == tid)
-                    for i in earlier if any(int(u["track_id"]) == tid for u in records[i]["tracks"])]
+            path, seen = track_trail(records, earlier, tid)
             if len(path) > 1:
-                ax.plot(*np.array(path).T, color=col, lw=1.0, alpha=0.7)
+                ax.plot(*path.T, color=col, lw=1.0, alpha=0.7)
+            if len(seen):
+                ax.plot(*seen.T, ls="none", marker="x", ms=3.5, mew=0.8, color=col, alpha=0.7)
             motion = t.get("motion") or {}
             if motion.get("centre_cov_xy"):
                 ax.plot(*sigma_ellipse(t["box"][:2], motion["centre_cov_xy"]).T, color=col, lw=0.7, alpha=0.8)
