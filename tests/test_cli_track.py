@@ -409,3 +409,16 @@ def test_report_of_a_nuscenes_run_links_the_cameras_at_full_size(nuscenes_scene_
     assert cv2.imread(str(assets / "mosaic_full_000001.jpg")).shape[1] == 1600  # the camera's own
     page = (tmp_path / "rep" / "frames" / "000001.html").read_text()
     assert '<a href="../assets/mosaic_full_000001.jpg"><img class="wide"' in page
+
+
+def test_joint_settings_are_checked_before_the_run_folder_exists(nuscenes_scene_dir, gt_file, tmp_path, capsys):
+    out = tmp_path / "bad"
+    base = ["--method", "inr", "--prior", "standin", "--cameras", "CAM_FRONT", "--frames", "10:11"]
+    assert _track(nuscenes_scene_dir, gt_file, out, *base, "--joint-set", "windw=3") == 2
+    assert "--joint-set" in capsys.readouterr().err and not out.exists()
+    assert _track(nuscenes_scene_dir, gt_file, out, *base, "--joint-set", "window=2", "min_frames=3") == 2
+    assert "min_frames" in capsys.readouterr().err and not out.exists()
+    assert _track(nuscenes_scene_dir, gt_file, out, "--method", "ab3dmot", "--joint-set", "window=2") == 2
+    assert "only with --method inr" in capsys.readouterr().err and not out.exists()
+    assert _track(nuscenes_scene_dir, gt_file, out, *base, "--joint", "off") == 0
+    assert json.loads((out / "run.json").read_text())["config"]["joint"] is None
