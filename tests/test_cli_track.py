@@ -43,10 +43,16 @@ def _eval(root, results, capsys):
 
 def test_gt_as_detections_scores_one(nuscenes_scene_dir, gt_file, tmp_path, capsys):
     out = tmp_path / "inr"
-    assert _track(nuscenes_scene_dir, gt_file, out, "--method", "inr", "--fit", "none") == 0
+    only = ["--tracker-set", "report_lost_parked=0"]  # only what was detected: perfect
+    assert _track(nuscenes_scene_dir, gt_file, out, "--method", "inr", "--fit", "none", *only) == 0
     m = _eval(nuscenes_scene_dir, out / "tracking_results.json", capsys)
     assert set(m) == {"amota", "amotp", "mota", "recall", "ids", "fp", "fn", "samples_scored", "samples_in_scenes"}
     assert m["amota"] >= 0.99 and m["ids"] == 0 and m["samples_scored"] == m["samples_in_scenes"] == 41
+    # by default a lost parked track is reported for 2 more frames: a car the devkit drops from the ground truth while
+    # it is still there (hidden from the LiDAR) is then a false positive, nothing is missed
+    assert _track(nuscenes_scene_dir, gt_file, tmp_path / "inr2", "--method", "inr", "--fit", "none") == 0
+    m2 = _eval(nuscenes_scene_dir, tmp_path / "inr2" / "tracking_results.json", capsys)
+    assert 0.95 <= m2["amota"] < m["amota"] and m2["ids"] == 0 and m2["fn"] == 0 and m2["fp"] > m["fp"]
     # ground truth is precise: the file says so (meta.blinr_gt), and the fusion weighs it with the lidar noise model
     from blinr.track.noise import NOISE_MODELS
 

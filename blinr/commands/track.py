@@ -256,8 +256,13 @@ def _joint_config(args):
         if settings:
             raise ValueError("--joint-set: only with --method inr, --fit full and --joint on")
         return None
-    from blinr.fit.joint import JointConfig
+    try:
+        from blinr.fit.joint import JointConfig
+    except ImportError as exc:
+        from blinr.track.pipeline import FitterUnavailable
 
+        raise FitterUnavailable(f"fitter not available: --method inr needs blinr.fit ({exc}); use --method ab3dmot "
+                                "meanwhile") from exc
     try:
         return JointConfig(**settings)
     except (TypeError, ValueError) as exc:
