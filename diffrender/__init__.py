@@ -16,11 +16,11 @@ Imports nothing from blinr.
 
 from .camera import crop_image, crop_intrinsics, full_frame_box, intrinsics, look_at, project, world_to_camera
 from .raster import Raster, interpolate, rasterize
-from .shading import composite, face_normals, shade_lambert, texture, vertex_normals
+from .shading import composite, face_normals, shade_lambert, shade_sun_sky, sun_sky_factors, texture, vertex_normals
 from .silhouette import EdgeTopology, antialias, edge_topology
 
 __all__ = [
     "EdgeTopology", "Raster", "antialias", "composite", "crop_image", "crop_intrinsics", "edge_topology", "face_normals",
-    "full_frame_box", "interpolate", "intrinsics", "look_at", "project", "rasterize", "shade_lambert", "texture",
-    "vertex_normals", "world_to_camera",
+    "full_frame_box", "interpolate", "intrinsics", "look_at", "project", "rasterize", "shade_lambert", "shade_sun_sky",
+    "sun_sky_factors", "texture", "vertex_normals", "world_to_camera",
 ]

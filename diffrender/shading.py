@@ -1,10 +1,12 @@
-"""Texture lookup, Lambert shading, vertex normals and compositing."""
+"""Texture lookup, Lambert and sun-and-sky shading, vertex normals and compositing."""
 
 from __future__ import annotations
 
+import math
+
 import torch
 
-__all__ = ["texture", "shade_lambert", "composite", "vertex_normals", "face_normals"]
+__all__ = ["texture", "shade_lambert", "shade_sun_sky", "sun_sky_factors", "composite", "vertex_normals", "face_normals"]
 
 
 def texture(images: torch.Tensor, uv: torch.Tensor, image_index: torch.Tensor | int | None = None, *,
@@ -72,6 +74,50 @@ def shade_lambert(albedo: torch.Tensor, normals: torch.Tensor, light_dir, ambien
     ndl = dot * torch.rsqrt((normals * normals).sum(-1, keepdim=True).clamp_min(1e-24))
     ndl = ndl.abs() if two_sided else ndl.clamp_min(0)
     return albedo * (ambient + diffuse * ndl)
+
+
+def _unit(x: torch.Tensor) -> torch.Tensor:
+    """``x / |x|`` along the last axis (zero vectors stay zero)."""
+    return x * torch.rsqrt((x * x).sum(-1, keepdim=True).clamp_min(1e-24))
+
+
+def sun_sky_factors(normals: torch.Tensor, view_dirs: torch.Tensor, sun_dir, sun_rgb, sky_rgb, ground_rgb=None,
+                    specular=0.0, shininess=32.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """The diffuse factor D and the specular term S of a sun and a sky: colour = albedo * D + S.
+
+    Args:
+        normals: (..., 3) surface normals (normalised here; a zero normal sees half sky, half ground).
+        view_dirs: (..., 3) from the surface towards the eye (normalised here).
+        sun_dir: (3,) or (..., 3) towards the sun (normalised here).
+        sun_rgb, sky_rgb, ground_rgb: (C,) or (..., C) radiance factors: a surface facing the sun gets
+            ``sun_rgb`` from it; the sky's ``sky_rgb`` (from +z) and ``ground_rgb`` (from -z, None: 0) are blended by
+            the normal's z, ``sky (1 + n_z) / 2 + ground (1 - n_z) / 2`` (a hemispherical ambient).
+        specular: scalar, (..., 1) or (..., C) weight of a normalised Blinn-Phong lobe of the sun,
+            ``(s + 8) / (8 pi) max(0, n . h)^s max(0, n . l)``, h the half vector of l and v, s = ``shininess``.
+    Returns:
+        D (..., C) = ``sun max(0, n . l) + sky(n)`` and S (..., C) = ``specular sun lobe``.
+
+    Every input is in the same frame, z up (world space: one light for all views). Differentiable w.r.t. all of
+    them (the lobe's derivative at n . h = 0 needs shininess > 1)."""
+    like = dict(dtype=normals.dtype, device=normals.device)
+    sun, sky = torch.as_tensor(sun_rgb, **like), torch.as_tensor(sky_rgb, **like)
+    ground = torch.zeros_like(sky) if ground_rgb is None else torch.as_tensor(ground_rgb, **like)
+    n, v = _unit(normals), _unit(view_dirs)
+    light = _unit(torch.as_tensor(sun_dir, **like))
+    ndl = (n * light).sum(-1, keepdim=True).clamp_min(0.0)
+    nz = n[..., 2:3]
+    diffuse = sun * ndl + sky * (0.5 + 0.5 * nz) + ground * (0.5 - 0.5 * nz)
+    s = torch.as_tensor(shininess, **like)
+    ndh = (n * _unit(light + v)).sum(-1, keepdim=True).clamp_min(0.0)
+    lobe = (s + 8.0) / (8.0 * math.pi) * ndh.pow(s) * ndl
+    return diffuse, torch.as_tensor(specular, **like) * sun * lobe
+
+
+def shade_sun_sky(albedo: torch.Tensor, normals: torch.Tensor, view_dirs: torch.Tensor, sun_dir, sun_rgb, sky_rgb,
+                  ground_rgb=None, specular=0.0, shininess=32.0) -> torch.Tensor:
+    """``albedo * D + S`` (..., C) of :func:`sun_sky_factors` (same arguments; albedo (..., C), linear values)."""
+    diffuse, spec = sun_sky_factors(normals, view_dirs, sun_dir, sun_rgb, sky_rgb, ground_rgb, specular, shininess)
+    return albedo * diffuse + spec
 
 
 def composite(color: torch.Tensor, mask: torch.Tensor, background) -> torch.Tensor:
