@@ -467,3 +467,68 @@ def test_fit_phases_and_timings_in_the_result(synthetic, prior):
         np.testing.assert_array_equal(a.box, b.box)
     nothing = prepare_fit(frame, [Detection(box=dets[0].box, score=0.9, label="bus")], {"CAM": photo}, cfg, prior=prior)
     assert isinstance(nothing, FrameFits) and not nothing[0].fitted and nothing.timings.steps == []
+
+
+# ------------------------------------------------------------------------------------------ image formation
+
+
+def _sunlit(prior, elevation_deg, azimuth_deg):
+    """The synthetic frame's cars lit by a known sun and sky (FitConfig.light's model), over the textured background."""
+    from blinr.fit.light import SunSky, sun_direction
+
+    truth = SunSky(1)
+    truth.params.update(sun_dir=sun_direction(elevation_deg, azimuth_deg), log_sun=torch.tensor([1.0, 0.95, 0.85]).log(),
+                        log_sky=torch.tensor([0.25, 0.3, 0.4]).log(), log_ground=torch.full((3,), 0.1).log())
+    ws, wt = _latents(prior, len(GT))
+    m, b = prior.generate(ws, wt), torch.tensor(GT, dtype=torch.float32)
+    with torch.no_grad():
+        rgb, inst = render_camera(m, yaw_matrix(b[:, 6]), b[:, :3], b[:, 3:6].amax(1) / 0.9, _camera(), [0, 1, 2], light=truth)
+    rng = np.random.default_rng(0)
+    bg = np.kron(0.35 + 0.3 * rng.random((H // 6 + 1, W // 6 + 1, 3)), np.ones((6, 6, 1)))[:H, :W]
+    return np.where(inst[..., None] >= 0, rgb, bg).astype(np.float32)
+
+
+def test_the_light_fit_recovers_a_known_sun_and_explains_the_photo_better(prior):
+    """Cars rendered under a sun at 35 deg elevation, 120 deg azimuth: the sun_sky fit (which starts at 60 deg, 0 deg)
+    finds it (measured 4.4 deg off; at (50, -60), (25, 200), (70, 30): 3.5, 2.0, 0.9 deg) and its final loss is
+    below the unlit fit's (measured 0.47 x)."""
+    from blinr.fit.light import sun_direction
+
+    photo = _sunlit(prior, 35.0, 120.0)
+    frame = Frame(index=0, timestamp=0.0, token="sunlit", cameras=[_camera()])
+    dets = [Detection(box=b, score=0.9, label="car") for b in GT]
+    flat = fit_frame(frame, dets, {"CAM": photo}, FitConfig(), prior=prior)
+    lit = fit_frame(frame, dets, {"CAM": photo}, FitConfig(light="sun_sky"), prior=prior)
+    assert flat.light is None and set(lit.light["gain"]) == {"CAM"} and lit.light["gain"]["CAM"] == 1.0
+    found = sun_direction(lit.light["sun_elevation_deg"], lit.light["sun_azimuth_deg"])
+    error = float(torch.rad2deg(torch.arccos((found * sun_direction(35.0, 120.0)).sum().clamp(-1, 1))))
+    assert error < 10.0, lit.light
+    assert sum(r.losses[-1] for r in lit) < 0.7 * sum(r.losses[-1] for r in flat)
+
+
+def test_light_parts_gains_and_config():
+    """Gains have geometric mean 1 over the used cameras; the shipped prior's parts give specular weights in the
+    table's range (the stand-in has none); a Lambert blend beside a light is refused."""
+    from blinr.fit.light import PART_SPECULAR, SunSky, part_specular
+
+    light = SunSky(3, used=torch.tensor([True, False, True]))
+    light.params["log_gain"] = torch.tensor([0.2, 5.0, 0.6])
+    g = light.gains()
+    assert torch.allclose(g, torch.tensor([-0.2, 4.6, 0.2]).exp()) and abs(float(g[[0, 2]].log().sum())) < 1e-6
+    assert set(light.summary(["A", "B", "C"])["gain"]) == {"A", "C"}
+    assert part_specular(TemplatePrior(), None, None, {}) is None
+    with pytest.raises(ValueError, match="shading must be 0"):
+        FitConfig(light="sun_sky", shading=0.5)
+    with pytest.raises(ValueError, match="light"):
+        FitConfig(light="sun")
+    from blinr.prior import load_prior
+
+    try:
+        G = load_prior()
+    except (FileNotFoundError, RuntimeError) as e:
+        pytest.skip(f"no shipped prior weights: {e}")
+    ws = torch.as_tensor(G.w_avg_shape).float().reshape(1, -1)
+    mesh, cache = G.geometry(ws), {}
+    spec = part_specular(G, mesh, ws, cache)
+    assert spec.shape == (len(mesh.verts), 1) and part_specular(G, mesh, ws, cache) is spec
+    assert min(PART_SPECULAR) - 1e-6 <= float(spec.min()) < float(spec.max()) <= max(PART_SPECULAR) + 1e-6

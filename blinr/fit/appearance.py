@@ -37,10 +37,21 @@ def to_colour_space(rgb: torch.Tensor, space: str, dim: int = -1) -> torch.Tenso
     raise ValueError(f"colour space must be 'lab' or 'rgb', got {space!r}")
 
 
+def srgb_to_linear(x: torch.Tensor) -> torch.Tensor:
+    """Linear values of sRGB values (clamped to [0, 1]); differentiable."""
+    x = x.clamp(0.0, 1.0)
+    return torch.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055).clamp_min(1e-8) ** 2.4)
+
+
+def linear_to_srgb(x: torch.Tensor) -> torch.Tensor:
+    """sRGB values of linear values (clamped to [0, 1]; inverse of :func:`srgb_to_linear`); differentiable."""
+    x = x.clamp(0.0, 1.0)
+    return torch.where(x <= 0.0031308, 12.92 * x, 1.055 * x.clamp_min(1e-8) ** (1.0 / 2.4) - 0.055)
+
+
 def srgb_to_lab(rgb: torch.Tensor, dim: int = -1) -> torch.Tensor:
     """CIE L*a*b* (L in [0, 100]) of sRGB values in [0, 1] along ``dim``; differentiable."""
-    x = rgb.movedim(dim, -1).clamp(0.0, 1.0)
-    lin = torch.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055).clamp_min(1e-8) ** 2.4)
+    lin = srgb_to_linear(rgb.movedim(dim, -1))
     xyz = lin @ _XYZ_FROM_RGB.to(lin).T / _WHITE_D65.to(lin)
     d = 6.0 / 29.0
     f = torch.where(xyz > d**3, xyz.clamp_min(1e-8) ** (1.0 / 3.0), xyz / (3 * d * d) + 4.0 / 29.0)
@@ -95,7 +106,7 @@ def _subsample(view: torch.Tensor, keep: torch.Tensor, max_px: int) -> torch.Ten
 def prefit_texture(G, mesh, w_s: torch.Tensor, w_t: torch.Tensor, w_avg: torch.Tensor, rendered, photo: torch.Tensor,
                    valid: torch.Tensor, obj_of_view: torch.Tensor, *, iters: int = 40, lr: float = 0.15,
                    w_reg: float = 1.0, alpha: float = 0.7, eps: float = 0.02, space: str = "lab",
-                   w_quantile: float = 0.0, max_px: int = 256) -> torch.Tensor:
+                   w_quantile: float = 0.0, max_px: int = 256, light=None) -> torch.Tensor:
     """w_T (N, Dt) fitted to the photo's colours at the interior pixels of every view, geometry fixed.
 
     ``mesh``: the generated geometry (``verts``, ``vert_object``) the ``rendered`` result (from
@@ -105,7 +116,9 @@ def prefit_texture(G, mesh, w_s: torch.Tensor, w_t: torch.Tensor, w_avg: torch.T
     views of the view's pixel mean), plus ``w_quantile`` x the distance between the sorted colours of
     render and photo per view (their colour distributions), plus ``w_reg`` x Eq. 9 toward ``w_avg``. At
     most about ``max_px`` interior pixels per view are used. With shading in ``rendered``, the render's
-    shading factor is kept fixed and multiplies the colours."""
+    shading factor is kept fixed and multiplies the colours. With a ``light`` (:class:`blinr.fit.light.SunSky`, the
+    one ``rendered`` was drawn with), the colours are shaded by it at each pixel's fixed normal and view direction, and
+    its parameters move with w_T (Adam at ``light.lr``): the frame's light is fitted to all of its views at once."""
     rast = rendered.raster
     if rast is None or rast.pix.numel() == 0:
         return w_t
@@ -131,6 +144,10 @@ def prefit_texture(G, mesh, w_s: torch.Tensor, w_t: torch.Tensor, w_avg: torch.T
     avg = w_avg.to(w0).reshape(-1)
     coef = torch.zeros_like(w0, requires_grad=True)  # w_T = w0 + coef
     opt = torch.optim.Adam([coef], lr=lr)
+    surface = None
+    if light is not None:
+        surface = [None if x is None else x.detach()[keep] for x in rendered.surface]
+        opt.add_param_group({"params": light.trainable(), "lr": light.lr})
     if w_quantile > 0:
         # per view and channel, the photo's pixel values in sorted order (1D optimal transport targets)
         offset = view[:, None].to(target.dtype) * 1000.0  # sorts by view first (colour values are < 1000 apart)
@@ -141,7 +158,9 @@ def prefit_texture(G, mesh, w_s: torch.Tensor, w_t: torch.Tensor, w_avg: torch.T
         wt = w0 + coef
         col = colours(wt)  # (U, 3)
         rgb = (bary[:, :, None] * col[inverse]).sum(1)
-        if shade is not None:
+        if surface is not None:
+            rgb = light.shade(rgb, *surface)
+        elif shade is not None:
             rgb = rgb * shade
         r_col = to_colour_space(rgb, space)
         d = charbonnier_delta_e(r_col, target, eps)
@@ -155,4 +174,6 @@ def prefit_texture(G, mesh, w_s: torch.Tensor, w_t: torch.Tensor, w_avg: torch.T
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+    if light is not None:
+        light.trainable(False)
     return (w0 + coef).detach()

@@ -34,6 +34,7 @@ import torch
 from blinr.datasets.types import Detection, Frame
 from blinr.fit.appearance import prefit_texture, robust_colour_loss
 from blinr.fit.best import BestIterate, objective
+from blinr.fit.light import SunSky, make_light, part_specular
 from blinr.fit.losses import embedding_regulariser, masked_rgb_l2
 from blinr.fit.perceptual import PERCEPTUAL, find_vgg16_weights, make_perceptual
 from blinr.fit.render import ViewSet, build_views, end_on_angle, render_views, so3_exp, yaw_matrix
@@ -80,7 +81,9 @@ class FitConfig:
     shared between depth and scale by their uncertainties (the image alone cannot tell them apart).
     Rendering: ``patch_size`` (working resolution of each object-centred patch), ``pad_frac`` /
     ``pad_image_frac`` (window padding), ``background`` (``photo``: renders are composited over the
-    photo patch, ``black``), ``shading`` (Lambert blend). ``labels``: detection classes fitted
+    photo patch, ``black``), ``shading`` (Lambert blend), ``light`` (``sun_sky``: one sun and sky per frame and a gain
+    per camera, fitted in the colour pre-fit at ``light_lr``, :mod:`blinr.fit.light`; ``none``: the albedo).
+    ``labels``: detection classes fitted
     (others are returned unfitted). ``size_from``: ``detection`` (refined size = detection size x
     s / s0) or ``mesh`` (generated mesh's extent x s). ``flip_test``: also try yaw + pi at the start
     and keep the better of the two per object. ``mesh_cells``: tet grid the prior's surface is
@@ -124,6 +127,8 @@ class FitConfig:
     scale_sigma: float = 0.07
     background: str = "plate"
     shading: float = 0.0
+    light: str = "none"
+    light_lr: float = 0.05
     cull_backfaces: bool = True
     latent_init: str = "reference"
     labels: tuple[str, ...] = ("car",)
@@ -142,10 +147,12 @@ class FitConfig:
         for name, allowed in (
             ("rotation", ("yaw", "so3")), ("translation", ("ray", "world")), ("background", ("plate", "photo", "black")),
             ("latent_init", ("reference", "avg")), ("size_from", ("detection", "mesh")), ("preset", SCHEDULES),
-            ("perceptual", (*PERCEPTUAL, "auto")), ("colour_space", ("lab", "rgb")),
+            ("perceptual", (*PERCEPTUAL, "auto")), ("colour_space", ("lab", "rgb")), ("light", ("none", "sun_sky")),
         ):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"FitConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if self.light != "none" and self.shading > 0:
+            raise ValueError(f"FitConfig.shading must be 0 with light={self.light!r} (the light shades), got {self.shading!r}")
         if self.patch_size < 16:
             raise ValueError(f"FitConfig.patch_size must be >= 16, got {self.patch_size}")
         bad = set(self.lr) - set(GROUPS)
@@ -485,11 +492,12 @@ class FitTimings:
 
 class FrameFits(list):
     """What :func:`fit_frame` returns: the list of :class:`FitResult` (one per detection, in order) with the
-    call's :class:`FitTimings` as ``timings``."""
+    call's :class:`FitTimings` as ``timings`` (and with ``FitConfig.light`` the fitted light as ``light``)."""
 
     def __init__(self, results=(), timings: FitTimings | None = None):
         super().__init__(results)
         self.timings = timings or FitTimings()
+        self.light: dict | None = None  # FitConfig.light: the frame's fitted light (SunSky.summary)
 
 
 @dataclass
@@ -520,6 +528,7 @@ class FitProblem:
                                                                                   "embed": []})
     occluded: dict[int, str] = field(default_factory=dict)
     best: BestIterate | None = None  # filled by optimise() when the schedule has steps
+    light: SunSky | None = None  # the frame's light (FitConfig.light), fitted in the colour pre-fit
     start_loss: torch.Tensor | None = None
 
     @property
@@ -545,14 +554,20 @@ class FitProblem:
         a, img = out.alpha.detach(), out.rgb.detach() + (1.0 - out.alpha.detach()) * self.vs.photo
         return img if background is None else img - (1.0 - a) * background
 
+    def render(self, mesh, background: torch.Tensor | None, keep_raster: bool = False):
+        """:func:`render_views` of the current pose with the config's image formation (and the frame's light)."""
+        R, t, s = self.objs.pose()
+        spec = None if self.light is None else part_specular(self.G, mesh, self.objs.params["shape"], self.cache)
+        return render_views(mesh, R, t, s, self.vs, background=background, shading=self.cfg.shading,
+                            cull_backfaces=self.cfg.cull_backfaces, keep_raster=keep_raster, light=self.light, specular=spec)
+
     def losses(self, step):
         """Per-object total loss (n,), the per-object terms, the render and the mesh at the current parameters."""
         G, objs, vs, cfg, n, obj_of_view = self.G, self.objs, self.vs, self.cfg, self.n, self.obj_of_view
         t0 = time.perf_counter()
         mesh = _generate(G, objs, step, self.cache)
         t1 = time.perf_counter()
-        R, t, s = objs.pose()
-        out = render_views(mesh, R, t, s, vs, background=self.background, shading=cfg.shading, cull_backfaces=cfg.cull_backfaces)
+        out = self.render(mesh, self.background)
         t2 = time.perf_counter()
         perc = self.metric(out.rgb, _metric_target(self.metric, vs.photo, step.layers, self.cache), layers=step.layers,
                            valid=vs.valid)
@@ -596,11 +611,11 @@ class FitProblem:
         self.cache["geometry"], self.cache["geometry_ws"] = geo, ws.detach().clone()
         mesh = copy.copy(geo)
         mesh.colors = G.colors_at(geo.verts, geo.vert_object, ws, wt)
-        R, t, s = objs.pose()
-        out = render_views(mesh, R, t, s, vs, shading=cfg.shading, cull_backfaces=cfg.cull_backfaces, keep_raster=True)
+        out = self.render(mesh, None, keep_raster=True)
         w_avg = torch.as_tensor(G.w_avg_texture).float().reshape(-1)
         with torch.enable_grad():
-            new = prefit_texture(G, geo, ws, wt, w_avg, out, vs.photo, vs.valid, self.obj_of_view, **prefit_options(cfg))
+            new = prefit_texture(G, geo, ws, wt, w_avg, out, vs.photo, vs.valid, self.obj_of_view, **prefit_options(cfg),
+                                 light=self.light)
         wt.copy_(new)
         return self.over_photo(out, None)
 
@@ -703,7 +718,7 @@ def prepare_fit(frame: Frame, detections: list[Detection], images: dict[str, np.
     metric = make_perceptual(cfg.perceptual, cfg.vgg_weights, seed=cfg.seed)
     problem = FitProblem(frame=frame, cfg=cfg, results=results, todo=todo, keep=keep, cams=cams, vs=vs,
                          obj_of_view=obj_of_view, primary=primary, G=G, objs=objs, sched=sched, metric=metric,
-                         kept_boxes=kept_boxes)
+                         kept_boxes=kept_boxes, light=make_light(cfg.light, vs, len(cams), cfg.light_lr))
     results.timings.setup = time.perf_counter() - t_start
     results.timings.views, results.timings.objects = len(vs.views), n
     return problem
@@ -808,7 +823,7 @@ def collect(problem: FitProblem) -> None:
         for k, v in terms.items():
             p.terms_hist[k].append(v)
         R, t, s = objs.pose()
-        out = render_views(mesh, R, t, s, vs, background=None, shading=cfg.shading, cull_backfaces=cfg.cull_backfaces)
+        out = p.render(mesh, None)
         if p.sched.steps:
             p.stages.append((stage_label(p.sched.steps[-1].groups), p.over_photo(out, None)[p.primary_views]))
         yaw = objs.yaw()
@@ -850,6 +865,8 @@ def collect(problem: FitProblem) -> None:
         if cfg.patch_dir:
             r.patch_paths = _write_patches(Path(cfg.patch_dir), p.frame.index, r)
     p.timings.final = time.perf_counter() - t_final
+    if p.light is not None:
+        p.results.light = p.light.summary([c.name for c in cams])
 
 
 def _mesh_extent(mesh, n: int) -> np.ndarray:

@@ -286,6 +286,7 @@ class Rendered:
     faces: torch.Tensor | None = None  # the mesh vertex it is (``vert_index``): colour = interpolate(colors[vert_index])
     vert_index: torch.Tensor | None = None
     shade: torch.Tensor | None = None  # (B, S, S, 1) the Lambert factor the albedo was multiplied by (shading > 0)
+    surface: tuple | None = None  # with a light: per covered pixel (packed) world normals, view directions, specular, camera
     n_faces: int = 0  # faces rasterized (after culling)
 
 
@@ -386,6 +387,25 @@ def _shaded_colour(g: _PairGeometry, rast, shading: float, light_dir) -> tuple[t
     return rgb, shade, col[..., -1:]
 
 
+def _lit_colour(g: _PairGeometry, rast, vs: ViewSet, light, specular: torch.Tensor | None):
+    """(colour, coverage, surface) per covered pixel (M, .) (packed) under ``light`` (:class:`blinr.fit.light.SunSky`):
+    the vertex colours, camera-frame normals and positions and the ``specular`` weights (V, 1) of the packed mesh
+    (None: the light's constant) interpolated; normals and view directions turned into the world. ``surface`` =
+    (normals, view directions, specular weights or None, camera) of every pixel, what the light needs to shade it."""
+    attr = [g.colors, dr.vertex_normals(g.verts_cam, g.faces), g.verts_cam]
+    if specular is not None:
+        attr.append(specular[g.vert_index])
+    col = dr.interpolate(torch.cat([*attr, torch.ones_like(g.colors[:, :1])], -1), rast, g.faces, packed=True)
+    H, W = rast.size
+    cam = vs.cam_of_view.to(col.device)[rast.pix // (H * W)]
+    R = vs.T_wc.to(col.device, col.dtype)[cam, :3, :3]  # world -> camera; its transpose turns camera into world
+    normals = (R.transpose(1, 2) @ col[:, 3:6, None])[..., 0]
+    view_dirs = -(R.transpose(1, 2) @ col[:, 6:9, None])[..., 0]
+    spec = col[:, 9:10] if specular is not None else None
+    surface = (normals, view_dirs, spec, cam)
+    return light.shade(col[:, :3], *surface), col[:, -1:], surface
+
+
 def render_views(
     mesh,
     R: torch.Tensor,
@@ -398,6 +418,8 @@ def render_views(
     cull_backfaces: bool = False,
     cull_outside: bool = True,
     keep_raster: bool = False,
+    light=None,
+    specular: torch.Tensor | None = None,
 ) -> Rendered:
     """Render every view in one rasterize call.
 
@@ -410,7 +432,9 @@ def render_views(
     ``cull_outside`` drops faces lying wholly beyond one side of their view's window by more than
     1.5 px (in front of the camera): they cover no pixel and their edges' antialiasing band reaches
     none, so the image and gradients are unchanged (~1/3 of the faces of a crowded frame's patches).
-    ``keep_raster`` returns the raster with the result (:class:`Rendered`)."""
+    ``keep_raster`` returns the raster with the result (:class:`Rendered`). ``light`` (a
+    :class:`blinr.fit.light.SunSky`) shades the albedo with a world-space sun and sky, the cameras' gains and the
+    per-vertex ``specular`` weights (V, 1) instead (``shading`` is then unused)."""
     Hs, Ws = vs.size
     B = len(vs.views)
     dev, dtype = R.device, R.dtype
@@ -419,7 +443,11 @@ def render_views(
     g = _cull(_pair_geometry(mesh, R, t, s, vs), vs, cull_backfaces, cull_outside)
     K = vs.K.to(dev, dtype)
     rast = dr.rasterize(g.verts_cam, g.faces, g.face_image, g.face_object, K, size=(Hs, Ws), num_images=B)
-    rgb, shade, cov = _shaded_colour(g, rast, shading, light_dir)  # on the covered pixels only (packed)
+    shade = surface = None
+    if light is not None:
+        rgb, cov, surface = _lit_colour(g, rast, vs, light, specular)
+    else:
+        rgb, shade, cov = _shaded_colour(g, rast, shading, light_dir)  # on the covered pixels only (packed)
     bg = background.permute(0, 2, 3, 1)
     img = torch.cat([rgb + (1.0 - cov) * bg.reshape(-1, 3)[rast.pix], cov], -1)
     bg4 = torch.cat([bg, torch.zeros_like(bg[..., :1])], -1)  # where uncovered
@@ -428,7 +456,7 @@ def render_views(
     if shade is not None and keep_raster:  # as an image; uncovered pixels: the ambient term alone (zero normal)
         shade = shade.new_full((B * Hs * Ws, 1), 1.0 - shading).index_put_((rast.pix,), shade).view(B, Hs, Ws, 1)
     own = rast.object == torch.tensor([v.obj for v in vs.views], device=dev)[:, None, None]
-    kept = dict(raster=rast, faces=g.faces, vert_index=g.vert_index, shade=shade) if keep_raster else {}
+    kept = dict(raster=rast, faces=g.faces, vert_index=g.vert_index, shade=shade, surface=surface) if keep_raster else {}
     return Rendered(rgb=img[:, :3], alpha=img[:, 3:4], instance=rast.object, own=own & rast.mask, depth=rast.depth,
                     n_faces=int(g.faces.shape[0]), **kept)
 
@@ -448,9 +476,11 @@ def _outside_window(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: to
 
 
 @torch.no_grad()
-def render_camera(mesh, R, t, s, camera: Camera, objects: list[int], size: tuple[int, int] | None = None):
+def render_camera(mesh, R, t, s, camera: Camera, objects: list[int], size: tuple[int, int] | None = None, light=None,
+                  specular: torch.Tensor | None = None):
     """Composite RGB (H, W, 3), instance mask (H, W) (object index, -1 background) of a whole camera
-    image at ``size`` = (H, W) (default: the camera's size) with the given objects."""
+    image at ``size`` = (H, W) (default: the camera's size) with the given objects (under ``light``, a
+    one-camera :class:`blinr.fit.light.SunSky`, with ``specular`` weights, as :func:`render_views`)."""
     H, W = size or (camera.height, camera.width)
     box = np.array([-0.5, -0.5, camera.width - 0.5, camera.height - 0.5])
     K0 = torch.as_tensor(camera.K, dtype=torch.float32)[None]
@@ -461,5 +491,5 @@ def render_camera(mesh, R, t, s, camera: Camera, objects: list[int], size: tuple
         valid=torch.ones(1, 1, H, W), cam_of_view=torch.zeros(1, dtype=torch.long), pairs=[(j, 0) for j in objects],
         view_pairs=[list(range(len(objects)))],
     )
-    out = render_views(mesh, R, t, s, vs)
+    out = render_views(mesh, R, t, s, vs, light=light, specular=specular)
     return out.rgb[0].permute(1, 2, 0).numpy(), out.instance[0].numpy()

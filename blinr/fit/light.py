@@ -1,0 +1,112 @@
+"""Image formation of a fit (``FitConfig.light = "sun_sky"``): one sun and sky per frame, shared by every car
+of it, an exposure gain per camera, and a specular weight per vertex from the prior's parts.
+
+A rendered pixel of camera c is, in sRGB,
+
+    encode(g_c * (decode(albedo) * D + S)),   D, S = diffrender.sun_sky_factors(n, v, sun_dir, sun, sky, ground, spec)
+
+with n the surface normal and v the direction to the eye in the world (z up), ``decode`` / ``encode`` the sRGB
+transfer functions (light adds in linear values), albedo the prior's colour. The parameters (:class:`SunSky`):
+the sun direction (a 3-vector, normalised), the sun, sky and ground colours (log, per channel) and the cameras'
+log gains, centred over the cameras the frame uses (the overall level belongs to the light, so the gains only
+say how the cameras differ). They are fitted with w_T in the colour pre-fit (:func:`blinr.fit.appearance.prefit_texture`),
+where the raster, and so every pixel's n and v, is fixed; the schedule's steps keep them.
+
+Why: a flat albedo cannot draw a lit roof over darker sides, dark glass or a highlight; without a light model the
+fit puts that lightness into w_T (docs/benchmarks.md, "Image formation (session 9)").
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+import diffrender as dr
+from blinr.fit.appearance import linear_to_srgb, srgb_to_linear
+
+# specular weight per part of the prior (blinr.prior.procedural.PARTS order): paint, glass, tyre, rim, headlight,
+# taillight, trim; a prior without parts gets DEFAULT_SPECULAR everywhere
+PART_SPECULAR = (0.3, 0.8, 0.02, 0.6, 0.6, 0.4, 0.1)
+DEFAULT_SPECULAR = 0.2
+SHININESS = 48.0
+
+
+def sun_direction(elevation_deg: float, azimuth_deg: float) -> torch.Tensor:
+    """Unit vector (3,) towards a sun at an elevation above the ground plane and an azimuth from world +x to +y."""
+    el, az = math.radians(elevation_deg), math.radians(azimuth_deg)
+    return torch.tensor([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+
+
+def elevation_azimuth(direction: torch.Tensor) -> tuple[float, float]:
+    """(elevation, azimuth) in degrees of a direction (3,) (inverse of :func:`sun_direction`)."""
+    d = direction.detach().double() / direction.detach().double().norm().clamp_min(1e-12)
+    return math.degrees(math.asin(float(d[2].clamp(-1, 1)))), math.degrees(math.atan2(float(d[1]), float(d[0])))
+
+
+class SunSky:
+    """The light of one frame and the gains of its cameras; ``params`` are the fitted tensors (leaves)."""
+
+    def __init__(self, n_cameras: int, used: torch.Tensor | None = None, elevation_deg: float = 60.0,
+                 azimuth_deg: float = 0.0, sun: float = 0.5, sky: float = 0.6, ground: float = 0.2, lr: float = 0.05):
+        self.used = torch.ones(n_cameras, dtype=torch.bool) if used is None else used.bool()
+        self.lr = lr
+        self.params = {
+            "sun_dir": sun_direction(elevation_deg, azimuth_deg),
+            "log_sun": torch.full((3,), math.log(sun)),
+            "log_sky": torch.full((3,), math.log(sky)),
+            "log_ground": torch.full((3,), math.log(ground)),
+            "log_gain": torch.zeros(n_cameras),
+        }
+
+    def gains(self) -> torch.Tensor:
+        """(C,) exposure gains, geometric mean 1 over the used cameras."""
+        lg = self.params["log_gain"]
+        return torch.exp(lg - lg[self.used].mean()) if self.used.any() else torch.ones_like(lg)
+
+    def shade(self, albedo: torch.Tensor, normals: torch.Tensor, view_dirs: torch.Tensor, specular: torch.Tensor | None,
+              cam: torch.Tensor) -> torch.Tensor:
+        """sRGB colour (M, 3) of pixels with sRGB ``albedo`` (M, 3), world ``normals`` / ``view_dirs`` (M, 3),
+        specular weights (M, 1) (None: DEFAULT_SPECULAR) seen by cameras ``cam`` (M,)."""
+        p = self.params
+        spec = DEFAULT_SPECULAR if specular is None else specular
+        d, s = dr.sun_sky_factors(normals, view_dirs, p["sun_dir"], p["log_sun"].exp(), p["log_sky"].exp(),
+                                  p["log_ground"].exp(), spec, SHININESS)
+        return linear_to_srgb(self.gains()[cam, None] * (srgb_to_linear(albedo) * d + s))
+
+    def trainable(self, on: bool = True) -> list[torch.Tensor]:
+        """The parameter tensors, with gradients switched ``on`` (or off)."""
+        for t in self.params.values():
+            t.requires_grad_(on)
+        return list(self.params.values())
+
+    def summary(self, camera_names: list[str]) -> dict:
+        """The fitted light as plain numbers: sun elevation / azimuth (degrees), linear colours, gains per camera."""
+        el, az = elevation_azimuth(self.params["sun_dir"])
+        rgb = {k: [round(float(x), 4) for x in self.params[f"log_{k}"].detach().exp()] for k in ("sun", "sky", "ground")}
+        gains = self.gains().detach()
+        return dict(sun_elevation_deg=round(el, 2), sun_azimuth_deg=round(az, 2), **{f"{k}_rgb": v for k, v in rgb.items()},
+                    gain={n: round(float(gains[c]), 4) for c, n in enumerate(camera_names) if self.used[c]})
+
+
+@torch.no_grad()
+def part_specular(G, mesh, w_s: torch.Tensor, cache: dict) -> torch.Tensor | None:
+    """(V, 1) specular weight of every vertex of ``mesh``: the prior's soft part weights times PART_SPECULAR
+    (None for a prior without ``part_logits`` over those parts: the constant DEFAULT_SPECULAR). Cached per vertex
+    tensor (the geometry stays while w_S is frozen)."""
+    n_parts = getattr(G, "config", {}).get("n_parts") if isinstance(getattr(G, "config", None), dict) else None
+    if not hasattr(G, "part_logits") or n_parts != len(PART_SPECULAR):
+        return None
+    if cache.get("specular_of") is not mesh.verts:
+        weights = torch.softmax(G.part_logits(mesh.verts.detach(), mesh.vert_object, w_s.detach()), -1)
+        cache["specular"] = weights @ torch.tensor(PART_SPECULAR, dtype=weights.dtype, device=weights.device)[:, None]
+        cache["specular_of"] = mesh.verts
+    return cache["specular"]
+
+
+def make_light(kind: str, vs, n_cameras: int, lr: float) -> SunSky | None:
+    """The light a ``FitConfig.light`` names for a view set (None for ``none``): gains for the cameras with views."""
+    if kind == "none":
+        return None
+    used = torch.bincount(vs.cam_of_view, minlength=n_cameras)[:n_cameras] > 0
+    return SunSky(n_cameras, used=used, lr=lr)
