@@ -19,6 +19,11 @@ tied to the ground-truth car nearest its initial box (bird's-eye centre, <= 2.5 
   keyframe k, weight 2 / (T + 1) as the ``paper`` tracker, against the fit at k + 1),
   ``reid_auc_photo_colour`` (minus the CIELAB distance of the photo's mean colours under the fitted
   masks: what the one colour a fit reproduces could carry at best).
+- Render fidelity, inside each fit's own mask in its primary view (the render put over the photo, so that the
+  outline compares car against background in both): ``psnr_masked`` (mean over fits, dB) and ``gradpyr_masked``
+  (mean of the offline perceptual distance, :class:`blinr.fit.perceptual.GradientPyramid`), and
+  ``reid_auc_hist_render`` (the histogram AUC of the fitted *render* under the same mask).
+- ``lights`` (with ``--set light='"sun_sky"'``): the fitted sun, sky and gains of every frame.
 - ``fit_ms_per_object``: fitting wall time per fitted object.
 - ``latent_calibration``: the latent distance (1 - centred cosine) binned, with the share of same-car
   pairs per bin; ``track_logistic``: (a, b) of p(same car) = sigmoid(a + b cos) fitted by maximum
@@ -30,7 +35,10 @@ Prints a table per set and, as its last stdout line, one JSON object (keys above
 ``centerpoint_`` / ``simulated_``, plus the unprefixed CenterPoint values).
 
     python benchmarks/appearance.py [--quick] [--sets centerpoint,simulated] [--frames 0:41:1]
-        [--set key=value ...] [--grid docs/appearance_grid.png] [--sequence SYNTH_DIR ...]
+        [--set key=value ...] [--beside key=value ...] [--grid docs/appearance_grid.png] [--sequence SYNTH_DIR ...]
+
+``--beside`` fits every set a second time in the same run with those overrides on top of ``--set`` (keys
+``beside_SET_...``; a second ``--beside``: ``beside2_SET_...``), e.g. ``--set light='"sun_sky"' --beside light='"none"'``.
 
 ``--sequence`` runs the same measurements on blinr sequence folders with ground truth and detections
 (``blinr synth --detections``) instead of scene-0916, each folder a set named after it.
@@ -101,9 +109,24 @@ def colour_hist(photo: np.ndarray, mask: np.ndarray, bins: int = 4) -> np.ndarra
     return h / h.sum()
 
 
-def run_fits(seq, dets, frames, cfg: FitConfig, prior) -> tuple[list[dict], float, int]:
-    """Rows of the fits with at least 16 own mask pixels, the fitting seconds and the number of fitted objects."""
-    rows, seconds, fitted = [], 0.0, 0
+def render_fidelity(photo: np.ndarray, render: np.ndarray, mask: np.ndarray, metric) -> tuple[float, float]:
+    """(PSNR in dB, gradpyr distance) of a fit's render against the photo inside its own mask: the render put over
+    the photo (so that the outline compares car against background in both), scored on the mask's pixels only."""
+    mse = float(((render[mask] - photo[mask]) ** 2).mean())
+    comp = np.where(mask[..., None], render, photo)
+    x, y = (torch.as_tensor(a, dtype=torch.float32).permute(2, 0, 1)[None] for a in (comp, photo))
+    with torch.no_grad():
+        d = float(metric(x, y, valid=torch.as_tensor(mask, dtype=torch.float32)[None, None])[0])
+    return 10.0 * math.log10(1.0 / max(mse, 1e-10)), d
+
+
+def run_fits(seq, dets, frames, cfg: FitConfig, prior) -> tuple[list[dict], float, int, list[dict]]:
+    """Rows of the fits with at least 16 own mask pixels, the fitting seconds, the number of fitted objects and
+    the fitted light of every frame (``FitConfig.light``)."""
+    from blinr.fit.perceptual import make_perceptual
+
+    rows, seconds, fitted, lights = [], 0.0, 0, []
+    metric = make_perceptual("gradpyr")
     for fi in frames:
         frame, fd = seq.frames[fi], dets[fi]
         if not fd:
@@ -112,19 +135,23 @@ def run_fits(seq, dets, frames, cfg: FitConfig, prior) -> tuple[list[dict], floa
         res = fit_frame(frame, fd, config=cfg, prior=prior)
         seconds += time.perf_counter() - t0
         fitted += sum(r.fitted for r in res)
+        if res.light is not None:
+            lights.append(dict(frame=fi, **res.light))
         for r in res:
             if not r.fitted or r.patch_mask is None or r.patch_mask.sum() < 16:
                 continue
             gt = tie_to_gt(frame, r.box_init)
             m = r.patch_mask.astype(bool)
+            psnr, perc = render_fidelity(r.patch_photo, r.patch_render, m, metric)
             rows.append(
                 dict(
                     frame=fi, gt=None if gt is None else gt.instance_id, gt_xy=None if gt is None else gt.box[:2].copy(),
                     render=r.patch_render[m].mean(0), photo=r.patch_photo[m].mean(0), w_s=r.w_shape, w_t=r.w_texture,
-                    hist=colour_hist(r.patch_photo, m), patch=(r.patch_photo, r.patch_render, m),
+                    hist=colour_hist(r.patch_photo, m), hist_render=colour_hist(r.patch_render, m), psnr=psnr,
+                    gradpyr=perc, patch=(r.patch_photo, r.patch_render, m),
                 )
             )
-    return rows, seconds, fitted
+    return rows, seconds, fitted, lights
 
 
 def auc(pos: list[float], neg: list[float]) -> float | None:
@@ -165,7 +192,7 @@ def pair_scores(rows: list[dict]) -> dict:
             beta = 2.0 / (count[g] + 1.0)
             ema[g] = emb_c[i].copy() if g not in ema else (1 - beta) * ema[g] + beta * emb_c[i]
             ema_at[(g, f)] = ema[g].copy()
-    out = {k: ([], []) for k in ("latent", "texture", "hist", "track", "photo_colour")}
+    out = {k: ([], []) for k in ("latent", "texture", "hist", "hist_render", "track", "photo_colour")}
     dist = ([], [])
     for f in sorted(by_frame):
         if f + 1 not in by_frame:
@@ -182,6 +209,7 @@ def pair_scores(rows: list[dict]) -> dict:
                 dist[k].append(1.0 - c)
                 out["texture"][k].append(_cos(tex_c[i], tex_c[j]))
                 out["hist"][k].append(float(np.sqrt(a["hist"] * b["hist"]).sum()))
+                out["hist_render"][k].append(float(np.sqrt(a["hist_render"] * b["hist_render"]).sum()))
                 out["track"][k].append(_cos(ema_at[(a["gt"], f)], emb_c[j]))
                 out["photo_colour"][k].append(-float(np.linalg.norm(photo_lab[i] - photo_lab[j])))
     res = {f"reid_auc_{k}": auc(*v) for k, v in out.items()}
@@ -235,6 +263,8 @@ def colour_scores(rows: list[dict]) -> dict:
         colour_slope=round(float(np.mean(slopes)), 4), colour_slope_rgb=[round(s, 4) for s in slopes],
         colour_bias_rgb=[round(float(b), 4) for b in (R - P).mean(0)],
         colour_err_median=round(float(np.median(err)), 4), colour_err_const=round(float(np.median(const)), 4),
+        psnr_masked=round(float(np.mean([r["psnr"] for r in rows])), 3),
+        gradpyr_masked=round(float(np.mean([r["gradpyr"] for r in rows])), 4),
     )
 
 
@@ -261,19 +291,46 @@ def save_grid(rows: list[dict], path: Path, n: int = 24, seed: int = 0) -> None:
     Image.fromarray((np.clip(sheet, 0, 1) * 255 + 0.5).astype(np.uint8)).save(path)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help=f"keyframes {QUICK_FRAMES} only (under 3 minutes)")
-    ap.add_argument("--sets", default="centerpoint,simulated")
-    ap.add_argument("--frames", default=None, help="keyframes: start:stop:step or a comma list (default all; --quick: 3 pairs)")
-    ap.add_argument("--set", nargs="*", default=[], help="FitConfig overrides key=value (JSON values)")
-    ap.add_argument("--sequence", nargs="*", default=[], help="blinr sequence folders (GT and detections) instead of scene-0916")
-    ap.add_argument("--grid", default=None, help="write a photo | render | overlay grid of 24 random fits of the first set")
-    args = ap.parse_args(argv)
-    from blinr.prior import load_prior
+def sun_errors(lights: list[dict], sun_truth) -> list[float]:
+    """Angle (degrees) between each frame's fitted sun and the true direction towards the sun (3,)."""
+    from blinr.fit.light import sun_direction
 
-    cfg = FitConfig(**parse_settings(args.set, "--set"))
-    prior = load_prior()
+    t = torch.as_tensor(sun_truth, dtype=torch.float32)
+    t = t / t.norm()
+    return [round(math.degrees(math.acos(float((sun_direction(li["sun_elevation_deg"], li["sun_azimuth_deg"]) * t).sum()
+                                                     .clamp(-1, 1)))), 2) for li in lights]
+
+
+def score_set(name: str, seq, dets, frames: list[int], cfg: FitConfig, prior, grid: str | None,
+              sun_truth=None) -> tuple[dict, tuple]:
+    """Fit the frames of one detection set and score them (printed as a table); the scores and the track pairs.
+    ``sun_truth``: the direction towards the sun the set was rendered with (``blinr synth``), if known."""
+    rows, seconds, fitted, lights = run_fits(seq, dets, frames, cfg, prior)
+    s = {**colour_scores(rows), **pair_scores(rows)}
+    s["fits"] = len(rows)
+    s["fits_tied"] = sum(r["gt"] is not None for r in rows)
+    s["fit_ms_per_object"] = round(1e3 * seconds / max(fitted, 1), 1)
+    if lights:
+        s["lights"] = lights
+        if sun_truth is not None:
+            err = sun_errors(lights, sun_truth)
+            s["sun_error_deg"], s["sun_error_deg_median"] = err, float(np.median(err))
+    scores = s.pop("_track_scores", ([], []))
+    print(f"# {name}: " + ", ".join(f"{k} {v}" for k, v in s.items() if k not in ("latent_calibration", "lights")))
+    for b in s.get("latent_calibration", []):
+        lo, hi = b["lo"], b["hi"]
+        print(f"#   latent distance {lo:.2f}-{hi:.2f}: same {b['same']}, different {b['different']}, p {b['p_same']}")
+    for li in lights:
+        print(f"#   frame {li['frame']}: sun elevation {li['sun_elevation_deg']}, azimuth {li['sun_azimuth_deg']}, "
+              f"sun {li['sun_rgb']}, sky {li['sky_rgb']}, ground {li['ground_rgb']}, gains {li['gain']}")
+    if grid and rows:
+        save_grid(rows, Path(grid))
+    return s, scores
+
+
+def load_sets(args) -> dict[str, tuple]:
+    """name -> (sequence, detections per frame, direction towards the sun or None): the ``--sequence`` folders
+    (their ``lighting``), else scene-0916's ``--sets``."""
     if args.sequence:
         from blinr.datasets.sequence import read_sequence
 
@@ -282,44 +339,63 @@ def main(argv=None) -> int:
             seq_k, dets_k = read_sequence(folder)
             if dets_k is None:
                 raise SystemExit(f"{folder}: the sequence has no detections (blinr synth --detections)")
-            sets[Path(folder).name] = (seq_k, [[d for d in fd if d.label == "car"] for fd in dets_k])
-    else:
-        if not DATA.is_dir():
-            print(f"scene-0916 not found at {DATA} (set BLINR_SHARED_DATA)", file=sys.stderr)
-            return 2
-        from blinr.datasets.nuscenes import read_scene
+            lighting = json.loads((Path(folder) / "sequence.json").read_text()).get("lighting") or {}
+            sun = [-x for x in lighting["sun_direction"]] if "sun_direction" in lighting else None  # towards the sun
+            sets[Path(folder).name] = (seq_k, [[d for d in fd if d.label == "car"] for fd in dets_k], sun)
+        return sets
+    if not DATA.is_dir():
+        raise SystemExit(f"scene-0916 not found at {DATA} (set BLINR_SHARED_DATA)")
+    from blinr.datasets.nuscenes import read_scene
 
-        seq = read_scene(DATA, "scene-0916", cameras="all")
-        sets = {k: (seq, v) for k, v in detection_sets(seq, args.sets.split(",")).items()}
-    result: dict = {"fit_set": parse_settings(args.set, "--set")}
-    pooled: tuple[list, list] = ([], [])
-    for name, (seq, dets) in sets.items():
-        if args.frames and ":" in args.frames:
-            a, b, c = (int(x) if x else None for x in (args.frames.split(":") + ["", ""])[:3])
-            frames = list(range(len(seq.frames)))[slice(a, b, c)]
-        elif args.frames:
-            frames = [int(x) for x in args.frames.split(",")]
-        else:
-            frames = list(QUICK_FRAMES) if args.quick and not args.sequence else list(range(len(seq.frames)))
-        result[f"{name}_frames"] = frames if len(frames) < len(seq.frames) else "all"
-        rows, seconds, fitted = run_fits(seq, dets, frames, cfg, prior)
-        s = {**colour_scores(rows), **pair_scores(rows)}
-        s["fits"] = len(rows)
-        s["fits_tied"] = sum(r["gt"] is not None for r in rows)
-        s["fit_ms_per_object"] = round(1e3 * seconds / max(fitted, 1), 1)
-        scores = s.pop("_track_scores", ([], []))
-        pooled[0].extend(scores[0])
-        pooled[1].extend(scores[1])
-        print(f"# {name}: " + ", ".join(f"{k} {v}" for k, v in s.items() if k != "latent_calibration"))
-        for b in s.get("latent_calibration", []):
-            lo, hi = b["lo"], b["hi"]
-            print(f"#   latent distance {lo:.2f}-{hi:.2f}: same {b['same']}, different {b['different']}, p {b['p_same']}")
-        result.update({f"{name}_{k}": v for k, v in s.items()})
-        if name == "centerpoint":
-            result.update({k: v for k, v in s.items() if k != "latent_calibration"})
-        if args.grid and name == next(iter(sets)) and rows:
-            save_grid(rows, Path(args.grid))
-    result["track_logistic_pooled"] = logistic_fit(*pooled)
+    seq = read_scene(DATA, "scene-0916", cameras="all")
+    return {k: (seq, v, None) for k, v in detection_sets(seq, args.sets.split(",")).items()}
+
+
+def frames_of(args, seq) -> list[int]:
+    if args.frames and ":" in args.frames:
+        a, b, c = (int(x) if x else None for x in (args.frames.split(":") + ["", ""])[:3])
+        return list(range(len(seq.frames)))[slice(a, b, c)]
+    if args.frames:
+        return [int(x) for x in args.frames.split(",")]
+    return list(QUICK_FRAMES) if args.quick and not args.sequence else list(range(len(seq.frames)))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help=f"keyframes {QUICK_FRAMES} only (under 3 minutes)")
+    ap.add_argument("--sets", default="centerpoint,simulated")
+    ap.add_argument("--frames", default=None, help="keyframes: start:stop:step or a comma list (default all; --quick: 3 pairs)")
+    ap.add_argument("--set", nargs="*", default=[], help="FitConfig overrides key=value (JSON values)")
+    ap.add_argument("--beside", nargs="*", action="append", default=[],
+                    help="also fit every set with these overrides on top of --set, in the same run (keys beside_SET_...; "
+                         "given again: beside2_SET_..., ...)")
+    ap.add_argument("--sequence", nargs="*", default=[], help="blinr sequence folders (GT and detections) instead of scene-0916")
+    ap.add_argument("--grid", default=None, help="write a photo | render | overlay grid of 24 random fits of the first set")
+    args = ap.parse_args(argv)
+    from blinr.prior import load_prior
+
+    base = parse_settings(args.set, "--set")
+    variants = [("", FitConfig(**base))]
+    result: dict = {"fit_set": base}
+    for k, beside in enumerate(args.beside):
+        prefix = "beside_" if k == 0 else f"beside{k + 1}_"
+        result[f"{prefix}set"] = parse_settings(beside, "--beside")
+        variants.append((prefix, FitConfig(**{**base, **result[f"{prefix}set"]})))
+    prior = load_prior()
+    sets = load_sets(args)
+    for prefix, cfg in variants:
+        pooled: tuple[list, list] = ([], [])
+        for name, (seq, dets, sun) in sets.items():
+            frames = frames_of(args, seq)
+            result[f"{name}_frames"] = frames if len(frames) < len(seq.frames) else "all"
+            grid = args.grid if (not prefix and name == next(iter(sets))) else None
+            s, scores = score_set(prefix + name, seq, dets, frames, cfg, prior, grid, sun)
+            pooled[0].extend(scores[0])
+            pooled[1].extend(scores[1])
+            result.update({f"{prefix}{name}_{k}": v for k, v in s.items()})
+            if name == "centerpoint" and not prefix:
+                result.update({k: v for k, v in s.items() if k not in ("latent_calibration", "lights")})
+        result[f"{prefix}track_logistic_pooled"] = logistic_fit(*pooled)
     print(json.dumps(result, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
     return 0
 

@@ -490,8 +490,8 @@ def _sunlit(prior, elevation_deg, azimuth_deg):
 
 def test_the_light_fit_recovers_a_known_sun_and_explains_the_photo_better(prior):
     """Cars rendered under a sun at 35 deg elevation, 120 deg azimuth: the sun_sky fit (which starts at 60 deg, 0 deg)
-    finds it (measured 4.4 deg off; at (50, -60), (25, 200), (70, 30): 3.5, 2.0, 0.9 deg) and its final loss is
-    below the unlit fit's (measured 0.47 x)."""
+    finds it (measured 0.7 deg off; at (50, -60), (25, 200), (70, 30): 1.7, 2.3, 1.8 deg; 4.4, 3.5, 2.0, 0.9 deg
+    without the direction search) and its final loss is below the unlit fit's (measured 0.48 x)."""
     from blinr.fit.light import sun_direction
 
     photo = _sunlit(prior, 35.0, 120.0)
@@ -502,7 +502,7 @@ def test_the_light_fit_recovers_a_known_sun_and_explains_the_photo_better(prior)
     assert flat.light is None and set(lit.light["gain"]) == {"CAM"} and lit.light["gain"]["CAM"] == 1.0
     found = sun_direction(lit.light["sun_elevation_deg"], lit.light["sun_azimuth_deg"])
     error = float(torch.rad2deg(torch.arccos((found * sun_direction(35.0, 120.0)).sum().clamp(-1, 1))))
-    assert error < 10.0, lit.light
+    assert error < 5.0, lit.light
     assert sum(r.losses[-1] for r in lit) < 0.7 * sum(r.losses[-1] for r in flat)
 
 
@@ -532,3 +532,29 @@ def test_light_parts_gains_and_config():
     spec = part_specular(G, mesh, ws, cache)
     assert spec.shape == (len(mesh.verts), 1) and part_specular(G, mesh, ws, cache) is spec
     assert min(PART_SPECULAR) - 1e-6 <= float(spec.min()) < float(spec.max()) <= max(PART_SPECULAR) + 1e-6
+
+
+def test_sun_search_finds_the_light_of_shaded_pixels():
+    """Pixels shaded by a sun on the search grid: the search returns that direction and, by least squares, its colours;
+    a grey light (one channel) shades as a three-channel light of equal channels."""
+    from blinr.fit.light import SunSky, elevation_azimuth, sun_direction
+
+    g = torch.Generator().manual_seed(0)
+    normals = torch.nn.functional.normalize(torch.randn(400, 3, generator=g), dim=1)
+    views = torch.nn.functional.normalize(normals + torch.randn(400, 3, generator=g), dim=1)
+    albedo = 0.2 + 0.7 * torch.rand(400, 3, generator=g)
+    cam = torch.zeros(400, dtype=torch.long)
+    truth = SunSky(1)
+    truth.params.update(sun_dir=sun_direction(38.0, 60.0), log_sun=torch.tensor([0.9, 0.8, 0.6]).log(),
+                        log_sky=torch.tensor([0.2, 0.25, 0.35]).log(), log_ground=torch.tensor([0.1, 0.08, 0.05]).log())
+    photo = truth.shade(albedo, normals, views, None, cam)
+    assert float(photo.max()) < 1.0  # nothing clipped: the render is exactly linear in the colours
+    found = SunSky(1)
+    moved = found.search_sun(albedo, normals, views, None, cam, photo)
+    el, az = elevation_azimuth(found.params["sun_dir"])
+    assert abs(el - 38.0) < 1e-3 and abs(az - 60.0) < 1e-3 and abs(moved - 43.1) < 0.05  # from (60, 0)
+    for k in ("log_sun", "log_sky", "log_ground"):
+        assert torch.allclose(found.params[k].exp(), truth.params[k].exp(), atol=2e-3), k
+    grey, rgb = SunSky(1, channels=1), SunSky(1)
+    assert grey.params["log_sun"].shape == (1,)
+    assert torch.allclose(grey.shade(albedo, normals, views, None, cam), rgb.shade(albedo, normals, views, None, cam))

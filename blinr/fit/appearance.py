@@ -118,7 +118,8 @@ def prefit_texture(G, mesh, w_s: torch.Tensor, w_t: torch.Tensor, w_avg: torch.T
     most about ``max_px`` interior pixels per view are used. With shading in ``rendered``, the render's
     shading factor is kept fixed and multiplies the colours. With a ``light`` (:class:`blinr.fit.light.SunSky`, the
     one ``rendered`` was drawn with), the colours are shaded by it at each pixel's fixed normal and view direction, and
-    its parameters move with w_T (Adam at ``light.lr``): the frame's light is fitted to all of its views at once."""
+    its parameters move with w_T (Adam at ``light.lr``): the frame's light is fitted to all of its views at once. A
+    third of the way, the sun's direction is searched (:meth:`blinr.fit.light.SunSky.search_sun`)."""
     rast = rendered.raster
     if rast is None or rast.pix.numel() == 0:
         return w_t
@@ -132,7 +133,8 @@ def prefit_texture(G, mesh, w_s: torch.Tensor, w_t: torch.Tensor, w_avg: torch.T
     bary = rast.pix_bary[keep].detach()
     shade = None if rendered.shade is None else rendered.shade.detach().reshape(-1, 1)[pix]  # (M, 1) fixed shading
     used, inverse = torch.unique(corner, return_inverse=True)
-    target = to_colour_space(photo.permute(0, 2, 3, 1).reshape(-1, 3)[pix], space)
+    photo_px = photo.permute(0, 2, 3, 1).reshape(-1, 3)[pix]
+    target = to_colour_space(photo_px, space)
     view = pix // (H * W)
     n_views = photo.shape[0]
     per_view_px = torch.bincount(view, minlength=n_views).clamp_min(1).to(bary.dtype)
@@ -154,11 +156,15 @@ def prefit_texture(G, mesh, w_s: torch.Tensor, w_t: torch.Tensor, w_avg: torch.T
         offset_sorted = torch.sort(offset, 0).values
         t_sorted = torch.sort(target + offset, 0).values - offset_sorted
     colours = G.colour_field(pts, pobj, ws)  # what depends on the fixed geometry, once
-    for _ in range(iters):
+    for it in range(iters):
         wt = w0 + coef
         col = colours(wt)  # (U, 3)
         rgb = (bary[:, :, None] * col[inverse]).sum(1)
         if surface is not None:
+            if it == iters // 3:  # the albedo is roughly right now: search the sun's direction (gradients get stuck)
+                light.search_sun(rgb.detach(), *surface, photo_px)
+                for t in light.params.values():
+                    opt.state.pop(t, None)
             rgb = light.shade(rgb, *surface)
         elif shade is not None:
             rgb = rgb * shade
@@ -170,7 +176,7 @@ def prefit_texture(G, mesh, w_s: torch.Tensor, w_t: torch.Tensor, w_avg: torch.T
         per_view = torch.zeros(n_views, dtype=d.dtype).index_add(0, view, d) / per_view_px
         data = torch.zeros(n, dtype=d.dtype).index_add(0, obj_of_view, per_view) / views_of_obj
         reg = (1.0 - alpha) * (wt - avg).abs().mean(-1)
-        loss = (data + w_reg * reg).sum()
+        loss = (data + w_reg * reg).sum() + (light.prior() if light is not None else 0.0)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -147,7 +147,7 @@ class FitConfig:
         for name, allowed in (
             ("rotation", ("yaw", "so3")), ("translation", ("ray", "world")), ("background", ("plate", "photo", "black")),
             ("latent_init", ("reference", "avg")), ("size_from", ("detection", "mesh")), ("preset", SCHEDULES),
-            ("perceptual", (*PERCEPTUAL, "auto")), ("colour_space", ("lab", "rgb")), ("light", ("none", "sun_sky")),
+            ("perceptual", (*PERCEPTUAL, "auto")), ("colour_space", ("lab", "rgb")), ("light", ("none", "sun_sky", "sun_sky_grey")),
         ):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"FitConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")

@@ -30,6 +30,8 @@ from blinr.fit.appearance import linear_to_srgb, srgb_to_linear
 PART_SPECULAR = (0.3, 0.8, 0.02, 0.6, 0.6, 0.4, 0.1)
 DEFAULT_SPECULAR = 0.2
 SHININESS = 48.0
+GAIN_SIGMA = 0.1  # log-gain spread of the cameras' exposures that the prior expects
+W_GAIN = 0.05  # weight of that prior beside the pre-fit's per-object colour loss (see SunSky.prior)
 
 
 def sun_direction(elevation_deg: float, azimuth_deg: float) -> torch.Tensor:
@@ -44,18 +46,32 @@ def elevation_azimuth(direction: torch.Tensor) -> tuple[float, float]:
     return math.degrees(math.asin(float(d[2].clamp(-1, 1)))), math.degrees(math.atan2(float(d[1]), float(d[0])))
 
 
+def _search_directions() -> torch.Tensor:
+    """The sun directions :meth:`SunSky.search_sun` tries: elevations 10-80 deg every 14 deg, azimuths every 30 deg, zenith."""
+    dirs = [sun_direction(el, az) for el in (10.0, 24.0, 38.0, 52.0, 66.0, 80.0) for az in range(-180, 180, 30)]
+    return torch.stack([*dirs, sun_direction(90.0, 0.0)])
+
+
+def _unit_vec(x: torch.Tensor) -> torch.Tensor:
+    return x / x.norm().clamp_min(1e-12)
+
+
+SEARCH_DIRECTIONS = _search_directions()
+
+
 class SunSky:
     """The light of one frame and the gains of its cameras; ``params`` are the fitted tensors (leaves)."""
 
     def __init__(self, n_cameras: int, used: torch.Tensor | None = None, elevation_deg: float = 60.0,
-                 azimuth_deg: float = 0.0, sun: float = 0.5, sky: float = 0.6, ground: float = 0.2, lr: float = 0.05):
+                 azimuth_deg: float = 0.0, sun: float = 0.5, sky: float = 0.6, ground: float = 0.2, lr: float = 0.05,
+                 channels: int = 3):
         self.used = torch.ones(n_cameras, dtype=torch.bool) if used is None else used.bool()
         self.lr = lr
         self.params = {
             "sun_dir": sun_direction(elevation_deg, azimuth_deg),
-            "log_sun": torch.full((3,), math.log(sun)),
-            "log_sky": torch.full((3,), math.log(sky)),
-            "log_ground": torch.full((3,), math.log(ground)),
+            "log_sun": torch.full((channels,), math.log(sun)),
+            "log_sky": torch.full((channels,), math.log(sky)),
+            "log_ground": torch.full((channels,), math.log(ground)),
             "log_gain": torch.zeros(n_cameras),
         }
 
@@ -63,6 +79,14 @@ class SunSky:
         """(C,) exposure gains, geometric mean 1 over the used cameras."""
         lg = self.params["log_gain"]
         return torch.exp(lg - lg[self.used].mean()) if self.used.any() else torch.ones_like(lg)
+
+    def prior(self) -> torch.Tensor:
+        """``W_GAIN / 2 sum_c (log g_c / GAIN_SIGMA)^2``: a camera's gain alone is confounded with the albedo of the cars
+        only it sees, so it moves only where the cars it shares with other cameras, or many of its own, ask for it."""
+        lg = self.params["log_gain"][self.used]
+        if lg.numel() < 2:
+            return lg.sum() * 0.0
+        return 0.5 * W_GAIN * (((lg - lg.mean()) / GAIN_SIGMA) ** 2).sum()
 
     def shade(self, albedo: torch.Tensor, normals: torch.Tensor, view_dirs: torch.Tensor, specular: torch.Tensor | None,
               cam: torch.Tensor) -> torch.Tensor:
@@ -73,6 +97,37 @@ class SunSky:
         d, s = dr.sun_sky_factors(normals, view_dirs, p["sun_dir"], p["log_sun"].exp(), p["log_sky"].exp(),
                                   p["log_ground"].exp(), spec, SHININESS)
         return linear_to_srgb(self.gains()[cam, None] * (srgb_to_linear(albedo) * d + s))
+
+    @torch.no_grad()
+    def search_sun(self, albedo: torch.Tensor, normals: torch.Tensor, view_dirs: torch.Tensor, specular: torch.Tensor | None,
+                   cam: torch.Tensor, photo: torch.Tensor) -> float:
+        """Set the sun direction to the best of SEARCH_DIRECTIONS and the sun, sky and ground colours to their least
+        squares fit for it: at a fixed direction the linear render is linear in the three colours (per channel),
+        ``g_c (a (sun max(0, n.l) + sky (1 + n_z) / 2 + ground (1 - n_z) / 2) + spec sun lobe)``. Pixels as in
+        :meth:`shade`, ``photo`` (M, 3) sRGB. Returns the angle (degrees) the sun moved. Gradient steps alone from
+        the start direction get stuck (sun strength goes to 0 before the direction turns)."""
+        a = srgb_to_linear(albedo) * self.gains()[cam, None]
+        y = srgb_to_linear(photo)
+        spec = torch.as_tensor(DEFAULT_SPECULAR if specular is None else specular, dtype=a.dtype)
+        one, zero = torch.ones(3, dtype=a.dtype), torch.zeros(3, dtype=a.dtype)
+        sky, _ = dr.sun_sky_factors(normals, view_dirs, zero + 1.0, zero, one, zero)
+        ground = 1.0 - sky
+        best = (math.inf, None, None)
+        for d in SEARCH_DIRECTIONS.to(a.dtype):
+            sun_d, sun_s = dr.sun_sky_factors(normals, view_dirs, d, one, zero, zero, spec, SHININESS)
+            X = torch.stack([a * sun_d + self.gains()[cam, None] * sun_s, a * sky, a * ground], -1)  # (M, 3 channels, 3)
+            coef = torch.linalg.lstsq(X.transpose(0, 1), y.transpose(0, 1)[..., None]).solution[..., 0]  # (3, 3)
+            coef = coef.clamp_min(1e-3)
+            err = float(((X * coef[None]).sum(-1) - y).pow(2).sum())
+            if err < best[0]:
+                best = (err, d, coef)
+        _, d, coef = best
+        moved = math.degrees(math.acos(float((_unit_vec(self.params["sun_dir"]) * d).sum().clamp(-1, 1))))
+        for name, k in (("log_sun", 0), ("log_sky", 1), ("log_ground", 2)):
+            c = coef[:, k].log()
+            self.params[name].copy_(c if self.params[name].numel() == 3 else c.mean(0, keepdim=True))
+        self.params["sun_dir"].copy_(d)
+        return moved
 
     def trainable(self, on: bool = True) -> list[torch.Tensor]:
         """The parameter tensors, with gradients switched ``on`` (or off)."""
@@ -109,4 +164,4 @@ def make_light(kind: str, vs, n_cameras: int, lr: float) -> SunSky | None:
     if kind == "none":
         return None
     used = torch.bincount(vs.cam_of_view, minlength=n_cameras)[:n_cameras] > 0
-    return SunSky(n_cameras, used=used, lr=lr)
+    return SunSky(n_cameras, used=used, lr=lr, channels=1 if kind == "sun_sky_grey" else 3)
