@@ -82,7 +82,8 @@ class FitConfig:
     Rendering: ``patch_size`` (working resolution of each object-centred patch), ``pad_frac`` /
     ``pad_image_frac`` (window padding), ``background`` (``photo``: renders are composited over the
     photo patch, ``black``), ``shading`` (Lambert blend), ``light`` (``sun_sky``: one sun and sky per frame and a gain
-    per camera, fitted in the colour pre-fit at ``light_lr``, :mod:`blinr.fit.light`; ``none``: the albedo).
+    per camera, fitted in the colour pre-fit at ``light_lr``, :mod:`blinr.fit.light`; ``sun_sky_grey``: the same with
+    one intensity, not a colour, per sun, sky and ground; ``none``: the albedo).
     ``labels``: detection classes fitted
     (others are returned unfitted). ``size_from``: ``detection`` (refined size = detection size x
     s / s0) or ``mesh`` (generated mesh's extent x s). ``flip_test``: also try yaw + pi at the start
@@ -147,7 +148,8 @@ class FitConfig:
         for name, allowed in (
             ("rotation", ("yaw", "so3")), ("translation", ("ray", "world")), ("background", ("plate", "photo", "black")),
             ("latent_init", ("reference", "avg")), ("size_from", ("detection", "mesh")), ("preset", SCHEDULES),
-            ("perceptual", (*PERCEPTUAL, "auto")), ("colour_space", ("lab", "rgb")), ("light", ("none", "sun_sky", "sun_sky_grey")),
+            ("perceptual", (*PERCEPTUAL, "auto")), ("colour_space", ("lab", "rgb")),
+            ("light", ("none", "sun_sky", "sun_sky_grey")),
         ):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"FitConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
