@@ -436,14 +436,17 @@ def _joint_step(window, tracker, frame: Frame, cams: list[Camera], result, rec: 
 
 def _write_strip(run: RunFolder, name: str, top: list[np.ndarray], bottom: list[np.ndarray]) -> str:
     """Two rows of patches side by side as a JPEG in the run's patches folder; its path relative to the run."""
+    import io
+
     from PIL import Image
 
+    from blinr.io import atomic_write_bytes
+
     img = np.concatenate([np.concatenate(top, axis=1), np.concatenate(bottom, axis=1)], axis=0)
+    buf = io.BytesIO()
+    Image.fromarray((np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)).save(buf, format="JPEG", quality=90)
     path = Path(run.patches_dir) / name
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.jpg")
-    Image.fromarray((np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)).save(tmp, quality=90)
-    tmp.replace(path)
+    atomic_write_bytes(path, buf.getvalue())
     return str(path.relative_to(run.path))
 
 
