@@ -175,16 +175,13 @@ class BoxKalman:
 
     def update_velocity(self, velocity: np.ndarray, var: float) -> None:
         """Kalman update with an observed bird's-eye velocity (vx, vy) in metres per frame, variance ``var`` per axis
-        (a detector that estimates velocity; Joseph form, so P stays symmetric and positive)."""
+        (a detector that estimates velocity; filterpy's functional update, Joseph form, with H picking vx, vy)."""
+        from filterpy.kalman import update
+
         n = self.layout.dim_x
         h = np.zeros((2, n))
         h[0, n - 3] = h[1, n - 2] = 1.0
-        p = self.kf.P
-        r = np.eye(2) * float(var)
-        k = p @ h.T @ np.linalg.inv(h @ p @ h.T + r)
-        self.kf.x = self.kf.x + k @ (np.asarray(velocity, dtype=float)[:2, None] - h @ self.kf.x)
-        a = np.eye(n) - k @ h
-        self.kf.P = a @ p @ a.T + k @ r @ k.T
+        self.kf.x, self.kf.P = update(self.kf.x, self.kf.P, np.asarray(velocity, dtype=float)[:2], np.eye(2) * float(var), h)
 
     def centre_nis(self, centre: np.ndarray, cov: np.ndarray) -> float:
         """Normalised innovation squared of an observed centre (3,) with covariance ``cov`` (m^2):

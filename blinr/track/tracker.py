@@ -71,9 +71,6 @@ class TrackerConfig:
     # ... and a lost parked track's (fusion: its fused pose) for its first report_lost_parked lost frames: it raised
     # AMOTA on all 14 sets measured (scene-0916 +0.011..+0.021, synthetic +0.003..+0.053; docs/benchmarks.md)
     report_lost_parked: int = 2
-    # ... with its last score x lost_parked_score per lost frame (1: kept, as AB3DMOT keeps a lost track's; 0.5 cost
-    # scene-0916's camera sets 0.001-0.013 AMOTA and raised IDS, docs/benchmarks.md)
-    lost_parked_score: float = 1.0
     # fusion by uncertainty (blinr.track.fusion): each observation's own covariance, parked/moving modes; None: the
     # Kalman model's fixed R and constant velocity only (sessions 1-7)
     fusion: FusionConfig | None = field(default_factory=FusionConfig)
@@ -85,7 +82,7 @@ class TrackerConfig:
             if getattr(self, name) not in allowed:
                 raise ValueError(f"TrackerConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
         for name, lo, hi in (("min_score", 0.0, 1.0), ("fit_min_score", 0.0, 1.0), ("ema_alpha", 0.0, 1.0),
-                             ("fov_tolerance_deg", 0.0, 180.0), ("lost_parked_score", 0.0, 1.0)):
+                             ("fov_tolerance_deg", 0.0, 180.0)):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not lo <= v <= hi:
                 raise ValueError(f"TrackerConfig.{name} must be a number in [{lo:g}, {hi:g}], got {v!r}")
@@ -358,10 +355,7 @@ class InrTracker:
         parked = t.fusion is not None and t.fusion.motion.mode == "parked"
         most = max(self.config.report_lost, self.config.report_lost_parked if parked else 0)
         reported = t.state in ("tracked", "new") or (t.state == "lost" and t.lost_count <= most)
-        score = t.score
-        if t.state == "lost" and t.lost_count > self.config.report_lost:  # reported only as a parked car: less sure
-            score *= self.config.lost_parked_score ** t.lost_count
-        return TrackOutput(track_id=t.track_id, box=t.box.copy(), score=score, label=t.label, state=t.state, age=t.age,
+        return TrackOutput(track_id=t.track_id, box=t.box.copy(), score=t.score, label=t.label, state=t.state, age=t.age,
                            hits=t.hits, lost_count=t.lost_count, reported=reported, detection_index=t.detection_index,
                            affinity=t.affinity, velocity=t.kf.velocity, removed_reason=t.removed_reason,
                            motion=None if t.fusion is None else t.fusion.record(t.kf))
