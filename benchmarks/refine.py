@@ -3,8 +3,8 @@ better than the detector's?
 
 Each detection set is fitted once with the defaults a user gets (what ``blinr track ... --method inr`` runs, every
 camera; the run folder is kept under ``--work`` and resumed), then the INR tracker is replayed over the stored fits twice in
-the same process: ``old`` (``fusion=None``: the Kalman model's fixed noise and constant velocity, the code before
-this issue) and ``new`` (the defaults: each observation's own covariance, parked/moving modes,
+the same process: ``old`` (``fusion=None, kalman="paper"``: the Kalman model's fixed noise, constant velocity and
+the paper's printed state, the code before this issue) and ``new`` (the defaults: each observation's own covariance, parked/moving modes,
 :mod:`blinr.track.fusion`); AB3DMOT runs on the raw detections beside them. Reported per set and tracker:
 
 - reported-box median bird's-eye centre error against the truth for tracks matched in a frame, and the ratio to
@@ -162,7 +162,7 @@ def evaluate_set(name: str, work: Path, joint: bool = False) -> dict[str, Any]:
     seq, run, preset = (_synth_set if name.startswith("synth") else _nuscenes_set)(base, work)
     velocities = _velocities(seq, run, 0.4 if base == "centerpoint" else 1.5) if with_velocities else None
     out: dict[str, Any] = {}
-    variants = [("old", "inr", {"fusion": None}, None), ("new", "inr", {}, None), ("ab3dmot", "ab3dmot", {}, None)]
+    variants = [("old", "inr", OLD, None), ("new", "inr", {}, None), ("ab3dmot", "ab3dmot", {}, None)]
     if joint:
         variants.insert(2, ("joint", "inr", {}, JointConfig()))
     if with_velocities and base != "centerpoint":  # the camera model leaves velocities out: also with them counted
@@ -176,6 +176,7 @@ def evaluate_set(name: str, work: Path, joint: bool = False) -> dict[str, Any]:
     return out
 
 
+OLD = {"fusion": None, "kalman": "paper"}  # the code before this issue: fixed noise, the paper's printed Kalman state
 VELOCITY_CAMERA = {"fusion": {"detector": {"velocity": 1.5}}}  # camera detections' velocities counted at 1.5 m/s
 
 

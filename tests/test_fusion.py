@@ -70,6 +70,33 @@ def test_covariance_shrinks_as_views_accumulate():
     assert first <= 4 and views[first:] == list(range(views[first], views[first] + len(tracks) - first))
 
 
+def _size_errors(kalman, seed, frames=7, sigma=0.07):
+    """|log| size errors (l, w, h) of the reported box after ``frames`` keyframes of one car (in view for 7) whose
+    detections carry ``sigma`` independent size noise per frame, and the detections' mean."""
+    sc = make_scenario(seed=seed, frames=frames)
+    car, rng = sc.cars[0], np.random.default_rng(seed)
+    tracker = InrTracker(preset("paper", kalman=kalman))
+    det_err = []
+    for i in range(frames):
+        cam, box = sc.camera(i), car.box(i * sc.dt)
+        det = np.array(box, dtype=float)
+        det[3:6] *= np.exp(rng.normal(0.0, sigma, 3))
+        det_err.append(np.abs(np.log(det[3:6] / box[3:6])))
+        res = tracker.step([Observation(box=det, score=0.9, camera=cam.name)], [cam], timestamp=i * sc.dt)
+    assert len(res.tracks) == 1
+    return np.abs(np.log(res.tracks[0].box[3:6] / box[3:6])), float(np.mean(det_err))
+
+
+def test_one_car_has_one_size_fused_over_its_observations():
+    """The default state (``ab3dmot``'s) holds one l, w, h per track, averaged over its observations; the paper's
+    printed state filters only s = max(l, w, h) and takes w, h from the last observation."""
+    fused, paper, dets = zip(*[(*_size_errors("ab3dmot", s)[:1], *_size_errors("paper", s)) for s in range(5)],
+                             strict=True)
+    fused, paper = np.array(fused), np.array(paper)
+    assert fused.mean() < 0.6 * np.mean(dets), (fused, dets)
+    assert fused[:, 1:].mean() < 0.8 * paper[:, 1:].mean(), (fused, paper)  # measured 0.62 x
+
+
 def test_ray_covariance_is_elongated_along_the_ray():
     c = ray_covariance(np.array([10.0, 0.0, 0.0]), np.zeros(3), 2.0, 0.1)
     w, v = np.linalg.eigh(c)

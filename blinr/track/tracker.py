@@ -54,7 +54,11 @@ class TrackerConfig:
     """Tracker settings; the field defaults are the ``paper`` preset (the default)."""
 
     name: str = "paper"
-    kalman: str = "paper"  # paper | reference | ab3dmot (see blinr.track.kalman)
+    # the Kalman model (blinr.track.kalman): ``ab3dmot``'s state holds one l, w, h per track, fused over its
+    # observations; the paper's printed state (``paper``) holds s = max(l, w, h) and copies w, h, l from each
+    # observation, which left the reported sizes as far from the truth as one detection's (size error 1.00 x the
+    # detections' on 15 sets, 0.82 x with l, w, h in the state; docs/benchmarks.md, session 10)
+    kalman: str = "ab3dmot"  # ab3dmot | paper | reference
     weights: AffinityWeights = field(default_factory=AffinityWeights)
     accept: float = 0.48  # minimum affinity of a match
     min_score: float = 0.4  # observations below are not tracked
