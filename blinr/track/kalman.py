@@ -10,6 +10,9 @@ Models (``KalmanModel``):
   contain w, h, l, so the filter would never see them; here they are copied from the matched
   observation after each update (a filter with zero measurement noise on them).
 
+The INR tracker's presets ``paper`` and ``lidar`` use the ``ab3dmot`` state: one l, w, h per track, fused over its
+observations (docs/tracking.md, "One size per track").
+
 Orientation correction (AB3DMOT): before an update, if the observed heading differs from the
 predicted one by more than 90 degrees the prediction is turned by pi; the observation is then
 unwrapped next to the prediction so that the innovation is the small angle between them.
