@@ -4,8 +4,9 @@ better than the detector's?
 Each detection set is fitted once with the defaults a user gets (what ``blinr track ... --method inr`` runs, every
 camera; the run folder is kept under ``--work`` and resumed), then the INR tracker is replayed over the stored fits twice in
 the same process: ``old`` (``fusion=None, kalman="paper"``: the Kalman model's fixed noise, constant velocity and
-the paper's printed state, the code before this issue) and ``new`` (the defaults: each observation's own covariance, parked/moving modes,
-:mod:`blinr.track.fusion`); AB3DMOT runs on the raw detections beside them. Reported per set and tracker:
+the paper's printed state, the code before this issue) and ``new`` (the defaults: each observation's own
+covariance, parked/moving modes, :mod:`blinr.track.fusion`); AB3DMOT runs on the raw detections beside them.
+Reported per set and tracker:
 
 - reported-box median bird's-eye centre error against the truth for tracks matched in a frame, and the ratio to
   their own detections' (all, parked, moving cars), and the same for size (:mod:`blinr.metrics.boxes`);

@@ -98,9 +98,23 @@ def explain_track(records: Mapping[int, dict], frame_index: int, track_id: int) 
             lines.append(("detection fit (render)", fit["patch_render"]))
     lines += fusion_lines(track)
     lines += joint_lines(records, int(frame_index), int(track_id))
+    lines += light_lines(rec)
     if track.get("removed_reason"):
         lines.append(("removed because", track["removed_reason"]))
     return lines
+
+
+def light_lines(rec: Mapping) -> list[tuple[str, str]]:
+    """The frame's fitted light (``FitConfig.light``; docs/run_format.md ``light``): the sun's direction, the linear
+    sun, sky and ground colours, and each camera's exposure gain."""
+    light = rec.get("light")
+    if not light:
+        return []
+    colours = "; ".join(f"{k} {', '.join(_fmt(v) for v in light.get(f'{k}_rgb', []))}" for k in ("sun", "sky", "ground"))
+    gains = ", ".join(f"{cam} {_fmt(g)}" for cam, g in (light.get("gain") or {}).items())
+    return [("frame light: sun", f"elevation {_fmt(light.get('sun_elevation_deg'))} deg, azimuth "
+                                 f"{_fmt(light.get('sun_azimuth_deg'))} deg (world, from +x to +y)"),
+            ("frame light: colours (linear)", colours), ("frame light: camera gains", gains or "-")]
 
 
 def latest_joint_fit(records: Mapping[int, dict], frame_index: int, track_id: int) -> tuple[int, dict] | None:

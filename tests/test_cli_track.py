@@ -289,7 +289,8 @@ def test_a_detection_the_fitter_skips_is_still_observed_with_its_box():
         ]
 
     frame = Frame(index=0, timestamp=0.0, token="t", cameras=[])
-    fits, obs, skipped = fit_frame_observations(fit, frame, dets, [], wanted=[0, 2])
+    fits, obs, skipped, light = fit_frame_observations(fit, frame, dets, [], wanted=[0, 2])
+    assert light is None  # the fitter gave no light
     assert [f["detection_index"] for f in fits] == [0]
     assert skipped == [{"detection_index": 2, "reason": "not fitted: occluded: 0 own pixels visible"}]
     assert [o.detection_index for o in obs] == [0, 2]
@@ -358,6 +359,28 @@ def test_fit_settings_reach_the_fitter_and_bad_ones_fail_early(nuscenes_scene_di
     # a resume with other fitter settings is refused
     assert _track(nuscenes_scene_dir, gt_file, out, *base, "--fit-set", "preset=none", "steps=3") == 2
     assert "fit_set" in capsys.readouterr().err
+
+
+def test_the_fitted_light_is_recorded_per_frame_and_explained(nuscenes_scene_dir, gt_file, tmp_path):
+    """FitConfig.light: each frame record holds its fitted sun, sky and gains (docs/run_format.md), a resume reads it
+    back, and ``blinr explain`` shows it."""
+    pytest.importorskip("blinr.fit")
+    from blinr.explain import explain_track, load_records
+
+    out = tmp_path / "lit"
+    base = ["--method", "inr", "--prior", "standin", "--cameras", "CAM_FRONT", "--frames", "10:11",
+            "--fit-set", "preset=none", "steps=1", 'light="sun_sky"']
+    assert _track(nuscenes_scene_dir, gt_file, out, *base) == 0
+    rec = json.loads((out / "frames" / "000010.json").read_text())
+    light = rec["light"]
+    assert -90.0 <= light["sun_elevation_deg"] <= 90.0 and len(light["sky_rgb"]) == 3
+    assert set(light["gain"]) == {"CAM_FRONT"} and light["gain"]["CAM_FRONT"] == pytest.approx(1.0)  # one camera
+    track = next(t for t in rec["tracks"] if t["detection_index"] is not None)
+    lines = dict(explain_track(load_records(out), 10, track["track_id"]))
+    assert f"elevation {light['sun_elevation_deg']:.4g}" in lines["frame light: sun"]
+    assert "CAM_FRONT" in lines["frame light: camera gains"]
+    assert _track(nuscenes_scene_dir, gt_file, out, *base) == 0  # resumed: the record is read back, not rewritten
+    assert json.loads((out / "frames" / "000010.json").read_text())["light"] == light
 
 
 def test_unknown_scene_is_one_line_without_stray_quotes(nuscenes_scene_dir, gt_file, tmp_path, capsys):

@@ -264,18 +264,19 @@ def fit_frame_observations(
     wanted: Sequence[int],
     run_root: Path | None = None,
     skipped: Sequence[dict[str, Any]] = (),
-) -> tuple[list[dict[str, Any]], list[Observation], list[dict[str, Any]]]:
+) -> tuple[list[dict[str, Any]], list[Observation], list[dict[str, Any]], dict[str, Any] | None]:
     """THE fitter boundary: fit the detections ``wanted`` (frame indices) of one frame; returns the
-    ``fits`` records, the tracker observations built from them and the skipped detections
+    ``fits`` records, the tracker observations built from them, the skipped detections
     (``skipped`` given: detections not passed to the fitter, ``reason`` "not fitted: ...", which are
-    observed with their own box like those the fitter skips)."""
+    observed with their own box like those the fitter skips) and the frame's fitted light (``FitConfig.light``;
+    None without one)."""
     sub = [dets[i] for i in wanted]
     results = fit_fn(frame, sub, cameras) if sub else []
     fits, fit_skipped = fit_records_from_results(results, list(wanted), dets, run_root)
     skipped = [*skipped, *fit_skipped]
     if run_root is not None:
         _rename_patches(fits, frame.index, Path(run_root))
-    return fits, observations_from_fits(fits, dets, _unfitted(skipped)), skipped
+    return fits, observations_from_fits(fits, dets, _unfitted(skipped)), skipped, getattr(results, "light", None)
 
 
 def observations_from_record(rec: dict[str, Any], dets: Sequence[Detection]) -> list[Observation]:
@@ -375,25 +376,27 @@ def _stored_record(run: RunFolder, frame: Frame) -> dict[str, Any] | None:
 def _frame_observations(
     method: str, tracker, frame: Frame, dets: Sequence[Detection], cams: list[Camera], rec: dict[str, Any] | None,
     fit_fn: FitFn | None, run: RunFolder | None, use_cameras_for_removal: bool,
-) -> tuple[list[dict[str, Any]], list[Observation], list[dict[str, Any]]]:
-    """(fit records, observations, skipped detections) of one frame: INR fits the wanted detections (or reads
-    them back from the stored record ``rec``); AB3DMOT observes the raw detections the cameras see."""
+) -> tuple[list[dict[str, Any]], list[Observation], list[dict[str, Any]], dict[str, Any] | None]:
+    """(fit records, observations, skipped detections, the frame's fitted light or None) of one frame: INR fits
+    the wanted detections (or reads them back from the stored record ``rec``); AB3DMOT observes the raw
+    detections the cameras see."""
     if method != "inr":
         obs = observations_from_detections(dets)
         if use_cameras_for_removal and cams:  # AB3DMOT has no cameras: keep what the cameras see
             tolerance = getattr(tracker.config, "fov_tolerance_deg", 15.0)
             obs = [o for o in obs if best_camera(o.box[:3], cams, tolerance)[1] >= 0]
-        return [], obs, []
+        return [], obs, [], None
     if rec is not None:
-        return rec["fits"], observations_from_record(rec, dets), []
+        return rec["fits"], observations_from_record(rec, dets), [], rec.get("light")
     wanted, own_box, unseen = _wanted(tracker, dets, cams)
     wanted, own_box = _cap_fits(frame, dets, wanted, own_box, tracker.config.fit_max_per_frame)
     why = "not fitted: score {:.3f} < fit_min_score"
     low = [{"detection_index": i, "reason": why.format(dets[i].score)} for i in own_box]
     low += [{"detection_index": i, "reason": OUTSIDE_VIEW} for i in unseen]
-    fits, obs, skipped = fit_frame_observations(fit_fn, frame, dets, cams, wanted, None if run is None else run.path, skipped=low)
+    fits, obs, skipped, light = fit_frame_observations(fit_fn, frame, dets, cams, wanted, None if run is None else run.path,
+                                                       skipped=low)
     release_freed_memory()  # the fit's working set: else the process keeps the largest frame's pages
-    return fits, obs, skipped
+    return fits, obs, skipped, light
 
 
 def _make_window(joint, method: str, fit_fn: FitFn | None):
@@ -452,7 +455,7 @@ def _write_strip(run: RunFolder, name: str, top: list[np.ndarray], bottom: list[
 
 def _write_frame(run: RunFolder, frame: Frame, cams: list[Camera], dets: Sequence[Detection], fits: list[dict[str, Any]],
                  result, skipped: list[dict[str, Any]], seconds: dict[str, float],
-                 joint_fits: list[dict[str, Any]] | None = None) -> None:
+                 joint_fits: list[dict[str, Any]] | None = None, light: dict[str, Any] | None = None) -> None:
     """The frame's timing, then its record (which marks the frame done)."""
     # seconds per stage beside the records (they differ run to run; the records do not). Written before the
     # record: a run killed between the two recomputes the frame (and rewrites its timing) instead of resuming a
@@ -469,6 +472,7 @@ def _write_frame(run: RunFolder, frame: Frame, cams: list[Camera], dets: Sequenc
             "tracks": [t.to_record() for t in result.tracks],
             "skipped": skipped,
             **({"joint_fits": joint_fits} if joint_fits else {}),
+            **({"light": light} if light else {}),
         }
     )
 
@@ -515,7 +519,7 @@ def run_tracking(
         cams = [c for c in frame.cameras if cameras is None or c.name in cameras]
         rec = _stored_record(run, frame) if frame.index in done else None
         t_frame = time.perf_counter()
-        fits, obs, fit_skipped = _frame_observations(
+        fits, obs, fit_skipped, light = _frame_observations(
             method, tracker, frame, dets, cams, rec, fit_fn, run, use_cameras_for_removal
         )
         t_fit = time.perf_counter()
@@ -533,7 +537,7 @@ def run_tracking(
         if run is not None:
             seconds = {"fit_s": round(t_fit - t_frame, 4), "track_s": round(t_track - t_fit, 4),
                        "joint_s": round(t_joint - t_track, 4)}
-            _write_frame(run, frame, cams, dets, fits, result, fit_skipped + result.skipped, seconds, joint_fits)
+            _write_frame(run, frame, cams, dets, fits, result, fit_skipped + result.skipped, seconds, joint_fits, light)
     return TrackingRun(reported=reported, seconds=time.perf_counter() - t0, frames_resumed=resumed)
 
 
