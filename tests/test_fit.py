@@ -231,6 +231,58 @@ def test_faces_outside_a_window_are_culled_without_changing_the_render(prior, cu
     torch.testing.assert_close(grads[1], grads[0], atol=1e-4, rtol=1e-4)
 
 
+def test_pair_index_is_reused_only_for_the_same_faces_and_views(prior):
+    """render_views reuses the topology-only pair index while a mesh's faces tensor and the views stay the same (a
+    pose-only step renders a copy of the mesh); other faces or other views rebuild it; cached and fresh renders and
+    gradients are identical."""
+    import copy
+    import dataclasses
+
+    import diffrender as dr
+    from blinr.fit import render as rd
+
+    cam = _camera()
+    mesh = prior.generate(*_latents(prior, 2))
+    R = yaw_matrix(torch.tensor(GT[:2, 6], dtype=torch.float32))
+    t = torch.tensor(GT[:2, :3], dtype=torch.float32, requires_grad=True)
+    s = torch.tensor(GT[:2, 3:6].max(1) / 0.9, dtype=torch.float32)
+    windows = np.array([[60.0, 100.0, 140.0, 180.0], [300.0, 90.0, 420.0, 170.0]])
+    K = dr.crop_intrinsics(torch.tensor(cam.K, dtype=torch.float32)[None].expand(2, 3, 3),
+                           torch.tensor(windows, dtype=torch.float32), (40, 40))
+    vs = rd.ViewSet(
+        views=[rd.View(obj=0, cam=0, box=windows[0], draw=[0, 1]), rd.View(obj=1, cam=0, box=windows[1], draw=[1, 0])],
+        size=(40, 40), K=K, T_wc=torch.tensor(cam.T_world_to_cam, dtype=torch.float32)[None],
+        photo=torch.zeros(2, 3, 40, 40), valid=torch.ones(2, 1, 40, 40), cam_of_view=torch.zeros(2, dtype=torch.long),
+        pairs=[(0, 0), (1, 0)], view_pairs=[[0, 1], [1, 0]],
+    )
+
+    def draw(m, views):
+        r = rd.render_views(m, R, t, s, views, background=torch.full((2, 3, 40, 40), 0.5), cull_backfaces=True)
+        (g,) = torch.autograd.grad((r.rgb * torch.linspace(0, 1, 40)).sum() + r.alpha.sum(), t)
+        return r.rgb, r.alpha, g, r.n_faces
+
+    def fresh(m, views):
+        rd._PAIR_INDEX.clear()
+        return draw(m, views)
+
+    def same(a, b):
+        return all(torch.equal(x, y) for x, y in zip(a[:3], b[:3], strict=True)) and a[3] == b[3]
+
+    first = fresh(mesh, vs)
+    ix = rd._PAIR_INDEX[mesh.faces][1]
+    assert same(draw(copy.copy(mesh), vs), first) and rd._PAIR_INDEX[mesh.faces][1] is ix  # reused
+    flipped = copy.copy(mesh)
+    flipped.faces = mesh.faces.flip(1)  # other faces (the far sides turn to the camera)
+    out = draw(flipped, vs)
+    assert not same(out, first) and same(out, fresh(flipped, vs))
+    own_only = dataclasses.replace(vs, view_pairs=[[0], [1]])  # other views: each draws its own car only
+    draw(mesh, vs)
+    ix = rd._PAIR_INDEX[mesh.faces][1]
+    out = draw(mesh, own_only)
+    assert rd._PAIR_INDEX[mesh.faces][1] is not ix
+    assert out[3] < first[3] and same(out, fresh(mesh, own_only))
+
+
 def test_rotations_and_plate():
     yaw = torch.tensor([0.3, -2.0])
     torch.testing.assert_close(so3_exp(torch.stack([torch.zeros(2), torch.zeros(2), yaw], 1)), yaw_matrix(yaw))

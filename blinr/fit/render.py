@@ -25,12 +25,14 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 import torch.nn.functional as F
+from torch.utils.weak import WeakIdKeyDictionary
 
 import diffrender as dr
 from blinr.frames import box7_corners, transform_points
 from blinr.scene import Camera
 
 NEAR = 0.3  # metres: objects with a box corner closer than this to a camera are not fitted in it
+_PAIR_INDEX: WeakIdKeyDictionary = WeakIdKeyDictionary()  # mesh.faces -> (what else it was built from, _PairIndex)
 
 
 @dataclass
@@ -298,6 +300,67 @@ def _object_ranges(index: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Ten
     return order, counts, starts
 
 
+def _blocks(counts: torch.Tensor, starts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """For blocks of ``counts`` (K,) elements read from ``starts`` (K,): the block of every element and its source
+    index (``starts[block] + rank within the block``)."""
+    dev = counts.device
+    block = torch.repeat_interleave(torch.arange(counts.numel(), device=dev), counts)
+    first = torch.cumsum(counts, 0) - counts
+    return block, starts[block] + (torch.arange(block.numel(), device=dev) - first[block])
+
+
+@dataclass
+class _PairIndex:
+    """What the (object, camera) pairs of a view set draw, from the mesh's topology alone (not the pose): per pair
+    vertex the mesh vertex (``vert_index``) and its pair, per pair the object, camera and first vertex; the faces of
+    every pair in pair-vertex indices (pair by pair, each object's faces in the mesh's order) and their pair; per
+    drawn (view, pair) entry of ``vs.view_pairs`` its view and pair."""
+
+    vert_index: torch.Tensor  # (Vp,)
+    vert_pair: torch.Tensor  # (Vp,)
+    p_obj: torch.Tensor  # (P,)
+    p_cam: torch.Tensor  # (P,)
+    faces: torch.Tensor  # (Fq, 3) into the pair vertices
+    face_pair: torch.Tensor  # (Fq,)
+    vp_view: torch.Tensor  # (D,)
+    vp_pair: torch.Tensor  # (D,)
+
+
+def _pair_index(mesh, n_obj: int, vs: ViewSet) -> _PairIndex:
+    """:class:`_PairIndex` of ``mesh`` (its ``faces``, ``vert_object``, ``face_object``) drawn by ``vs``."""
+    dev = mesh.verts.device
+    vobj = mesh.vert_object.long()
+    v_order, v_count, v_start = _object_ranges(vobj, n_obj)
+    # local vertex index of every vertex within its object (after sorting)
+    rank = torch.empty_like(v_order)
+    rank[v_order] = torch.arange(v_order.numel(), device=dev)
+    faces_local = (rank - v_start[vobj])[mesh.faces.long()]  # (F, 3), sorted-object-local indices
+    p_obj = torch.tensor([p[0] for p in vs.pairs], dtype=torch.long, device=dev)
+    p_cam = torch.tensor([p[1] for p in vs.pairs], dtype=torch.long, device=dev)
+    vert_pair, src_v = _blocks(v_count[p_obj], v_start[p_obj])
+    pv_start = torch.cumsum(v_count[p_obj], 0) - v_count[p_obj]
+    f_order, f_count, f_start = _object_ranges(mesh.face_object.long(), n_obj)
+    face_pair, src_f = _blocks(f_count[p_obj], f_start[p_obj])
+    faces = faces_local.index_select(0, f_order[src_f]) + pv_start[face_pair][:, None]
+    vp_view = torch.tensor([vi for vi, row in enumerate(vs.view_pairs) for _ in row], dtype=torch.long, device=dev)
+    vp_pair = torch.tensor([k for row in vs.view_pairs for k in row], dtype=torch.long, device=dev)
+    return _PairIndex(vert_index=v_order[src_v], vert_pair=vert_pair, p_obj=p_obj, p_cam=p_cam, faces=faces,
+                      face_pair=face_pair, vp_view=vp_view, vp_pair=vp_pair)
+
+
+def _cached_pair_index(mesh, n_obj: int, vs: ViewSet) -> _PairIndex:
+    """:func:`_pair_index`, reused while the same ``faces`` tensor (with the same ``vert_object`` and ``face_object``
+    tensors) is drawn by the same pairs and views: a fit's pose-only steps and final render draw one extracted
+    geometry many times. The entry lives as long as the faces tensor (meshes' faces are never changed in place)."""
+    key = (mesh.vert_object, mesh.face_object, n_obj, list(vs.pairs), [list(r) for r in vs.view_pairs], mesh.verts.device)
+    hit = _PAIR_INDEX.get(mesh.faces)
+    if hit is not None and hit[0][0] is key[0] and hit[0][1] is key[1] and hit[0][2:] == key[2:]:
+        return hit[1]
+    ix = _pair_index(mesh, n_obj, vs)
+    _PAIR_INDEX[mesh.faces] = (key, ix)
+    return ix
+
+
 @dataclass
 class _PairGeometry:
     """The vertices of every (object, camera) pair in that camera's frame, and their faces per view."""
@@ -310,64 +373,43 @@ class _PairGeometry:
     face_object: torch.Tensor  # (Fp,) object index
 
 
-def _pair_vertices(mesh, R: torch.Tensor, t: torch.Tensor, s: torch.Tensor, vs: ViewSet):
-    """Every object's vertices posed (object -> world: ``s R x + t``) into each camera that sees it (world ->
-    camera: ``vs.T_wc``), with the sorting that makes the faces' indices local to an object."""
-    dev, dtype = R.device, R.dtype
-    n_obj = R.shape[0]
-    vobj = mesh.vert_object.long()
-    v_order, v_count, v_start = _object_ranges(vobj, n_obj)
-    # local vertex index of every vertex within its object (after sorting)
-    rank = torch.empty_like(v_order)
-    rank[v_order] = torch.arange(v_order.numel(), device=dev)
-    local = rank - v_start[vobj]  # (V,)
-    faces_local = local[mesh.faces.long()]  # (F, 3), sorted-object-local indices
-    verts_sorted = mesh.verts[v_order]
-    p_obj = torch.tensor([p[0] for p in vs.pairs], dtype=torch.long, device=dev)
-    p_cam = torch.tensor([p[1] for p in vs.pairs], dtype=torch.long, device=dev)
-    pv_count = v_count[p_obj]
-    pv_start = torch.cumsum(pv_count, 0) - pv_count
-    pair_of_v = torch.repeat_interleave(torch.arange(len(vs.pairs), device=dev), pv_count)
-    src_v = v_start[p_obj][pair_of_v] + (torch.arange(pair_of_v.numel(), device=dev) - pv_start[pair_of_v])
-    T = vs.T_wc.to(dev, dtype)
-    A = T[p_cam, :3, :3] @ R[p_obj] * s[p_obj, None, None]  # (P, 3, 3)
-    b = (T[p_cam, :3, :3] @ t[p_obj, :, None])[..., 0] + T[p_cam, :3, 3]  # (P, 3)
-    verts_cam = torch.einsum("vij,vj->vi", A[pair_of_v], verts_sorted[src_v]) + b[pair_of_v]
-    return verts_cam, mesh.colors[v_order][src_v], v_order[src_v], faces_local, p_obj, pv_start
+def _front_faces(verts_cam: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """(F,) True for the faces turned towards the camera (n . v0 < 0 with n = e1 x e2: CCW seen from outside)."""
+    with torch.no_grad():
+        tri = verts_cam.detach().index_select(0, faces.reshape(-1)).view(-1, 3, 3)  # (cheaper than [faces])
+        return (torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]) * tri[:, 0]).sum(-1) < 0
 
 
-def _pair_geometry(mesh, R: torch.Tensor, t: torch.Tensor, s: torch.Tensor, vs: ViewSet) -> _PairGeometry:
-    """:class:`_PairGeometry` of the view set: each view draws the faces of the pairs in ``vs.view_pairs``."""
-    dev = R.device
-    verts_cam, colors, vert_index, faces_local, p_obj, pv_start = _pair_vertices(mesh, R, t, s, vs)
-    f_order, f_count, f_start = _object_ranges(mesh.face_object.long(), R.shape[0])
-    vp_view = torch.tensor([vi for vi, row in enumerate(vs.view_pairs) for _ in row], dtype=torch.long, device=dev)
-    vp_pair = torch.tensor([k for row in vs.view_pairs for k in row], dtype=torch.long, device=dev)
-    vp_fcount = f_count[p_obj[vp_pair]]
-    vp_fstart = torch.cumsum(vp_fcount, 0) - vp_fcount
-    owner = torch.repeat_interleave(torch.arange(vp_pair.numel(), device=dev), vp_fcount)
-    fsrc = f_order[f_start[p_obj[vp_pair]][owner] + (torch.arange(owner.numel(), device=dev) - vp_fstart[owner])]
+def _pair_geometry(mesh, R: torch.Tensor, t: torch.Tensor, s: torch.Tensor, vs: ViewSet, backfaces: bool) -> _PairGeometry:
+    """:class:`_PairGeometry` of the view set: every object's vertices posed (object -> world: ``s R x + t``) into each
+    camera that sees it (world -> camera: ``vs.T_wc``); each view draws the faces of the pairs in ``vs.view_pairs``.
+    ``backfaces``: without the back faces of the closed, outward-oriented meshes (tested once per pair: a pair's
+    faces are the same in every view that draws it)."""
+    ix = _cached_pair_index(mesh, R.shape[0], vs)
+    T = vs.T_wc.to(R.device, R.dtype)
+    A = T[ix.p_cam, :3, :3] @ R[ix.p_obj] * s[ix.p_obj, None, None]  # (P, 3, 3)
+    b = (T[ix.p_cam, :3, :3] @ t[ix.p_obj, :, None])[..., 0] + T[ix.p_cam, :3, 3]  # (P, 3)
+    verts_cam = torch.einsum("vij,vj->vi", A[ix.vert_pair], mesh.verts.index_select(0, ix.vert_index)) + b[ix.vert_pair]
+    faces, face_pair = ix.faces, ix.face_pair
+    if backfaces:
+        front = torch.nonzero(_front_faces(verts_cam, faces)).flatten()
+        faces, face_pair = faces.index_select(0, front), face_pair.index_select(0, front)
+    count = torch.bincount(face_pair, minlength=len(vs.pairs))  # face_pair is sorted: the pairs' blocks of faces
+    start = torch.cumsum(count, 0) - count
+    owner, src = _blocks(count[ix.vp_pair], start[ix.vp_pair])
     return _PairGeometry(
-        verts_cam=verts_cam, colors=colors, vert_index=vert_index, faces=faces_local[fsrc] + pv_start[vp_pair][owner, None],
-        face_image=vp_view[owner], face_object=p_obj[vp_pair][owner],
+        verts_cam=verts_cam, colors=mesh.colors.index_select(0, ix.vert_index), vert_index=ix.vert_index,
+        faces=faces.index_select(0, src), face_image=ix.vp_view[owner], face_object=ix.p_obj[ix.vp_pair][owner],
     )
 
 
-def _cull(g: _PairGeometry, vs: ViewSet, backfaces: bool, outside: bool) -> _PairGeometry:
-    """Drop faces that cannot cover a pixel: back faces of the closed, outward-oriented meshes (their
-    silhouette edges become boundary edges of the front faces, which the antialiasing treats as contours as
-    well), and faces wholly beyond one side of their view's window."""
-    faces, face_image, face_object = g.faces, g.face_image, g.face_object
-    if backfaces:
-        with torch.no_grad():
-            tri = g.verts_cam.detach().index_select(0, faces.reshape(-1)).view(-1, 3, 3)  # (cheaper than [faces])
-            front = (torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]) * tri[:, 0]).sum(-1) < 0
-        faces, face_image, face_object = faces[front], face_image[front], face_object[front]
-    if outside:
-        Hs, Ws = vs.size
-        keep = ~_outside_window(g.verts_cam.detach(), faces, face_image, vs.K.to(g.verts_cam.device, g.verts_cam.dtype), Hs, Ws)
-        faces, face_image, face_object = faces[keep], face_image[keep], face_object[keep]
-    return dataclasses.replace(g, faces=faces, face_image=face_image, face_object=face_object)
+def _cull_outside(g: _PairGeometry, vs: ViewSet) -> _PairGeometry:
+    """Drop the faces wholly beyond one side of their view's window (:func:`_outside_window`)."""
+    Hs, Ws = vs.size
+    keep = torch.nonzero(~_outside_window(g.verts_cam.detach(), g.faces, g.face_image,
+                                          vs.K.to(g.verts_cam.device, g.verts_cam.dtype), Hs, Ws)).flatten()
+    return dataclasses.replace(g, faces=g.faces.index_select(0, keep), face_image=g.face_image.index_select(0, keep),
+                               face_object=g.face_object.index_select(0, keep))
 
 
 def _shaded_colour(g: _PairGeometry, rast, shading: float, light_dir) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
@@ -440,7 +482,9 @@ def render_views(
     dev, dtype = R.device, R.dtype
     if background is None:
         background = torch.zeros(B, 3, Hs, Ws, dtype=dtype, device=dev)
-    g = _cull(_pair_geometry(mesh, R, t, s, vs), vs, cull_backfaces, cull_outside)
+    g = _pair_geometry(mesh, R, t, s, vs, cull_backfaces)
+    if cull_outside:
+        g = _cull_outside(g, vs)
     K = vs.K.to(dev, dtype)
     rast = dr.rasterize(g.verts_cam, g.faces, g.face_image, g.face_object, K, size=(Hs, Ws), num_images=B)
     shade = surface = None
@@ -469,10 +513,12 @@ def _outside_window(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: to
     tri = verts_cam.index_select(0, faces.reshape(-1)).view(-1, 3, 3)  # (F, 3, 3) camera frame
     z = tri[..., 2]
     ahead = (z > 1e-3).all(1)
-    p = torch.bmm(tri, K.index_select(0, face_image).transpose(1, 2))  # (F, 3, 3) homogeneous pixels (einsum: ~2 x slower)
-    u, v = p[..., 0] / z.clamp_min(1e-3), p[..., 1] / z.clamp_min(1e-3)
-    out = (u < -margin).all(1) | (u > W - 1 + margin).all(1) | (v < -margin).all(1) | (v > H - 1 + margin).all(1)
-    return ahead & out
+    k = K.reshape(-1, 9).index_select(0, face_image)  # (F, 9): rows of each face's K, elementwise (a bmm: ~1.6 x slower)
+    zc = z.clamp_min(1e-3)
+    u = (tri[..., 0] * k[:, 0:1] + tri[..., 1] * k[:, 1:2] + tri[..., 2] * k[:, 2:3]) / zc
+    v = (tri[..., 0] * k[:, 3:4] + tri[..., 1] * k[:, 4:5] + tri[..., 2] * k[:, 5:6]) / zc
+    (u0, u1), (v0, v1) = u.aminmax(dim=1), v.aminmax(dim=1)
+    return ahead & ((u1 < -margin) | (u0 > W - 1 + margin) | (v1 < -margin) | (v0 > H - 1 + margin))
 
 
 @torch.no_grad()
