@@ -51,7 +51,8 @@ class EdgeTopology:
 
 
 def _unique_edges(faces: torch.Tensor, face_image: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Unique undirected edges (E, 2) of long ``faces`` (F, 3) and their first two faces (E,) each (-1: none)."""
+    """Unique undirected edges (E, 2) of long ``faces`` (F, 3) and the entries (E,) of their first two faces each
+    (entry 3 f + k: edge (k, k + 1) of face f; -1: none)."""
     nf = faces.shape[0]
     a, b = faces, faces.roll(-1, 1)  # the edges (0, 1), (1, 2), (2, 0) of every face, in that order
     nv = int(faces.max()) + 1 if nf else 1
@@ -67,17 +68,19 @@ def _unique_edges(faces: torch.Tensor, face_image: torch.Tensor | None) -> tuple
     nxt = (start + 1).clamp_max(max(skey.numel() - 1, 0))
     two = (skey.index_select(0, nxt) == uniq) & (nxt > start)
     entry_a = order.index_select(0, start)  # the edge's first entry (no integer division to decode its vertices)
-    face_b = torch.where(two, order.index_select(0, nxt) // 3, -1)
-    return torch.stack([lo.index_select(0, entry_a), hi.index_select(0, entry_a)], -1), entry_a // 3, face_b
+    entry_b = torch.where(two, order.index_select(0, nxt), -1)
+    return torch.stack([lo.index_select(0, entry_a), hi.index_select(0, entry_a)], -1), entry_a, entry_b
 
 
-def _third_vertex(faces: torch.Tensor, ev: torch.Tensor, fc: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The vertex of face ``fc`` (E,) that is not on edge ``ev`` (E, 2), and 1 where it exists (a degenerate or
-    missing face has none: the edge's first vertex, 0)."""
-    fv = faces.index_select(0, fc.clamp_min(0))
-    om = (fv != ev[:, :1]) & (fv != ev[:, 1:])
-    ok = (om.sum(1) == 1) & (fc >= 0)
-    return torch.where(ok, (fv * om).sum(1), ev[:, 0]), ok.long()
+def _third_vertex(faces: torch.Tensor, ev: torch.Tensor, entry: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The vertex of the face of ``entry`` (E,) (see :func:`_unique_edges`) that is not on its edge ``ev`` (E, 2), and
+    1 where it exists (a degenerate or missing face has none: the edge's first vertex, 0). The edge is the entry's
+    own (k, k + 1), so that vertex can only be its corner k + 2."""
+    e = entry.clamp_min(0)
+    corner = e + torch.where(e % 3 == 0, 2, -1)  # 3 f + (k + 2) % 3
+    third = faces.reshape(-1).index_select(0, corner)
+    ok = (third != ev[:, 0]) & (third != ev[:, 1]) & (entry >= 0)
+    return torch.where(ok, third, ev[:, 0]), ok.long()
 
 
 @torch.no_grad()
@@ -90,9 +93,10 @@ def edge_topology(faces: torch.Tensor, face_image: torch.Tensor | None = None) -
     """
     faces = faces.long()
     nf = faces.shape[0]
-    ev, fa, fb = _unique_edges(faces, face_image)
-    ta, oka = _third_vertex(faces, ev, fa)
-    tb, okb = _third_vertex(faces, ev, fb)
+    ev, entry_a, entry_b = _unique_edges(faces, face_image)
+    fa, fb = entry_a // 3, torch.where(entry_b >= 0, entry_b // 3, -1)
+    ta, oka = _third_vertex(faces, ev, entry_a)
+    tb, okb = _third_vertex(faces, ev, entry_b)
     sides = torch.stack([fa, torch.where(fb >= 0, fb, fa + nf)])
     corners = torch.stack([ev[:, 0], ev[:, 1], ta, tb, oka, okb, fa], 1)
     return EdgeTopology(ev, fa, fb, sides, corners, nf)

@@ -422,6 +422,40 @@ def test_cull_backfaces_gives_the_same_render_for_closed_meshes():
     assert torch.allclose(i0, i1) and torch.allclose(g0, g1, atol=1e-5)
 
 
+def test_edge_topology_matches_a_brute_force_reference():
+    """Edges in (image, lo, hi) order, their first two faces in face order (-1: none), the third vertex of each
+    (the edge's first vertex where the face has none) and whether it exists, with degenerate faces, boundary and
+    non-manifold edges, faces split over two images."""
+    g = torch.Generator().manual_seed(3)
+    faces = torch.cat([torch.randint(0, 12, (80, 3), generator=g), torch.tensor([[0, 0, 1], [2, 2, 2], [3, 4, 3]])])
+    fimg = torch.randint(0, 2, (len(faces),), generator=g)
+    topo = dr.edge_topology(faces, fimg)
+    entries: dict[tuple[int, int, int], list[int]] = {}
+    for fi, f in enumerate(faces.tolist()):
+        for k in range(3):
+            a, b = f[k], f[(k + 1) % 3]
+            entries.setdefault((int(fimg[fi]), min(a, b), max(a, b)), []).append(fi)
+    keys = sorted(entries)
+
+    def third(fi: int, lo: int, hi: int) -> tuple[int, int]:
+        rest = [v for v in faces[fi].tolist() if v not in (lo, hi)] if fi >= 0 else []
+        return (rest[0], 1) if len(rest) == 1 else (lo, 0)
+
+    assert any(len(v) > 2 for v in entries.values()) and any(len(v) == 1 for v in entries.values())
+    assert topo.verts.tolist() == [[lo, hi] for _, lo, hi in keys] and topo.num_faces == len(faces)
+    for (_, lo, hi), row, fb in zip(keys, topo.corners.tolist(), topo.face_b.tolist(), strict=True):
+        fa, adjacent = row[6], entries[(_, lo, hi)]
+        # the sort does not promise an order among a key's entries: any two of them (both of a manifold edge)
+        assert (fb == -1) == (len(adjacent) == 1) and fa in adjacent
+        if fb >= 0:
+            rest = list(adjacent)
+            rest.remove(fa)
+            assert fb in rest
+        assert row[:6] == [lo, hi, *(t for t in (third(fa, lo, hi)[0], third(fb, lo, hi)[0])),
+                           third(fa, lo, hi)[1], third(fb, lo, hi)[1]]
+    assert topo.face_a.tolist() == topo.corners[:, 6].tolist()
+
+
 def test_antialias_topology_argument_per_call_topology_and_background_none_agree():
     """An explicit ``topology`` built once, the one each call builds without it (also from a copy of the faces) and
     repeated calls give bit-identical images and gradients; ``background=None`` on a composited colour gives the
