@@ -10,6 +10,7 @@ nvdiffrast-like composable ops on packed meshes (all meshes of all images in one
 
 ``interpolate(..., packed=True)`` gives the covered pixels only, (M, C) in ``rast.pix`` order; shading works on
 it as on images and ``antialias`` takes it (with a background): ~4 x less work when a quarter is covered.
+``edge_topology(..., boundary_only=True)`` is enough where the back faces were culled before rasterizing.
 
 Imports nothing from blinr.
 """

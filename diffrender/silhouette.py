@@ -50,9 +50,10 @@ class EdgeTopology:
     num_faces: int
 
 
-def _unique_edges(faces: torch.Tensor, face_image: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Unique undirected edges (E, 2) of long ``faces`` (F, 3) and the entries (E,) of their first two faces each
-    (entry 3 f + k: edge (k, k + 1) of face f; -1: none)."""
+def _unique_edges(faces: torch.Tensor, face_image: torch.Tensor | None,
+                  boundary_only: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Unique undirected edges (E, 2) of long ``faces`` (F, 3) (``boundary_only``: those with one face only) and the
+    entries (E,) of their first two faces each (entry 3 f + k: edge (k, k + 1) of face f; -1: none)."""
     nf = faces.shape[0]
     a, b = faces, faces.roll(-1, 1)  # the edges (0, 1), (1, 2), (2, 0) of every face, in that order
     nv = int(faces.max()) + 1 if nf else 1
@@ -64,11 +65,15 @@ def _unique_edges(faces: torch.Tensor, face_image: torch.Tensor | None) -> tuple
     first = torch.ones_like(skey, dtype=torch.bool)
     torch.ne(skey[1:], skey[:-1], out=first[1:])
     start = torch.nonzero(first).flatten()
-    uniq = skey.index_select(0, start)
     nxt = (start + 1).clamp_max(max(skey.numel() - 1, 0))
-    two = (skey.index_select(0, nxt) == uniq) & (nxt > start)
-    entry_a = order.index_select(0, start)  # the edge's first entry (no integer division to decode its vertices)
-    entry_b = torch.where(two, order.index_select(0, nxt), -1)
+    two = (skey.index_select(0, nxt) == skey.index_select(0, start)) & (nxt > start)
+    if boundary_only:
+        start = start[~two]
+        entry_a = order.index_select(0, start)
+        entry_b = torch.full_like(entry_a, -1)
+    else:
+        entry_a = order.index_select(0, start)  # the edge's first entry (no integer division to decode its vertices)
+        entry_b = torch.where(two, order.index_select(0, nxt), -1)
     return torch.stack([lo.index_select(0, entry_a), hi.index_select(0, entry_a)], -1), entry_a, entry_b
 
 
@@ -84,16 +89,19 @@ def _third_vertex(faces: torch.Tensor, ev: torch.Tensor, entry: torch.Tensor) ->
 
 
 @torch.no_grad()
-def edge_topology(faces: torch.Tensor, face_image: torch.Tensor | None = None) -> EdgeTopology:
+def edge_topology(faces: torch.Tensor, face_image: torch.Tensor | None = None, *,
+                  boundary_only: bool = False) -> EdgeTopology:
     """Edges, face adjacency and antialias lookups of ``faces`` (F, 3); build it once while the faces are fixed.
 
     ``face_image`` (F,): faces of different images are never adjacent, even where they share vertex
     indices (one posed mesh drawn into several images, as the fitter's patches do). Non-manifold
-    edges (more than two faces) keep their first two faces.
+    edges (more than two faces) keep their first two faces. ``boundary_only``: only the edges with one face,
+    in the same order: where every face is turned towards the camera (back faces culled before rasterizing)
+    those are the only contours, so :func:`antialias` gives the same image and gradients with less to build.
     """
     faces = faces.long()
     nf = faces.shape[0]
-    ev, entry_a, entry_b = _unique_edges(faces, face_image)
+    ev, entry_a, entry_b = _unique_edges(faces, face_image, boundary_only)
     fa, fb = entry_a // 3, torch.where(entry_b >= 0, entry_b // 3, -1)
     ta, oka = _third_vertex(faces, ev, entry_a)
     tb, okb = _third_vertex(faces, ev, entry_b)

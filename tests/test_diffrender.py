@@ -456,6 +456,36 @@ def test_edge_topology_matches_a_brute_force_reference():
     assert topo.face_a.tolist() == topo.corners[:, 6].tolist()
 
 
+def test_boundary_only_topology_gives_the_same_antialiasing_on_front_faces():
+    """``edge_topology(boundary_only=True)`` holds the full topology's one-face edges, in order; on a face list with
+    the back faces removed (all faces turned towards the camera) antialias gives bit-identical images and gradients
+    with it, and on two-sided faces it would miss the front / back contours (it is not a general topology)."""
+    v, f = car_like()
+    R = torch.tensor([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]) @ yaw_matrix(torch.tensor(0.7))
+    verts = ((v * 4.5) @ R.T + torch.tensor([-0.3, 0.2, 9.0])).requires_grad_(True)
+    tri = verts.detach()[f]
+    front = f[(torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]) * tri[:, 0]).sum(-1) < 0]
+    K = dr.intrinsics(120.0, 120.0, 47.5, 39.5)
+    bg = torch.tensor([0.2, 0.3, 0.4])
+    col_v = torch.rand(len(v), 3, generator=torch.Generator().manual_seed(2))
+
+    def draw(faces, topo):
+        fimg = torch.zeros(len(faces), dtype=torch.long)
+        rast = dr.rasterize(verts, faces, fimg, fimg, K, (80, 96))
+        img = dr.antialias(dr.interpolate(col_v, rast, faces), rast, verts, faces, K, bg, topology=topo)
+        (grad,) = torch.autograd.grad((img * torch.linspace(0, 1, 96)[:, None]).sum(), verts)
+        return img.detach(), grad
+
+    full, edges = dr.edge_topology(front), dr.edge_topology(front, boundary_only=True)
+    one_face = torch.nonzero(full.face_b < 0).flatten()
+    assert 0 < len(one_face) < len(full.face_b) and torch.equal(edges.corners, full.corners[one_face])
+    assert torch.equal(edges.sides, full.sides[:, one_face]) and (edges.face_b == -1).all()
+    (img, grad), (img_b, grad_b) = draw(front, full), draw(front, edges)
+    assert torch.equal(img, img_b) and torch.equal(grad, grad_b)
+    two_sided = draw(f, dr.edge_topology(f))[0]
+    assert not torch.equal(two_sided, draw(f, dr.edge_topology(f, boundary_only=True))[0])
+
+
 def test_antialias_topology_argument_per_call_topology_and_background_none_agree():
     """An explicit ``topology`` built once, the one each call builds without it (also from a copy of the faces) and
     repeated calls give bit-identical images and gradients; ``background=None`` on a composited colour gives the

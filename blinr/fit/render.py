@@ -495,7 +495,9 @@ def render_views(
     bg = background.permute(0, 2, 3, 1)
     img = torch.cat([rgb + (1.0 - cov) * bg.reshape(-1, 3)[rast.pix], cov], -1)
     bg4 = torch.cat([bg, torch.zeros_like(bg[..., :1])], -1)  # where uncovered
-    topology = dr.edge_topology(g.faces, g.face_image if B > 1 else None)  # built per call: the culling changes the faces
+    # built per call (the culling changes the faces); with the back faces culled, every face drawn is turned towards
+    # the camera and the contours are the boundary edges alone
+    topology = dr.edge_topology(g.faces, g.face_image if B > 1 else None, boundary_only=cull_backfaces)
     img = dr.antialias(img, rast, g.verts_cam, g.faces, K, bg4, topology=topology).permute(0, 3, 1, 2)
     if shade is not None and keep_raster:  # as an image; uncovered pixels: the ambient term alone (zero normal)
         shade = shade.new_full((B * Hs * Ws, 1), 1.0 - shading).index_put_((rast.pix,), shade).view(B, Hs, Ws, 1)
