@@ -306,10 +306,10 @@ def _face_rows(tri: torch.Tensor, n: torch.Tensor, nv0: torch.Tensor, sgn: torch
     xs = lo[:, 0].clamp(-1, w), hi[:, 0].clamp(-1, w)
     x_any = torch.ceil(xs[0] - 1e-4).clamp_min(0) <= torch.floor(xs[1] + 1e-4).clamp_max(w - 1)
     keep = torch.nonzero(ok & (rows > 0) & x_any).flatten()
-    gid = keep if gid is None else gid[keep]
-    sgn, nv0, fimg, lo, hi, y0 = sgn[keep], nv0[keep], fimg[keep], lo[keep], hi[keep], y0[keep]
-    rows = rows[keep].long()
-    G = apply_matrix(_plane_rows(tri[keep])[0], Kinv.transpose(1, 2), fimg)  # C @ Kinv per face
+    gid = keep if gid is None else gid.index_select(0, keep)
+    sgn, nv0, fimg, lo, hi, y0, rows = (x.index_select(0, keep) for x in (sgn, nv0, fimg, lo, hi, y0, rows))
+    rows = rows.long()
+    G = apply_matrix(_plane_rows(tri.index_select(0, keep))[0], Kinv.transpose(1, 2), fimg)  # C @ Kinv per face
     E, flat_edge = _edge_functions(G, sgn)
     inv_z = G[:, 2] / torch.where(sgn != 0, nv0, torch.ones_like(nv0))[:, None]
     table = _row_table(E, flat_edge, lo[:, :1].clamp(-1, w), hi[:, :1].clamp(-1, w), y0, inv_z)
