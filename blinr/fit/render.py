@@ -312,7 +312,7 @@ def _blocks(counts: torch.Tensor, starts: torch.Tensor) -> tuple[torch.Tensor, t
 @dataclass
 class _PairIndex:
     """What the (object, camera) pairs of a view set draw, from the mesh's topology alone (not the pose): per pair
-    vertex the mesh vertex (``vert_index``) and its pair, per pair the object, camera and first vertex; the faces of
+    vertex the mesh vertex (``vert_index``) and its pair, per pair the object and camera; the faces of
     every pair in pair-vertex indices (pair by pair, each object's faces in the mesh's order) and their pair; per
     drawn (view, pair) entry of ``vs.view_pairs`` its view and pair."""
 
