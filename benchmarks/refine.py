@@ -12,7 +12,9 @@ Reported per set and tracker:
   their own detections' (all, parked, moving cars), and the same for size (:mod:`blinr.metrics.boxes`);
 - AMOTA, AMOTP, IDS, recall (the devkit's TrackingEvaluation; scene-0916 through the nuScenes database, the
   synthetic streets through :func:`blinr.metrics.sequence.evaluate_sequence`);
-- tracking time of both trackers (fitting excluded: it is the same stored fits).
+- tracking time of both trackers (fitting excluded: it is the same stored fits);
+- with ``--joint``: the identity of the joint fits' latents, the same-car AUC of joint fits from different windows
+  against that of the per-frame fits of the same frames (:func:`latent_identity`; #23 item 3).
 
 Sets: ``centerpoint`` (scene-0916, LiDAR boxes, ``--preset lidar``), ``persistent:S`` / ``iid:S`` (scene-0916,
 simulated camera detections, seed S, per-car or independent errors: ``blinr detections simulate --errors``),
@@ -102,10 +104,12 @@ def _synth_set(name: str, work: Path) -> tuple[Any, Path, str | None]:
 
 
 def replay(seq, run: Path, method: str, preset: str | None, overrides: dict[str, Any], joint: Any = None,
-           velocities: list | None = None) -> tuple[list, list, float, float]:
+           velocities: list | None = None, latents: list | None = None) -> tuple[list, list, float, float]:
     """The tracker over the run's stored fits (INR) or raw detections (AB3DMOT), with ``joint`` (a JointConfig) the
     joint fit of its parked tracks after each step (the default fitter's): (reported per frame, detections per frame,
-    tracking seconds, joint-fit seconds). ``velocities``: per frame and detection, the velocity to give it."""
+    tracking seconds, joint-fit seconds). ``velocities``: per frame and detection, the velocity to give it.
+    ``latents`` (a list, with ``joint``): gets ``(kind, frame, centre xy, latent)`` of every joint fit (kind
+    ``joint``) and of every per-frame fit of the frames with joint fits (``single``), for :func:`latent_identity`."""
     from blinr.datasets.types import Detection
     from blinr.track.affinity import best_camera
     from blinr.track.pipeline import make_tracker, observations_from_detections, observations_from_record
@@ -134,11 +138,44 @@ def replay(seq, run: Path, method: str, preset: str | None, overrides: dict[str,
         seconds += time.perf_counter() - t0
         if window is not None:
             t0 = time.perf_counter()
-            window.after_step(tracker, frame, frame.cameras, res)
+            _, fits = window.after_step(tracker, frame, frame.cameras, res)
             joint_s += time.perf_counter() - t0
+            if latents is not None and fits:
+                latents += [("joint", frame.index, jf.result.box_init[:2], jf.embedding) for _, jf in fits if jf.fitted]
+                latents += [("single", frame.index, o.box[:2], o.embedding) for o in obs if o.embedding is not None]
         reported.append(res.reported)
         dets.append(fd)
     return reported, dets, seconds, joint_s
+
+
+def latent_identity(seq, latents: list, near: float = 10.0) -> dict[str, Any]:
+    """Same-car AUC of the latents :func:`replay` collected (#23 item 3: the latent as the tracker holds it): pairs
+    from different frames, the same car against other cars within ``near`` metres (the ones association must tell
+    apart), scored by the cosine of the latents centred on the mean of all of them; joint fits against joint fits,
+    and the per-frame fits of the same frames against each other. Each item is tied to the truth's car within 2 m."""
+    from appearance import auc
+
+    def car(frame_index: int, xy) -> tuple[str, np.ndarray] | None:
+        anns = [a for a in seq.frames[frame_index].annotations if a.label == "car"]
+        d = [float(np.linalg.norm(np.asarray(a.box[:2]) - np.asarray(xy))) for a in anns]
+        k = int(np.argmin(d)) if d else -1
+        return (anns[k].instance_id, np.asarray(anns[k].box[:2], float)) if k >= 0 and d[k] < 2.0 else None
+
+    if not latents:
+        return {}
+    mean = np.mean([np.asarray(e, float) for *_, e in latents], axis=0)
+    out: dict[str, Any] = {}
+    for kind in ("joint", "single"):
+        items = [(f, c, np.asarray(e, float) - mean) for k, f, xy, e in latents if k == kind and (c := car(f, xy))]
+        same, diff = [], []
+        for i, (fi, (gi, pi), ei) in enumerate(items):
+            for fj, (gj, pj), ej in items[i + 1:]:
+                if fi == fj or (gi != gj and np.linalg.norm(pi - pj) > near):
+                    continue
+                (same if gi == gj else diff).append(float(ei @ ej / max(np.linalg.norm(ei) * np.linalg.norm(ej), 1e-12)))
+        out[f"{kind}_identity_auc"] = None if auc(same, diff) is None else round(auc(same, diff), 4)
+        out[f"{kind}_identity_pairs"] = [len(same), len(diff)]
+    return out
 
 
 def _metrics(seq, reported, nuscenes: bool) -> dict[str, Any]:
@@ -169,11 +206,12 @@ def evaluate_set(name: str, work: Path, joint: bool = False) -> dict[str, Any]:
     if with_velocities and base != "centerpoint":  # the camera model leaves velocities out: also with them counted
         variants.insert(2, ("new+vel", "inr", VELOCITY_CAMERA, None))
     for label, method, overrides, jc in variants:
+        latents: list = []
         reported, dets, seconds, joint_s = replay(seq, run, method, preset if method == "inr" else None, overrides, jc,
-                                                  velocities)
+                                                  velocities, latents)
         out[label] = {**summarise_box_errors(reported_box_errors(seq, dets, reported)),
                       **_metrics(seq, reported, not name.startswith("synth")), "track_s": round(seconds, 3),
-                      "joint_s": round(joint_s, 1), "fit_s": round(_fit_seconds(run), 1)}
+                      "joint_s": round(joint_s, 1), "fit_s": round(_fit_seconds(run), 1), **latent_identity(seq, latents)}
     return out
 
 
@@ -200,7 +238,8 @@ def _fit_seconds(run: Path) -> float:
     return sum(json.loads(p.read_text()).get("fit_s", 0.0) for p in (run / "timing").glob("*.json"))
 
 
-KEYS = ("all_ratio", "parked_ratio", "moving_ratio", "all_size_ratio", "amota", "amotp", "ids", "joint_s", "fit_s")
+KEYS = ("all_ratio", "parked_ratio", "moving_ratio", "all_size_ratio", "amota", "amotp", "ids", "joint_s", "fit_s",
+        "joint_identity_auc", "single_identity_auc")
 
 
 def main() -> int:

@@ -49,3 +49,26 @@ def test_raster_mitsuba_missing_is_named(tmp_path, monkeypatch):
     monkeypatch.setenv("PYTHONPATH", str(tmp_path))
     assert _load("raster").mitsuba_unusable() == "mitsuba is not installed"
 
+
+
+def test_refine_latent_identity_pairs_cars_across_frames(monkeypatch):
+    """benchmarks/refine.py's identity figure: pairs from different frames, the same car against other cars near it;
+    a far car and pairs within one frame are left out."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))  # refine imports appearance's AUC as a script would
+    refine = _load("refine")
+    cars = {"a": (0.0, 0.0), "b": (5.0, 0.0), "far": (60.0, 0.0)}
+    ann = [SimpleNamespace(label="car", instance_id=k, box=[x, y, 0.8, 4.5, 1.8, 1.5, 0.0]) for k, (x, y) in cars.items()]
+    seq = SimpleNamespace(frames=[SimpleNamespace(annotations=ann) for _ in range(3)])
+    look = {"a": np.array([1.0, 0.0, 0.0]), "b": np.array([0.0, 1.0, 0.0]), "far": np.array([1.0, 0.1, 0.0])}
+    rng = np.random.default_rng(0)
+    latents = [(kind, f, np.array(cars[c]) + 0.3, look[c] + 0.1 * rng.normal(size=3))
+               for kind in ("joint", "single") for f in range(3) for c in cars]
+    latents.append(("joint", 0, np.array([30.0, 0.0]), np.ones(3)))  # no car within 2 m: not counted
+    out = refine.latent_identity(seq, latents)
+    # same car: a or b or far across 3 frames = 3 x 3 pairs; different cars near each other: a-b across frames = 6
+    assert out["joint_identity_pairs"] == [9, 6] and out["single_identity_pairs"] == [9, 6]
+    assert out["joint_identity_auc"] == pytest.approx(1.0)
