@@ -15,7 +15,10 @@ class TexturedMesh:
     normalised units as the producer documents); ``faces`` (F, 3) int32 indices into
     ``vertices``; ``uvs`` (V, 2) float32 in [0, 1] with v up (OpenGL/Blender convention),
     one per vertex (seams are split vertices); ``texture`` (H, W, 3) uint8 RGB, row 0 at the top.
-    ``vertex_colors`` (V, 3) float32 in [0, 1] is optional.
+    ``vertex_colors`` (V, 3) float32 in [0, 1] is optional. ``face_parts`` (F,) int, optional: each face's part,
+    an index into ``part_names`` (the generative prior's parts, e.g. paint, glass, tyre; renderers give each part
+    its material). ``smooth``: the faces sample a smooth surface (a generated car), so renderers shade them with
+    interpolated vertex normals; False for flat-sided meshes (boxes).
     """
 
     vertices: np.ndarray
@@ -24,6 +27,9 @@ class TexturedMesh:
     texture: np.ndarray | None = None
     vertex_colors: np.ndarray | None = None
     name: str = "mesh"
+    face_parts: np.ndarray | None = None
+    part_names: tuple[str, ...] | None = None
+    smooth: bool = False
 
     def __post_init__(self) -> None:
         self.vertices = np.asarray(self.vertices, dtype=np.float32)
@@ -38,6 +44,15 @@ class TexturedMesh:
             self.uvs = np.asarray(self.uvs, dtype=np.float32)
             if self.uvs.shape != (len(self.vertices), 2):
                 raise ValueError(f"{self.name}: uvs must be (V, 2) = ({len(self.vertices)}, 2), got {self.uvs.shape}")
+        if (self.face_parts is None) != (self.part_names is None):
+            raise ValueError(f"{self.name}: face_parts and part_names go together")
+        if self.face_parts is not None:
+            self.face_parts = np.asarray(self.face_parts, dtype=np.int32)
+            self.part_names = tuple(self.part_names)
+            if self.face_parts.shape != (len(self.faces),) or (
+                    len(self.faces) and not 0 <= self.face_parts.min() <= self.face_parts.max() < len(self.part_names)):
+                raise ValueError(f"{self.name}: face_parts must be (F,) = ({len(self.faces)},) indices into "
+                                 f"{len(self.part_names)} part names")
         if self.texture is not None:
             self.texture = np.asarray(self.texture)
             if self.texture.ndim != 3 or self.texture.shape[2] != 3 or self.texture.dtype != np.uint8:

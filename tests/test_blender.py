@@ -70,6 +70,36 @@ def test_mesh_from_numpy_uvs_and_packed_texture():
     assert np.allclose(px.reshape(4, 8, 4)[-1, :, :3], (1, 0, 0))  # Blender's last row = our top row
 
 
+def test_mesh_parts_get_their_own_materials():
+    """A mesh whose faces carry the prior's parts gets one material per part present (PART_SHADING: glossy glass,
+    rough tyres, glowing lamps in their own colour), each face in its part's."""
+    m = box_mesh("car", (1, 1, 1))
+    names = ("paint", "glass", "tyre", "rim", "headlight", "taillight", "trim")
+    parts = np.array([0] * 6 + [1] * 3 + [2, 2, 4], np.int32)  # no rim, taillight or trim faces
+    ob = mesh_object_from_numpy(TexturedMesh(m.vertices, m.faces, vertex_colors=m.vertex_colors, name="car",
+                                             face_parts=parts, part_names=names, smooth=True))
+    smooth = np.zeros(len(ob.data.polygons), bool)
+    ob.data.polygons.foreach_get("use_smooth", smooth)
+    assert smooth.all()  # a generated car's faces sample a smooth surface (a box stays flat: the default)
+    mats = [mt.name for mt in ob.data.materials]
+    assert mats == ["car_material_paint", "car_material_glass", "car_material_tyre", "car_material_headlight"]
+    idx = np.zeros(len(ob.data.polygons), np.int32)
+    ob.data.polygons.foreach_get("material_index", idx)
+    assert idx.tolist() == [0] * 6 + [1] * 3 + [2, 2, 3]
+
+    def bsdf(i):
+        return next(n for n in ob.data.materials[i].node_tree.nodes if n.type == "BSDF_PRINCIPLED")
+
+    assert bsdf(1).inputs["Roughness"].default_value < 0.1 < 0.8 < bsdf(2).inputs["Roughness"].default_value
+    assert bsdf(0).inputs["Coat Weight"].default_value == 1.0
+    lamp = bsdf(3)
+    assert lamp.inputs["Emission Strength"].default_value > 0 and lamp.inputs["Emission Color"].is_linked  # vertex colour
+    with pytest.raises(ValueError, match="face_parts"):
+        TexturedMesh(m.vertices, m.faces, face_parts=parts[:-1], part_names=names)
+    with pytest.raises(ValueError, match="go together"):
+        TexturedMesh(m.vertices, m.faces, face_parts=parts)
+
+
 def test_mesh_with_texture_but_no_uvs_is_a_clear_error():
     m = box_mesh("nouv")
     bad = TexturedMesh(m.vertices, m.faces, texture=np.zeros((2, 2, 3), np.uint8), name="nouv")

@@ -164,6 +164,7 @@ def test_prior_interface_used_by_the_fitter(G):
     assert len(m.faces) and m.colors.min() >= 0 and m.colors.max() <= 1
     tm = to_textured_mesh(G, w_s[0], w_t[0], texture_size=32)
     assert len(tm.faces) and tm.texture.shape == (32, 32, 3)
+    assert tm.face_parts is None  # GET3D has no part field: one material
 
 
 def test_the_shipped_priors_weights_are_refused_naming_the_keys():

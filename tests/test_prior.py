@@ -169,6 +169,12 @@ def test_export_textured_mesh_glb_obj(G, tmp_path):
     assert isinstance(tm, TexturedMesh) and tm.uvs is not None and tm.texture.shape == (128, 128, 3)
     assert tm.uvs.min() >= 0 and tm.uvs.max() <= 1
     assert (tm.texture.reshape(-1, 3).std(0) > 5).any()  # baked, not flat
+    # every face carries its part (for materials): glass and tyres are there, in car-like shares
+    from blinr.prior.procedural import PARTS
+
+    share = np.bincount(tm.face_parts, minlength=len(PARTS)) / len(tm.faces)
+    assert tm.part_names == PARTS and 0.05 < share[PARTS.index("glass")] < 0.35
+    assert 0.02 < share[PARTS.index("tyre")] < 0.2 and share[PARTS.index("paint")] > 0.5
     write_glb(tm, tmp_path / "a.glb")
     write_obj(tm, tmp_path / "a.obj")
     write_obj(to_textured_mesh(G, w_s[1], w_t[1], texture_size=64), tmp_path / "b.obj")

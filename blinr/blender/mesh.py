@@ -66,6 +66,37 @@ def _material(name: str, *, image=None, vertex_colors: bool = False, color=(0.6,
     return mat
 
 
+# Principled BSDF settings per part of the generative prior (blinr.prior.procedural.PARTS), on top of the part's
+# fitted colour: clear-coated paint, smooth dark glass, rough rubber, metal rims, lamps that glow a little, plastic
+# trim. A part not listed keeps the plain material.
+PART_SHADING: dict[str, dict[str, float]] = {
+    "paint": {"Roughness": 0.35, "Coat Weight": 1.0, "Coat Roughness": 0.05},
+    "glass": {"Roughness": 0.04, "Specular IOR Level": 0.8, "Coat Weight": 0.5, "Coat Roughness": 0.02},
+    "tyre": {"Roughness": 0.9, "Specular IOR Level": 0.2},
+    "rim": {"Roughness": 0.25, "Metallic": 1.0},
+    "headlight": {"Roughness": 0.08, "Coat Weight": 1.0, "Emission Strength": 0.3},
+    "taillight": {"Roughness": 0.1, "Coat Weight": 1.0, "Emission Strength": 0.4},
+    "trim": {"Roughness": 0.5},
+}
+
+
+def _part_material(base_name: str, part: str, **kw):
+    """The mesh's material (:func:`_material` with ``kw``) for one part, with PART_SHADING's settings; a lamp's
+    emission takes its base colour (texture or vertex colours) so that it glows in the fitted colour."""
+    mat = _material(f"{base_name}_{part}", **kw)
+    nt = mat.node_tree
+    bsdf = next(n for n in nt.nodes if n.type == "BSDF_PRINCIPLED")
+    for key, value in PART_SHADING.get(part, {}).items():
+        bsdf.inputs[key].default_value = value
+    if PART_SHADING.get(part, {}).get("Emission Strength", 0.0) > 0:
+        links = [lk for lk in nt.links if lk.to_socket == bsdf.inputs["Base Color"]]
+        if links:
+            nt.links.new(links[0].from_socket, bsdf.inputs["Emission Color"])
+        else:
+            bsdf.inputs["Emission Color"].default_value = bsdf.inputs["Base Color"].default_value
+    return mat
+
+
 def flat_material(name: str, color, *, emission: float = 0.0, roughness: float = 0.6):
     """A plain Principled material of RGBA ``color`` (optionally glowing, for labels/wireframes)."""
     mat = _material(name, color=tuple(color), roughness=roughness)
@@ -78,7 +109,9 @@ def flat_material(name: str, color, *, emission: float = 0.0, roughness: float =
 
 def mesh_data_from_numpy(mesh: TexturedMesh, name: str | None = None, *, require_uvs: bool = False):
     """Blender mesh datablock of ``mesh`` with its UV layer, vertex colours ('Col') and a material
-    (image texture when ``mesh.texture`` is set, vertex colours when only those are, grey else)."""
+    (image texture when ``mesh.texture`` is set, vertex colours when only those are, grey else); with
+    ``mesh.face_parts``, one such material per part present, set up by PART_SHADING, each face in its part's;
+    shaded smooth where ``mesh.smooth``."""
     import bpy
 
     check_mesh(mesh, require_uvs=require_uvs)
@@ -100,17 +133,24 @@ def mesh_data_from_numpy(mesh: TexturedMesh, name: str | None = None, *, require
         col = me.color_attributes.new("Col", "FLOAT_COLOR", "POINT")
         rgba = np.concatenate([mesh.vertex_colors, np.ones((len(mesh.vertices), 1), np.float32)], axis=1)
         col.data.foreach_set("color", np.ascontiguousarray(rgba, dtype=np.float32).ravel())
-    me.validate(verbose=False)
-    me.update()
     if mesh.texture is not None:
-        img = image_from_array(f"{name}_texture", mesh.texture)
-        mat = _material(f"{name}_material", image=img)
+        kw = {"image": image_from_array(f"{name}_texture", mesh.texture)}
     elif mesh.vertex_colors is not None:
-        mat = _material(f"{name}_material", vertex_colors=True)
+        kw = {"vertex_colors": True}
     else:
         print(f"blinr: warning: mesh {name!r} has neither a texture nor vertex colours; using grey", file=sys.stderr)
-        mat = _material(f"{name}_material")
-    me.materials.append(mat)
+        kw = {}
+    if mesh.face_parts is None:
+        me.materials.append(_material(f"{name}_material", **kw))
+    else:
+        present = np.unique(mesh.face_parts)
+        for k in present:
+            me.materials.append(_part_material(f"{name}_material", mesh.part_names[int(k)], **kw))
+        me.polygons.foreach_set("material_index", np.searchsorted(present, mesh.face_parts).astype(np.int32))
+    if mesh.smooth:
+        me.polygons.foreach_set("use_smooth", np.ones(len(mesh.faces), dtype=bool))
+    me.validate(verbose=False)  # after the faces' materials: a face it drops takes its material index with it
+    me.update()
     return me
 
 

@@ -76,17 +76,33 @@ def _generated(G, w_s: torch.Tensor, w_t: torch.Tensor, name: str):
     return w_s, w_t, v, f, c
 
 
+def face_parts(G, w_s: torch.Tensor, v: np.ndarray, f: np.ndarray) -> dict:
+    """``face_parts`` and ``part_names`` (TexturedMesh fields) of one generated car: each face's part is the
+    largest of its corners' mean soft part weights (the prior's part field at w_S). Empty for a prior without a
+    part field over the procedural cars' parts (:data:`blinr.prior.procedural.PARTS`)."""
+    from blinr.prior.procedural import PARTS
+
+    n_parts = G.config.get("n_parts") if isinstance(getattr(G, "config", None), dict) else None
+    if not hasattr(G, "part_logits") or n_parts != len(PARTS) or len(f) == 0:
+        return {}
+    pts = torch.as_tensor(v, device=G.device)
+    weights = torch.softmax(G.part_logits(pts, torch.zeros(len(pts), dtype=torch.long, device=G.device), w_s), -1)
+    per_face = weights.cpu().numpy()[f].mean(1)  # (F, P)
+    return {"face_parts": per_face.argmax(1).astype(np.int32), "part_names": PARTS}
+
+
 @torch.no_grad()
 def to_coloured_mesh(G, w_s: torch.Tensor, w_t: torch.Tensor, name: str = "car") -> TexturedMesh:
-    """One generated car with per-vertex colours only (no UVs, no baked texture: fast, for viewers)."""
-    _, _, v, f, c = _generated(G, w_s, w_t, name)
-    return TexturedMesh(v, f, vertex_colors=np.clip(c, 0, 1), name=name)
+    """One generated car with per-vertex colours only (no UVs, no baked texture: fast, for viewers), and its faces'
+    parts (:func:`face_parts`)."""
+    w_s, _, v, f, c = _generated(G, w_s, w_t, name)
+    return TexturedMesh(v, f, vertex_colors=np.clip(c, 0, 1), name=name, smooth=True, **face_parts(G, w_s, v, f))
 
 
 @torch.no_grad()
 def to_textured_mesh(G, w_s: torch.Tensor, w_t: torch.Tensor, texture_size: int = 512, name: str = "car") -> TexturedMesh:
     """One generated car as a ``blinr.mesh.TexturedMesh`` in the prior's normalised canonical frame:
-    xatlas UVs, texture baked from the texture field, per-vertex colours."""
+    xatlas UVs, texture baked from the texture field, per-vertex colours, its faces' parts (:func:`face_parts`)."""
     w_s, w_t, v, f, c = _generated(G, w_s, w_t, name)
     vmap, faces, uvs = uv_unwrap(v, f)
     verts = v[vmap]
@@ -101,7 +117,8 @@ def to_textured_mesh(G, w_s: torch.Tensor, w_t: torch.Tensor, texture_size: int 
     tex[rows, cols] = cols_rgb
     tex = dilate(tex, filled)
     texture = (np.clip(tex, 0, 1) * 255).round().astype(np.uint8)
-    return TexturedMesh(verts, faces, uvs=uvs, texture=texture, vertex_colors=c[vmap], name=name)
+    return TexturedMesh(verts, faces, uvs=uvs, texture=texture, vertex_colors=c[vmap], name=name, smooth=True,
+                        **face_parts(G, w_s, verts, faces))
 
 
 def _trimesh(mesh: TexturedMesh, material_name: str):
