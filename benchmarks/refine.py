@@ -14,7 +14,7 @@ Reported per set and tracker:
   synthetic streets through :func:`blinr.metrics.sequence.evaluate_sequence`);
 - tracking time of both trackers (fitting excluded: it is the same stored fits);
 - with ``--joint``: the identity of the joint fits' latents, the same-car AUC of joint fits from different windows
-  against that of the per-frame fits of the same frames (:func:`latent_identity`; #23 item 3).
+  against that of the same tracks' per-frame fits in the same frames (:func:`latent_identity`; #23 item 3).
 
 Sets: ``centerpoint`` (scene-0916, LiDAR boxes, ``--preset lidar``), ``persistent:S`` / ``iid:S`` (scene-0916,
 simulated camera detections, seed S, per-car or independent errors: ``blinr detections simulate --errors``),
@@ -109,7 +109,7 @@ def replay(seq, run: Path, method: str, preset: str | None, overrides: dict[str,
     joint fit of its parked tracks after each step (the default fitter's): (reported per frame, detections per frame,
     tracking seconds, joint-fit seconds). ``velocities``: per frame and detection, the velocity to give it.
     ``latents`` (a list, with ``joint``): gets ``(kind, frame, centre xy, latent)`` of every joint fit (kind
-    ``joint``) and of every per-frame fit of the frames with joint fits (``single``), for :func:`latent_identity`."""
+    ``joint``) and of the same tracks' per-frame fits in those frames (``single``), for :func:`latent_identity`."""
     from blinr.datasets.types import Detection
     from blinr.track.affinity import best_camera
     from blinr.track.pipeline import make_tracker, observations_from_detections, observations_from_record
@@ -141,11 +141,20 @@ def replay(seq, run: Path, method: str, preset: str | None, overrides: dict[str,
             _, fits = window.after_step(tracker, frame, frame.cameras, res)
             joint_s += time.perf_counter() - t0
             if latents is not None and fits:
-                latents += [("joint", frame.index, jf.result.box_init[:2], jf.embedding) for _, jf in fits if jf.fitted]
-                latents += [("single", frame.index, o.box[:2], o.embedding) for o in obs if o.embedding is not None]
+                latents += _window_latents(frame.index, fits, res, obs)
         reported.append(res.reported)
         dets.append(fd)
     return reported, dets, seconds, joint_s
+
+
+def _window_latents(frame_index: int, fits: list, res, obs: list) -> list:
+    """The joint fits of one step (``joint``) and, for the same tracks, the latent of this frame's own fit (``single``:
+    the observation each of them was matched to), as :func:`replay`'s ``latents`` items."""
+    fitted = {tid: jf for tid, jf in fits if jf.fitted}
+    by_det = {o.detection_index: o for o in obs if o.embedding is not None}
+    own = [by_det[t.detection_index] for t in res.tracks if t.track_id in fitted and t.detection_index in by_det]
+    return ([("joint", frame_index, jf.result.box_init[:2], jf.embedding) for jf in fitted.values()]
+            + [("single", frame_index, o.box[:2], o.embedding) for o in own])
 
 
 def latent_identity(seq, latents: list, near: float = 10.0) -> dict[str, Any]:
@@ -155,8 +164,10 @@ def latent_identity(seq, latents: list, near: float = 10.0) -> dict[str, Any]:
     and the per-frame fits of the same frames against each other. Each item is tied to the truth's car within 2 m."""
     from appearance import auc
 
+    frames = {f.index: f for f in seq.frames}
+
     def car(frame_index: int, xy) -> tuple[str, np.ndarray] | None:
-        anns = [a for a in seq.frames[frame_index].annotations if a.label == "car"]
+        anns = [a for a in frames[frame_index].annotations if a.label == "car"]
         d = [float(np.linalg.norm(np.asarray(a.box[:2]) - np.asarray(xy))) for a in anns]
         k = int(np.argmin(d)) if d else -1
         return (anns[k].instance_id, np.asarray(anns[k].box[:2], float)) if k >= 0 and d[k] < 2.0 else None

@@ -62,7 +62,7 @@ def test_refine_latent_identity_pairs_cars_across_frames(monkeypatch):
     refine = _load("refine")
     cars = {"a": (0.0, 0.0), "b": (5.0, 0.0), "far": (60.0, 0.0)}
     ann = [SimpleNamespace(label="car", instance_id=k, box=[x, y, 0.8, 4.5, 1.8, 1.5, 0.0]) for k, (x, y) in cars.items()]
-    seq = SimpleNamespace(frames=[SimpleNamespace(annotations=ann) for _ in range(3)])
+    seq = SimpleNamespace(frames=[SimpleNamespace(index=i, annotations=ann) for i in range(3)])
     look = {"a": np.array([1.0, 0.0, 0.0]), "b": np.array([0.0, 1.0, 0.0]), "far": np.array([1.0, 0.1, 0.0])}
     rng = np.random.default_rng(0)
     latents = [(kind, f, np.array(cars[c]) + 0.3, look[c] + 0.1 * rng.normal(size=3))

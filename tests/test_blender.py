@@ -100,6 +100,26 @@ def test_mesh_parts_get_their_own_materials():
         TexturedMesh(m.vertices, m.faces, face_parts=parts)
 
 
+def test_a_smooth_mesh_split_at_a_seam_has_one_normal_per_position():
+    """UV seams split vertices (xatlas): shaded smooth, both copies of a position still get the same normal."""
+    m = box_mesh("seam", (1, 1, 1))
+    verts = np.concatenate([m.vertices, m.vertices[:1]])  # vertex 0 copied: the faces after the 6th use the copy
+    faces = m.faces.copy()
+    later = faces[6:]
+    later[later == 0] = len(m.vertices)
+    ob = mesh_object_from_numpy(TexturedMesh(verts, faces, vertex_colors=np.full((9, 3), 0.5, np.float32), name="seam",
+                                             smooth=True))
+    me = ob.data
+    normals = np.zeros(len(me.loops) * 3, np.float32)
+    me.corner_normals.foreach_get("vector", normals)
+    corners = np.zeros(len(me.loops), np.int32)
+    me.loops.foreach_get("vertex_index", corners)
+    at_corner = normals.reshape(-1, 3)[np.isin(corners, [0, len(m.vertices)])]
+    assert (corners == len(m.vertices)).any() and (corners == 0).any()
+    np.testing.assert_allclose(at_corner, at_corner[:1].repeat(len(at_corner), 0), atol=2e-4)  # stored compressed
+    np.testing.assert_allclose(np.abs(at_corner[0]), np.full(3, 3 ** -0.5), atol=2e-3)  # a cube corner: its diagonal
+
+
 def test_mesh_with_texture_but_no_uvs_is_a_clear_error():
     m = box_mesh("nouv")
     bad = TexturedMesh(m.vertices, m.faces, texture=np.zeros((2, 2, 3), np.uint8), name="nouv")

@@ -379,7 +379,9 @@ def test_the_fitted_light_is_recorded_per_frame_and_explained(nuscenes_scene_dir
     lines = dict(explain_track(load_records(out), 10, track["track_id"]))
     assert f"elevation {light['sun_elevation_deg']:.4g}" in lines["frame light: sun"]
     assert "CAM_FRONT" in lines["frame light: camera gains"]
-    assert _track(nuscenes_scene_dir, gt_file, out, *base) == 0  # resumed: the record is read back, not rewritten
+    stamp = (out / "frames" / "000010.json").stat().st_mtime_ns
+    assert _track(nuscenes_scene_dir, gt_file, out, *base) == 0  # resumed: the record is read back, not refitted
+    assert (out / "frames" / "000010.json").stat().st_mtime_ns == stamp
     assert json.loads((out / "frames" / "000010.json").read_text())["light"] == light
 
 

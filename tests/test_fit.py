@@ -281,6 +281,11 @@ def test_pair_index_is_reused_only_for_the_same_faces_and_views(prior):
     out = draw(mesh, own_only)
     assert rd._PAIR_INDEX[mesh.faces][1] is not ix
     assert out[3] < first[3] and same(out, fresh(mesh, own_only))
+    draw(mesh, vs)
+    ix = rd._PAIR_INDEX[mesh.faces][1]
+    moved = copy.copy(mesh)
+    moved.vert_object = mesh.vert_object.clone()  # the same faces, another object-of-vertex tensor: rebuilt
+    assert same(draw(moved, vs), first) and rd._PAIR_INDEX[mesh.faces][1] is not ix
 
 
 def test_rotations_and_plate():

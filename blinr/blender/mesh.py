@@ -107,11 +107,27 @@ def flat_material(name: str, color, *, emission: float = 0.0, roughness: float =
     return mat
 
 
+def welded_vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V, 3) unit normals of a smooth surface whose vertices may be split at UV seams: area-weighted face normals
+    summed over every copy of a position (positions equal to 1e-6), so that copies on both sides of a seam get
+    the same normal and the seam does not show as a crease."""
+    _, pos = np.unique(np.round(np.asarray(vertices, np.float64), 6), axis=0, return_inverse=True)
+    pos = pos.reshape(-1)
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # area-weighted
+    acc = np.zeros((pos.max() + 1 if len(pos) else 0, 3))
+    for k in range(3):
+        np.add.at(acc, pos[f[:, k]], fn)
+    n = acc[pos]
+    return (n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+
+
 def mesh_data_from_numpy(mesh: TexturedMesh, name: str | None = None, *, require_uvs: bool = False):
     """Blender mesh datablock of ``mesh`` with its UV layer, vertex colours ('Col') and a material
     (image texture when ``mesh.texture`` is set, vertex colours when only those are, grey else); with
     ``mesh.face_parts``, one such material per part present, set up by PART_SHADING, each face in its part's;
-    shaded smooth where ``mesh.smooth``."""
+    shaded smooth where ``mesh.smooth``, with one normal per position across UV seams (:func:`welded_vertex_normals`)."""
     import bpy
 
     check_mesh(mesh, require_uvs=require_uvs)
@@ -151,6 +167,9 @@ def mesh_data_from_numpy(mesh: TexturedMesh, name: str | None = None, *, require
         me.polygons.foreach_set("use_smooth", np.ones(len(mesh.faces), dtype=bool))
     me.validate(verbose=False)  # after the faces' materials: a face it drops takes its material index with it
     me.update()
+    if mesh.smooth and len(me.vertices) == len(mesh.vertices):  # UV seams split vertices: one normal per position
+        me.normals_split_custom_set_from_vertices(welded_vertex_normals(mesh.vertices, mesh.faces))
+        me.update()
     return me
 
 

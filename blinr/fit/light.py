@@ -149,8 +149,9 @@ def part_specular(G, mesh, w_s: torch.Tensor, cache: dict) -> torch.Tensor | Non
     """(V, 1) specular weight of every vertex of ``mesh``: the prior's soft part weights times PART_SPECULAR
     (None for a prior without ``part_logits`` over those parts: the constant DEFAULT_SPECULAR). Cached per vertex
     tensor (the geometry stays while w_S is frozen)."""
-    n_parts = getattr(G, "config", {}).get("n_parts") if isinstance(getattr(G, "config", None), dict) else None
-    if not hasattr(G, "part_logits") or n_parts != len(PART_SPECULAR):
+    from blinr.prior.generator import has_part_field
+
+    if not has_part_field(G):
         return None
     if cache.get("specular_of") is not mesh.verts:
         weights = torch.softmax(G.part_logits(mesh.verts.detach(), mesh.vert_object, w_s.detach()), -1)

@@ -80,10 +80,10 @@ def face_parts(G, w_s: torch.Tensor, v: np.ndarray, f: np.ndarray) -> dict:
     """``face_parts`` and ``part_names`` (TexturedMesh fields) of one generated car: each face's part is the
     largest of its corners' mean soft part weights (the prior's part field at w_S). Empty for a prior without a
     part field over the procedural cars' parts (:data:`blinr.prior.procedural.PARTS`)."""
+    from blinr.prior.generator import has_part_field
     from blinr.prior.procedural import PARTS
 
-    n_parts = G.config.get("n_parts") if isinstance(getattr(G, "config", None), dict) else None
-    if not hasattr(G, "part_logits") or n_parts != len(PARTS) or len(f) == 0:
+    if not has_part_field(G) or len(f) == 0:
         return {}
     pts = torch.as_tensor(v, device=G.device)
     weights = torch.softmax(G.part_logits(pts, torch.zeros(len(pts), dtype=torch.long, device=G.device), w_s), -1)

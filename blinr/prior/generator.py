@@ -260,6 +260,15 @@ def save_weights(G: Generator, path, meta: dict | None = None) -> Path:
     return atomic_write_bytes(path, buf.getvalue())
 
 
+def has_part_field(G) -> bool:
+    """Whether prior ``G`` has a part field over the procedural cars' parts (:data:`blinr.prior.procedural.PARTS`):
+    ``part_logits`` and ``config["n_parts"]`` equal to their number (blinr's own priors; GET3D has none)."""
+    from blinr.prior.procedural import PARTS
+
+    config = getattr(G, "config", None)
+    return hasattr(G, "part_logits") and isinstance(config, dict) and config.get("n_parts") == len(PARTS)
+
+
 def load_prior(device="cpu", path=None) -> Generator:
     path = Path(path) if path is not None else WEIGHTS_PATH
     if not path.exists():

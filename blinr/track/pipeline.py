@@ -17,7 +17,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -256,6 +256,15 @@ def load_fitter(options: dict[str, Any] | None = None, patch_dir: str | Path | N
     return fn
 
 
+class FrameObservations(NamedTuple):
+    """What the fitter boundary gives for one frame (:func:`fit_frame_observations`)."""
+
+    fits: list[dict[str, Any]]  # the run folder's fit records
+    observations: list[Observation]  # the tracker's observations built from them
+    skipped: list[dict[str, Any]]  # detections not fitted, with why
+    light: dict[str, Any] | None  # the frame's fitted light (FitConfig.light), None without one
+
+
 def fit_frame_observations(
     fit_fn: FitFn,
     frame: Frame,
@@ -264,19 +273,20 @@ def fit_frame_observations(
     wanted: Sequence[int],
     run_root: Path | None = None,
     skipped: Sequence[dict[str, Any]] = (),
-) -> tuple[list[dict[str, Any]], list[Observation], list[dict[str, Any]], dict[str, Any] | None]:
+) -> FrameObservations:
     """THE fitter boundary: fit the detections ``wanted`` (frame indices) of one frame; returns the
     ``fits`` records, the tracker observations built from them, the skipped detections
     (``skipped`` given: detections not passed to the fitter, ``reason`` "not fitted: ...", which are
     observed with their own box like those the fitter skips) and the frame's fitted light (``FitConfig.light``;
-    None without one)."""
+    None without one), as a :class:`FrameObservations`."""
     sub = [dets[i] for i in wanted]
     results = fit_fn(frame, sub, cameras) if sub else []
     fits, fit_skipped = fit_records_from_results(results, list(wanted), dets, run_root)
     skipped = [*skipped, *fit_skipped]
     if run_root is not None:
         _rename_patches(fits, frame.index, Path(run_root))
-    return fits, observations_from_fits(fits, dets, _unfitted(skipped)), skipped, getattr(results, "light", None)
+    return FrameObservations(fits, observations_from_fits(fits, dets, _unfitted(skipped)), skipped,
+                             getattr(results, "light", None))
 
 
 def observations_from_record(rec: dict[str, Any], dets: Sequence[Detection]) -> list[Observation]:
@@ -578,6 +588,7 @@ __all__ = [
     "PRESETS",
     "FitterUnavailable",
     "TrackingRun",
+    "FrameObservations",
     "fit_frame_observations",
     "load_fitter",
     "make_tracker",

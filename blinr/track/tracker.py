@@ -108,7 +108,8 @@ class TrackerConfig:
 _PAPER = TrackerConfig()
 _AB3DMOT = AB3DMOT_PRESETS["nuscenes"]
 PRESETS: dict[str, TrackerConfig] = {
-    # REFERENCE 1: the paper as printed (its state/observation; EMA weight 2/(T+1), see module doc)
+    # REFERENCE 1: the paper's tracker (its affinity, lifecycle, EMA weight 2/(T+1), see module doc), with AB3DMOT's
+    # Kalman state (one l, w, h per track; kalman="paper" restores the printed state) and the fusion by uncertainty
     "paper": _PAPER,
     # REFERENCE 2: the public code's tracker
     "reference": TrackerConfig(name="reference", kalman="reference", ema="fixed", output_box="observation"),
