@@ -66,8 +66,7 @@ def load_glb_mesh(path: Path, name: str) -> TexturedMesh:
             texture = np.asarray(img.convert("RGB"), dtype=np.uint8)
     elif getattr(vis, "vertex_colors", None) is not None and len(vis.vertex_colors) == len(tm.vertices):
         colors = np.asarray(vis.vertex_colors[:, :3], np.float32) / 255.0
-    return TexturedMesh(np.asarray(tm.vertices), np.asarray(tm.faces), uvs=uvs, texture=texture, vertex_colors=colors, name=name,
-                        smooth=True)  # the prior's surface
+    return TexturedMesh(np.asarray(tm.vertices), np.asarray(tm.faces), uvs=uvs, texture=texture, vertex_colors=colors, name=name)
 
 
 def camera_from_record(c: dict, where: str) -> Camera:

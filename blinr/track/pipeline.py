@@ -386,27 +386,25 @@ def _stored_record(run: RunFolder, frame: Frame) -> dict[str, Any] | None:
 def _frame_observations(
     method: str, tracker, frame: Frame, dets: Sequence[Detection], cams: list[Camera], rec: dict[str, Any] | None,
     fit_fn: FitFn | None, run: RunFolder | None, use_cameras_for_removal: bool,
-) -> tuple[list[dict[str, Any]], list[Observation], list[dict[str, Any]], dict[str, Any] | None]:
-    """(fit records, observations, skipped detections, the frame's fitted light or None) of one frame: INR fits
-    the wanted detections (or reads them back from the stored record ``rec``); AB3DMOT observes the raw
-    detections the cameras see."""
+) -> FrameObservations:
+    """The :class:`FrameObservations` of one frame: INR fits the wanted detections (or reads them back from the
+    stored record ``rec``); AB3DMOT observes the raw detections the cameras see."""
     if method != "inr":
         obs = observations_from_detections(dets)
         if use_cameras_for_removal and cams:  # AB3DMOT has no cameras: keep what the cameras see
             tolerance = getattr(tracker.config, "fov_tolerance_deg", 15.0)
             obs = [o for o in obs if best_camera(o.box[:3], cams, tolerance)[1] >= 0]
-        return [], obs, [], None
+        return FrameObservations([], obs, [], None)
     if rec is not None:
-        return rec["fits"], observations_from_record(rec, dets), [], rec.get("light")
+        return FrameObservations(rec["fits"], observations_from_record(rec, dets), [], rec.get("light"))
     wanted, own_box, unseen = _wanted(tracker, dets, cams)
     wanted, own_box = _cap_fits(frame, dets, wanted, own_box, tracker.config.fit_max_per_frame)
     why = "not fitted: score {:.3f} < fit_min_score"
     low = [{"detection_index": i, "reason": why.format(dets[i].score)} for i in own_box]
     low += [{"detection_index": i, "reason": OUTSIDE_VIEW} for i in unseen]
-    fits, obs, skipped, light = fit_frame_observations(fit_fn, frame, dets, cams, wanted, None if run is None else run.path,
-                                                       skipped=low)
+    out = fit_frame_observations(fit_fn, frame, dets, cams, wanted, None if run is None else run.path, skipped=low)
     release_freed_memory()  # the fit's working set: else the process keeps the largest frame's pages
-    return fits, obs, skipped, light
+    return out
 
 
 def _make_window(joint, method: str, fit_fn: FitFn | None):
