@@ -96,6 +96,8 @@ class BlinrSceneSettings(bpy.types.PropertyGroup):
     boxes: BoolProperty(name="Boxes", default=True, description="Add track-coloured box wireframes")
     generate: BoolProperty(name="From latents", default=False,
                            description="Meshes from the fitted latents (the prior) where the run stored none (loads torch)")
+    photo_textures: BoolProperty(name="Photo textures", default=False,
+                                 description="Texture each track drawn with one mesh (its joint fit's) from its photos")
     replay_dir: StringProperty(name="Replay output", subtype="DIR_PATH", default="//replay")
     replay_samples: IntProperty(name="Samples", default=8, min=1, max=4096)
     replay_scale: IntProperty(name="Resolution %", default=50, min=1, max=100)
@@ -145,6 +147,8 @@ class BLINR_OT_build_scene(bpy.types.Operator):
             run = runs.load_run(bpy.path.abspath(s.run_path), meshes=s.meshes)
             if s.meshes and s.generate:
                 runs.generate_meshes(run.scenes, run.problems, prior=run.prior_spec)
+            if s.meshes and s.photo_textures:
+                runs.bake_track_textures(run.scenes, run.problems)
             _RUNS[bpy.path.abspath(s.run_path)] = run
             built = build_scene(run.scenes, meshes=s.meshes, boxes=s.boxes, scene=context.scene)
         except _bad_input_types() as exc:
@@ -280,7 +284,8 @@ class BLINR_OT_render_replay(bpy.types.Operator):
             from blinr.blender.replay import render_replay
 
             out = render_replay(bpy.path.abspath(s.run_path), bpy.path.abspath(s.replay_dir), samples=s.replay_samples,
-                                resolution_percentage=s.replay_scale, meshes=s.meshes, reset=False, generate=s.generate)
+                                resolution_percentage=s.replay_scale, meshes=s.meshes, reset=False, generate=s.generate,
+                                photo_textures=s.photo_textures)
         except _bad_input_types() as exc:
             return _error(self, exc)
         self.report({"INFO"}, f"replay: {len(out['frames'])} frames, {out['mp4']}")
@@ -338,6 +343,7 @@ class BLINR_PT_panel(bpy.types.Panel):
         row.prop(s, "meshes")
         row.prop(s, "boxes")
         row.prop(s, "generate")
+        layout.prop(s, "photo_textures")
         layout.operator("blinr.build_scene", icon="SCENE_DATA")
         row = layout.row(align=True)
         row.operator("blinr.step_frame", text="", icon="TRIA_LEFT").delta = -1

@@ -16,6 +16,7 @@ bpy = pytest.importorskip("bpy")
 
 from blinr.blender.testing import write_demo_run  # noqa: E402
 from blinr.blender.util import reset_blender  # noqa: E402
+from blinr.mesh import TexturedMesh  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -154,6 +155,33 @@ def test_replay_generates_meshes_from_latents(tmp_path, monkeypatch):
     assert len(made) == 2  # one per distinct latent pair (track 1 on frames 0 and 1)
     assert sum("missing" in p for p in out["problems"]) == 2
     assert any(o.name.startswith("track_0001_mesh") for o in bpy.data.objects)
+
+
+def test_replay_draws_a_joint_fitted_car_in_its_photos_texture(tmp_path, monkeypatch):
+    """--photo-textures: a track drawn with one mesh in every frame (a joint fit's; the prior stubbed with one
+    UV-mapped sphere) gets the texture of its photos, and the replay's .blend shows it; without one such track the
+    replay says so."""
+    pytest.importorskip("torch")
+    export = pytest.importorskip("blinr.prior.export")
+    import blinr.prior
+    from blinr.blender.replay import render_replay
+    from diffrender.primitives import uv_sphere
+
+    v, f = uv_sphere(10, 20)
+    vmap, faces, uvs = export.uv_unwrap(v.numpy() * 0.45, f.numpy())
+    ball = TexturedMesh(v.numpy()[vmap] * 0.45, faces, uvs=uvs, texture=np.full((32, 32, 3), 128, np.uint8), name="ball")
+    run = write_demo_run(tmp_path / "run", frames=2, width=160, height=120, image_dir=tmp_path / "img")
+    for p in (run / "meshes").glob("*.glb"):
+        p.unlink()
+    monkeypatch.setattr(blinr.prior, "load_prior", lambda *a, **k: "G")
+    monkeypatch.setattr(export, "to_textured_mesh", lambda G, ws, wt, **kw: ball)  # one car for the whole track
+    out = render_replay(run, tmp_path / "replay", samples=1, generate=True, photo_textures=True, save_blend=False)
+    assert not any("photo textures" in p for p in out["problems"])
+    atlases = [np.array(im.pixels[:]).reshape(32, 32, 4)[..., :3] for im in bpy.data.images if im.size[:] == (32, 32)]
+    assert atlases  # the track's mesh carries its atlas, with the photos' colours, not the prior's grey
+    assert all(np.abs(px - 128 / 255).max() > 0.1 for px in atlases)
+    out = render_replay(run, tmp_path / "replay2", samples=1, photo_textures=True, save_blend=False)  # GLBs gone: none
+    assert any("photo textures: no track" in p for p in out["problems"])
 
 
 def test_blinr_synth_and_build_addon_commands(tmp_path, capsys):

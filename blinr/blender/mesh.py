@@ -9,7 +9,7 @@ import sys
 import numpy as np
 
 from blinr.blender.util import BlenderInputError
-from blinr.mesh import TexturedMesh
+from blinr.mesh import TexturedMesh, welded_vertex_normals
 
 
 def check_mesh(mesh: TexturedMesh, *, require_uvs: bool = False) -> None:
@@ -105,22 +105,6 @@ def flat_material(name: str, color, *, emission: float = 0.0, roughness: float =
         bsdf.inputs["Emission Color"].default_value = tuple(color)
         bsdf.inputs["Emission Strength"].default_value = emission
     return mat
-
-
-def welded_vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(V, 3) unit normals of a smooth surface whose vertices may be split at UV seams: area-weighted face normals
-    summed over every copy of a position (positions equal to 1e-6), so that copies on both sides of a seam get
-    the same normal and the seam does not show as a crease."""
-    v = np.asarray(vertices, np.float64)
-    unique, pos = np.unique(np.round(v, 6), axis=0, return_inverse=True)
-    pos = pos.reshape(-1)
-    f = np.asarray(faces, np.int64)
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # area-weighted
-    acc = np.zeros((len(unique), 3))
-    for k in range(3):
-        np.add.at(acc, pos[f[:, k]], fn)
-    n = acc[pos]
-    return (n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)).astype(np.float32)
 
 
 def mesh_data_from_numpy(mesh: TexturedMesh, name: str | None = None, *, require_uvs: bool = False):

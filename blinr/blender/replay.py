@@ -145,18 +145,22 @@ def _hud(img: np.ndarray, text: str) -> np.ndarray:
 def render_replay(run_path, out_dir, *, camera: str | None = None, samples: int = 8, resolution_percentage: int = 100,
                   meshes: bool = True, boxes: bool = True, labels: bool = True, photos: bool = False, ground: bool | None = None,
                   seed: int = 0, threads: int | None = None, max_frames: int | None = None, reset: bool = True,
-                  save_blend: bool = True, track_colors: bool = False, generate: bool = False) -> dict:
+                  save_blend: bool = True, track_colors: bool = False, generate: bool = False,
+                  photo_textures: bool = False) -> dict:
     """Render the replay of ``run_path`` into ``out_dir``: ``frames/NNNNNN.png``, ``replay.mp4``,
     ``replay.blend``. ``photos``: composite over each frame's camera photo (and show it as the
     camera background in the .blend); ``ground``: add a ground plane (default: when not over photos);
     ``track_colors``: paint the fitted meshes in their track colour instead of their texture;
-    ``generate``: make meshes from the fitted latents (through the prior) where no GLB was stored.
+    ``generate``: make meshes from the fitted latents (through the prior) where no GLB was stored;
+    ``photo_textures``: a track drawn with one mesh (its joint fit's) gets the texture of its photos
+    (:func:`blinr.blender.runs.bake_track_textures`).
     Returns ``{"frames": [png], "mp4": path, "blend": path or None, "problems": [...]}``."""
     from blinr.overlay import write_mp4
 
     out_dir = Path(out_dir)
     rp = _prepare(run_path, camera=camera, meshes=meshes, boxes=boxes, labels=labels, photos=photos, ground=ground,
-                  max_frames=max_frames, reset=reset, track_colors=track_colors, generate=generate)
+                  max_frames=max_frames, reset=reset, track_colors=track_colors, generate=generate,
+                  photo_textures=photo_textures)
     rp.scene.render.resolution_percentage = int(resolution_percentage)
     pngs = _render_frames(rp, rp.scene.camera.name, out_dir / "frames", samples, seed, threads, photos)
     mp4 = write_mp4(_read_back(pngs), out_dir / "replay.mp4", fps=float(rp.scene.render.fps))
@@ -214,9 +218,18 @@ class _Prepared:
     labels: dict
 
 
+def _bake_photo_textures(run) -> None:
+    """Each track drawn with one mesh over several frames gets the texture of its photos (a problem if none is)."""
+    from blinr.blender.runs import bake_track_textures
+
+    if not bake_track_textures(run.scenes, run.problems):
+        run.problems.append("photo textures: no track is drawn with one mesh over several frames (a joint fit's, with "
+                            "--generate), so no texture was baked")
+
+
 def _prepare(run_path, *, camera, meshes: bool = True, boxes: bool = True, labels: bool = True, photos: bool = False,
              ground: bool | None = None, max_frames: int | None = None, reset: bool = True, track_colors: bool = False,
-             generate: bool = False) -> _Prepared:
+             generate: bool = False, photo_textures: bool = False) -> _Prepared:
     """Load the run and build its animated scene once: meshes, boxes, labels, state styles, lights, ground."""
     import bpy
 
@@ -238,6 +251,8 @@ def _prepare(run_path, *, camera, meshes: bool = True, boxes: bool = True, label
         if bare:
             run.problems.append(f"{bare} fitted object(s) have latents but no stored mesh (blinr track stores none): drawn "
                                 "as boxes only; --generate draws the fitted cars from their latents (about 3 s a car)")
+    if meshes and photo_textures:
+        _bake_photo_textures(run)
     if reset:
         reset_blender()
         scene = bpy.context.scene
@@ -358,6 +373,8 @@ def add_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
     ap.add_argument("--track-colors", action="store_true", help="paint fitted meshes in their track colour, not their texture")
     ap.add_argument("--generate", action="store_true", help="draw the fitted cars: meshes from the fitted latents (the prior) "
                     "where no GLB was stored, as in runs of blinr track (about 3 s a car); without it those are boxes only")
+    ap.add_argument("--photo-textures", action="store_true", help="texture each track drawn with one mesh (its joint "
+                    "fit's, with --generate) from its photos: every camera of every frame, occluders respected")
     ap.add_argument("--max-frames", type=int, default=None, help="render only the first N frames (default all)")
     ap.add_argument("--threads", type=int, default=None, help="render threads (default: Blender's, all cores)")
     return ap
@@ -365,7 +382,8 @@ def add_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 def run_args(args: argparse.Namespace) -> int:
     kwargs = dict(samples=args.samples, resolution_percentage=args.scale, photos=args.photos, meshes=not args.no_meshes,
-                  max_frames=args.max_frames, threads=args.threads, track_colors=args.track_colors, generate=args.generate)
+                  max_frames=args.max_frames, threads=args.threads, track_colors=args.track_colors, generate=args.generate,
+                  photo_textures=args.photo_textures)
     if args.camera == "all":
         out = render_replay_cameras(args.run, args.out, **kwargs)
     else:

@@ -222,3 +222,26 @@ def generate_meshes(scenes: list[Scene], problems: list[str], *, prior: str = "s
                           else to_coloured_mesh(G, w_s, w_t, name=name))
         o.mesh = cache[key]
     return len(cache)
+
+
+def bake_track_textures(scenes: list[Scene], problems: list[str], config=None) -> dict[int, object]:
+    """Give every track that is drawn with one mesh over several frames (its joint fit's car) the texture of its
+    photos (:func:`blinr.photo_texture.bake_tracks`), read from the cameras' ``image_path``. Returns track id ->
+    :class:`blinr.photo_texture.BakeStats`; a missing photo is one entry in ``problems``."""
+    import cv2
+
+    from blinr.photo_texture import bake_tracks
+
+    photos: dict[str, np.ndarray | None] = {}
+
+    def photo(cam: Camera) -> np.ndarray | None:
+        key = str(cam.image_path)
+        if key not in photos:
+            img = None if cam.image_path is None else cv2.imread(key, cv2.IMREAD_COLOR)
+            if cam.image_path is not None and (img is None or img.shape[:2] != (cam.height, cam.width)):
+                problems.append(f"photo {cam.image_path} missing or of another size: not used for the photo textures")
+                img = None
+            photos[key] = None if img is None else np.ascontiguousarray(img[:, :, ::-1])
+        return photos[key]
+
+    return bake_tracks(scenes, photo, config)

@@ -10,6 +10,7 @@ after the OBJ (``NAME.mtl``, ``NAME.png``, material ``NAME``), so several export
 from __future__ import annotations
 
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -54,6 +55,30 @@ def rasterize_uv(uvs: np.ndarray, faces: np.ndarray, size: int):
     out = np.zeros((H, W, 3), np.float32)
     out[rows, cols] = bary
     return tri_img, out
+
+
+class Texels(NamedTuple):
+    """The covered texels of a square atlas: ``filled`` (H, W) bool; ``rows``, ``cols``, ``face`` (N,) each texel's
+    position and triangle; ``bary`` (N, 3) its barycentrics; ``points`` (N, 3) float32 its surface point in the
+    mesh's own frame."""
+
+    filled: np.ndarray
+    rows: np.ndarray
+    cols: np.ndarray
+    face: np.ndarray
+    bary: np.ndarray
+    points: np.ndarray
+
+
+def texel_points(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray, size: int) -> Texels:
+    """The surface point of every covered texel of a ``size`` x ``size`` atlas (:class:`Texels`)."""
+    tri_img, bary = rasterize_uv(uvs, faces, size)
+    filled = tri_img >= 0
+    rows, cols = np.nonzero(filled)
+    t = tri_img[rows, cols]
+    b = bary[rows, cols]
+    pos = np.einsum("nk,nkc->nc", b, np.asarray(vertices, np.float32)[faces[t]]).astype(np.float32)
+    return Texels(filled, rows, cols, t, b, pos)
 
 
 def dilate(image: np.ndarray, filled: np.ndarray) -> np.ndarray:
@@ -106,11 +131,7 @@ def to_textured_mesh(G, w_s: torch.Tensor, w_t: torch.Tensor, texture_size: int 
     w_s, w_t, v, f, c = _generated(G, w_s, w_t, name)
     vmap, faces, uvs = uv_unwrap(v, f)
     verts = v[vmap]
-    tri_img, bary = rasterize_uv(uvs, faces, texture_size)
-    filled = tri_img >= 0
-    rows, cols = np.nonzero(filled)
-    t = tri_img[rows, cols]
-    pos = np.einsum("nk,nkc->nc", bary[rows, cols], verts[faces[t]]).astype(np.float32)
+    filled, rows, cols, _, _, pos = texel_points(verts, faces, uvs, texture_size)
     tex = np.zeros((texture_size, texture_size, 3), np.float32)
     pts = torch.as_tensor(pos, device=G.device)
     cols_rgb = G.colors_at(pts, torch.zeros(len(pts), dtype=torch.long, device=G.device), w_s, w_t).cpu().numpy()
