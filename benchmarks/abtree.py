@@ -3,8 +3,11 @@ a module beside this tree's, with its ``import diffrender`` resolved to that tre
 
 from __future__ import annotations
 
+import importlib
 import importlib.util
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from types import ModuleType
 
@@ -41,3 +44,43 @@ def load_from_tree(tree: str, relpath: str, name: str) -> ModuleType:
             del sys.modules[k]
         sys.modules.update(saved)
         sys.path[:] = path  # a benchmark script puts its own tree first
+
+
+def _modules_of(packages: tuple[str, ...]) -> dict[str, ModuleType]:
+    return {k: v for k, v in sys.modules.items() if k.split(".")[0] in packages}
+
+
+def load_tree_packages(tree: str, imports: tuple[str, ...], packages: tuple[str, ...] = ("blinr", "diffrender")) -> dict:
+    """Import ``imports`` (e.g. ``blinr.fit``) from ``tree`` under their own names, with every module of ``packages``
+    from that tree; returns those modules (name -> module) and puts this tree's back. Run the other tree's code
+    inside :func:`tree_modules` of the result, so that its imports at call time resolve to its own modules too."""
+    if not (Path(tree) / packages[0]).is_dir():
+        raise SystemExit(f"--ab: {tree} has no {packages[0]}/")
+    saved, path = _modules_of(packages), list(sys.path)
+    for k in saved:
+        del sys.modules[k]
+    sys.path.insert(0, str(Path(tree).resolve()))
+    try:
+        for name in imports:
+            importlib.import_module(name)
+        return _modules_of(packages)
+    finally:
+        for k in _modules_of(packages):
+            del sys.modules[k]
+        sys.modules.update(saved)
+        sys.path[:] = path
+
+
+@contextmanager
+def tree_modules(modules: dict[str, ModuleType], packages: tuple[str, ...] = ("blinr", "diffrender")) -> Iterator[None]:
+    """While inside, ``sys.modules`` holds ``modules`` (from :func:`load_tree_packages`) for ``packages``."""
+    saved = _modules_of(packages)
+    for k in saved:
+        del sys.modules[k]
+    sys.modules.update(modules)
+    try:
+        yield
+    finally:
+        for k in _modules_of(packages):
+            del sys.modules[k]
+        sys.modules.update(saved)

@@ -18,7 +18,7 @@ single-scale fit, see :func:`apparent_size_ceiling`) and the settings used.
 
     python benchmarks/fit.py [--quick] [--cameras CAM_FRONT|all] [--frames 0:41:2] [--prior shipped|standin]
         [--preset blinr] [--repeat 1] [--perceptual gradpyr] [--set key=value ...]
-    python benchmarks/fit.py --ab OLD_TREE [--quick] [--threads 1]   # the 8-car step, paired against OLD_TREE's
+    python benchmarks/fit.py --ab OLD_TREE [--quick] [--threads 1]   # the 8-car step, paired against OLD_TREE's fit
 """
 
 from __future__ import annotations
@@ -203,45 +203,65 @@ def scale_signal(rows, big: float = 0.05) -> dict:
     }
 
 
-def step_time_8obj(seq, dets, cfg: FitConfig, prior, reps: int = 3) -> float | None:
-    """Median ms of one Adam step (all groups moving) for 8 cars in one CAM_FRONT frame."""
+def step_time_8obj(seq, dets, cfg: FitConfig, prior, reps: int = 3, fit=fit_frame, fits_out: list | None = None) -> float | None:
+    """Median ms of one Adam step (all groups moving) for 8 cars in one CAM_FRONT frame (``fit``: the fit_frame to
+    time; its FrameFits are appended to ``fits_out``)."""
     for fi, fd in enumerate(dets):
         front = [d for d in fd if d.camera == "CAM_FRONT"]
         if len(front) >= 8:
             frame = dataclasses.replace(seq.frames[fi], cameras=[c for c in seq.frames[fi].cameras if c.name == "CAM_FRONT"])
             c = dataclasses.replace(cfg, preset="none", steps=reps + 1, repeat=1)
-            fits = fit_frame(frame, front[:8], config=c, prior=prior)
+            fits = fit(frame, front[:8], config=c, prior=prior)
+            if fits_out is not None:
+                fits_out.append(fits)
             return statistics.median(fits.timings.steps[1:]) * 1e3
     return None
 
 
-def ab_step_8obj(tree: str, seq, dets, cfg: FitConfig, prior, reps: int, rounds: int) -> dict:
-    """:func:`step_time_8obj` paired against ``tree``'s ``blinr/fit/render.py`` and diffrender (the old code):
-    after one warm-up fit each, ``rounds`` fits of ``reps`` + 1 steps each, alternating new / old; medians of the
-    per-fit median steps and of the per-pair ratios new / old."""
-    from abtree import load_from_tree
+def _old_arm(tree: str, cfg: FitConfig, prior, prior_kind: str) -> tuple:
+    """``tree``'s fit_frame, its FitConfig with ``cfg``'s settings, its prior (the same weights), its modules."""
+    from abtree import load_tree_packages, tree_modules
 
-    import blinr.fit.fitter as fitter
+    old = load_tree_packages(tree, ("blinr.fit", "blinr.prior", "blinr.prior.standin"))
+    with tree_modules(old):
+        fit_mod = old["blinr.fit"]
+        names = {f.name for f in dataclasses.fields(fit_mod.FitConfig)}
+        old_cfg = fit_mod.FitConfig(**{k: v for k, v in dataclasses.asdict(cfg).items() if k in names})
+        old_prior = old["blinr.prior"].load_prior() if prior_kind == "shipped" else old["blinr.prior.standin"].TemplatePrior()
+    return fit_mod.fit_frame, old_cfg, old_prior, old
 
-    old_render = load_from_tree(tree, "blinr/fit/render.py", "blinr_fit_render_ab")
-    renders = {"new": fitter.render_views, "old": old_render.render_views}
+
+def ab_step_8obj(tree: str, seq, dets, cfg: FitConfig, prior, reps: int, rounds: int, prior_kind: str = "shipped") -> dict:
+    """:func:`step_time_8obj` paired against ``tree``'s whole fit (its ``blinr`` and ``diffrender``: fitter, render,
+    perceptual metric, prior code; the same weights): after one warm-up fit each, ``rounds`` fits of ``reps`` + 1
+    steps each, alternating new / old; medians of the per-fit median steps and of the per-pair ratios new / old,
+    and the largest difference of the fitted boxes (x, y, z, l, w, h, yaw) between the two."""
+    import contextlib
+
+    from abtree import tree_modules
+
+    old_fit, old_cfg, old_prior, old_modules = _old_arm(tree, cfg, prior, prior_kind)
+    arms = {"new": (fit_frame, cfg, prior, contextlib.nullcontext), "old": (old_fit, old_cfg, old_prior,
+                                                                            lambda: tree_modules(old_modules))}
     times: dict = {"new": [], "old": []}
+    fits: dict = {"new": [], "old": []}
     ratios = []
-    try:
-        for k in renders:  # warm-up (first-call costs of the prior and the allocator), not counted
-            fitter.render_views = renders[k]
-            step_time_8obj(seq, dets, cfg, prior, 1)
-        for i in range(rounds):
-            res = {}
-            for k in (("new", "old") if i % 2 == 0 else ("old", "new")):
-                fitter.render_views = renders[k]
-                res[k] = step_time_8obj(seq, dets, cfg, prior, reps)
-                times[k].append(res[k])
-            ratios.append(res["new"] / res["old"])
-    finally:
-        fitter.render_views = renders["new"]
+    for fit, c, pr, ctx in arms.values():  # warm-up (first-call costs of the prior and the allocator), not counted
+        with ctx():
+            step_time_8obj(seq, dets, c, pr, 1, fit=fit)
+    for i in range(rounds):
+        res = {}
+        for k in (("new", "old") if i % 2 == 0 else ("old", "new")):
+            fit, c, pr, ctx = arms[k]
+            with ctx():
+                res[k] = step_time_8obj(seq, dets, c, pr, reps, fit=fit, fits_out=fits[k])
+            times[k].append(res[k])
+        ratios.append(res["new"] / res["old"])
+    box_diff = max(float(np.abs(np.asarray(a.box) - np.asarray(b.box)).max())
+                   for fa, fb in zip(fits["new"], fits["old"], strict=True) for a, b in zip(fa, fb, strict=True))
     return {"step_ms_8obj": round(statistics.median(times["new"]), 1),
-            "step_ms_8obj_old": round(statistics.median(times["old"]), 1), "step_ratio": round(statistics.median(ratios), 3)}
+            "step_ms_8obj_old": round(statistics.median(times["old"]), 1), "step_ratio": round(statistics.median(ratios), 3),
+            "max_box_diff": box_diff}
 
 
 def every_heading(perceptual: str) -> FitConfig:
@@ -420,7 +440,7 @@ def main(argv=None) -> int:
     ap.add_argument("--perceptual-study", action="store_true", help="only the synthetic pose-recovery comparison of the metrics")
     ap.add_argument("--scale-scan", action="store_true", help="only the loss landscape in the scale (see scale_scan)")
     ap.add_argument("--ab", metavar="TREE", default=None,
-                    help="only the 8-car step, paired against the render path (blinr/fit/render.py, diffrender) of TREE")
+                    help="only the 8-car step, paired against the whole fit (blinr, diffrender) of TREE")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     args = ap.parse_args(argv)
     if args.threads:
@@ -456,7 +476,8 @@ def main(argv=None) -> int:
         return 0
     if args.ab:
         load = round(os.getloadavg()[0], 2)
-        out = ab_step_8obj(args.ab, seq, dets, cfg, prior, reps=3 if args.quick else 5, rounds=6 if args.quick else 10)
+        out = ab_step_8obj(args.ab, seq, dets, cfg, prior, reps=3 if args.quick else 5, rounds=6 if args.quick else 10,
+                           prior_kind=prior_kind)
         print(json.dumps({**out, "load_avg_1m": load, "load_avg_1m_end": round(os.getloadavg()[0], 2), "old_tree": args.ab}))
         return 0
     step_ms = step_time_8obj(seq, dets, cfg, prior, reps=2 if args.quick else 4)

@@ -415,11 +415,17 @@ def heading_observable(extent: torch.Tensor, views: list, cams: list[Camera], bo
 
 def _generate(G, objs: _Objects, step, cache: dict):
     """G.generate, reusing the extracted geometry and its colour field (``G.colour_field``) while w_S is frozen
-    (texture-only and pose-only steps), and the colours too while w_T is frozen as well."""
+    (texture-only and pose-only steps), and the colours too while w_T is frozen as well. Where w_S moves, a prior
+    with ``pointwise_colours`` gives them as a field (``G.colour_rows``, :func:`blinr.fit.render._with_colours`):
+    evaluated at the drawn vertices only, the same colours and gradients."""
     ws, wt = objs.params["shape"], objs.params["texture"]
     if step is None or "shape" in step.groups or not (hasattr(G, "geometry") and hasattr(G, "colour_field")):
         cache.pop("geometry", None)
-        return G.generate(ws, wt)
+        if not getattr(G, "pointwise_colours", False):
+            return G.generate(ws, wt)
+        m = G.geometry(ws)  # the colours as a field: the render evaluates it at the vertices it draws only
+        m.colors = G.colour_rows(m.verts, m.vert_object, ws, wt)
+        return m
     geo = cache.get("geometry")
     if geo is None or not torch.equal(cache["geometry_ws"], ws.detach()):
         with torch.no_grad():

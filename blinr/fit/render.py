@@ -366,7 +366,7 @@ class _PairGeometry:
     """The vertices of every (object, camera) pair in that camera's frame, and their faces per view."""
 
     verts_cam: torch.Tensor  # (Vp, 3) camera frame (OpenCV)
-    colors: torch.Tensor  # (Vp, 3)
+    colors: torch.Tensor | None  # (Vp, 3); None until :func:`_with_colours` (after the culling)
     vert_index: torch.Tensor  # (Vp,) index into the packed mesh's vertices
     faces: torch.Tensor  # (Fp, 3) into verts_cam
     face_image: torch.Tensor  # (Fp,) view index
@@ -398,7 +398,7 @@ def _pair_geometry(mesh, R: torch.Tensor, t: torch.Tensor, s: torch.Tensor, vs: 
     start = torch.cumsum(count, 0) - count
     owner, src = _blocks(count[ix.vp_pair], start[ix.vp_pair])
     return _PairGeometry(
-        verts_cam=verts_cam, colors=mesh.colors.index_select(0, ix.vert_index), vert_index=ix.vert_index,
+        verts_cam=verts_cam, colors=None, vert_index=ix.vert_index,
         faces=faces.index_select(0, src), face_image=ix.vp_view[owner], face_object=ix.p_obj[ix.vp_pair][owner],
     )
 
@@ -410,6 +410,19 @@ def _cull_outside(g: _PairGeometry, vs: ViewSet) -> _PairGeometry:
                                           vs.K.to(g.verts_cam.device, g.verts_cam.dtype), Hs, Ws)).flatten()
     return dataclasses.replace(g, faces=g.faces.index_select(0, keep), face_image=g.face_image.index_select(0, keep),
                                face_object=g.face_object.index_select(0, keep))
+
+
+def _with_colours(g: _PairGeometry, mesh) -> _PairGeometry:
+    """``g`` with the colours of its vertices. ``mesh.colors`` is (V, 3), or a colour field: a callable that maps
+    mesh vertex indices (U,) to their colours (U, 3) (:func:`blinr.fit.fitter._generate`). A field is evaluated
+    only at the vertices of the faces left after the culling; the other vertices' colours are never read (zeros)."""
+    if not callable(mesh.colors):
+        return dataclasses.replace(g, colors=mesh.colors.index_select(0, g.vert_index))
+    used = torch.zeros(mesh.verts.shape[0], dtype=torch.bool, device=g.faces.device)
+    used[g.vert_index.index_select(0, g.faces.reshape(-1))] = True
+    idx = torch.nonzero(used).flatten()
+    c = mesh.colors(idx)
+    return dataclasses.replace(g, colors=c.new_zeros(len(used), c.shape[1]).index_copy(0, idx, c).index_select(0, g.vert_index))
 
 
 def _shaded_colour(g: _PairGeometry, rast, shading: float, light_dir) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
@@ -466,7 +479,8 @@ def render_views(
     """Render every view in one rasterize call.
 
     ``mesh``: the prior's packed output (``verts`` (V, 3) canonical, ``faces`` (F, 3) global,
-    ``vert_object`` (V,), ``face_object`` (F,), ``colors`` (V, 3)); ``R`` (N, 3, 3), ``t`` (N, 3)
+    ``vert_object`` (V,), ``face_object`` (F,), ``colors`` (V, 3) or a colour field, see :func:`_with_colours`);
+    ``R`` (N, 3, 3), ``t`` (N, 3)
     world, ``s`` (N,) per object; ``background`` (B, 3, S, S) drawn where no object is (default
     black). ``shading`` in [0, 1] blends Lambertian shading (camera-space light ``light_dir``)
     into the albedo. ``cull_backfaces`` drops faces turned away from the camera before rasterizing
@@ -485,6 +499,7 @@ def render_views(
     g = _pair_geometry(mesh, R, t, s, vs, cull_backfaces)
     if cull_outside:
         g = _cull_outside(g, vs)
+    g = _with_colours(g, mesh)
     K = vs.K.to(dev, dtype)
     rast = dr.rasterize(g.verts_cam, g.faces, g.face_image, g.face_object, K, size=(Hs, Ws), num_images=B)
     shade = surface = None

@@ -66,6 +66,33 @@ def _onehot(obj: torch.Tensor, n: int, dtype) -> torch.Tensor:
     return (obj.unsqueeze(1) == torch.arange(n, device=obj.device)).to(dtype)
 
 
+class _RowsMatmul(torch.autograd.Function):
+    """``a[rows] @ b`` for rows ``rows`` (sorted) of an (n, K) matrix ``a``, given as ``a_rows`` = ``a[rows]``, with the
+    gradient of ``b`` reduced over all n rows (zeros for the others), as ``a @ b`` reduces it: the same bit for bit
+    whichever rows are evaluated (a matmul's sum over fewer rows would round differently)."""
+
+    @staticmethod
+    def forward(ctx, a_rows: torch.Tensor, b: torch.Tensor, rows: torch.Tensor, n: int) -> torch.Tensor:
+        ctx.save_for_backward(a_rows, b, rows)
+        ctx.n = n
+        return a_rows @ b
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        a_rows, b, rows = ctx.saved_tensors
+        grad_a = grad @ b.t() if ctx.needs_input_grad[0] else None
+        grad_b = None
+        if ctx.needs_input_grad[1]:
+            a = a_rows.new_zeros(ctx.n, a_rows.shape[1]).index_copy_(0, rows, a_rows)
+            grad_b = a.t() @ grad.new_zeros(ctx.n, grad.shape[1]).index_copy_(0, rows, grad)
+        return grad_a, grad_b, None, None
+
+
+def _rows_matmul(a: torch.Tensor, b: torch.Tensor, rows: torch.Tensor | None, n: int) -> torch.Tensor:
+    """``a @ b``; with ``rows``, ``a`` holds those rows of an (n, K) matrix (:class:`_RowsMatmul`)."""
+    return a @ b if rows is None else _RowsMatmul.apply(a, b, rows, n)
+
+
 class TetGridPrior(nn.Module):
     """What every prior extracting meshes on a tet grid shares: its marching-tets helper ``mt`` follows the
     module to a device, and ``device`` is where its grid (``grid_verts``) is."""
@@ -81,6 +108,8 @@ class TetGridPrior(nn.Module):
 
 
 class Generator(TetGridPrior):
+    pointwise_colours = True  # colour_rows: the colours of some points alone cost less, with the same values
+
     def __init__(self, config: dict | None = None):
         super().__init__()
         cfg = dict(DEFAULT_CONFIG)
@@ -208,31 +237,52 @@ class Generator(TetGridPrior):
     # ------------------------------------------------------------------ texture field
     def part_logits(self, points: torch.Tensor, obj: torch.Tensor, w_s: torch.Tensor) -> torch.Tensor:
         """Part logits (N, P) at points (N, 3) of objects ``obj`` (N,) given their w_S (B, Ds)."""
-        sh = self.config["seg_hidden"]
+        return self._part_logits(posenc(points, self.config["pe_freqs"]), obj, w_s)
+
+    def _part_logits(self, pe: torch.Tensor, obj: torch.Tensor, w_s: torch.Tensor,
+                     rows: torch.Tensor | None = None) -> torch.Tensor:
+        """:meth:`part_logits` from the points' position encoding ``pe`` (N, E); with ``rows`` (sorted indices) at
+        those points only, the same values and gradients bit for bit (:class:`_RowsMatmul`)."""
+        sh, n = self.config["seg_hidden"], len(pe)
         film = self.seg_film(w_s)  # (B, 3 sh)
         b1, s2, b2 = film[:, :sh], film[:, sh : 2 * sh], film[:, 2 * sh :]
-        onehot = _onehot(obj, len(w_s), points.dtype)  # per-object gathers as matmuls (fast backward on CPU)
-        h = self.act(self.seg_in(posenc(points, self.config["pe_freqs"])) + onehot @ b1)
-        h = self.act(self.seg_mid(h) * (1 + onehot @ s2) + onehot @ b2)
+        if rows is not None:
+            pe, obj = pe.index_select(0, rows), obj.index_select(0, rows)
+        onehot = _onehot(obj, len(w_s), pe.dtype)  # per-object gathers as matmuls (fast backward on CPU)
+        h = self.act(self.seg_in(pe) + _rows_matmul(onehot, b1, rows, n))
+        h = self.act(self.seg_mid(h) * (1 + _rows_matmul(onehot, s2, rows, n)) + _rows_matmul(onehot, b2, rows, n))
         return self.seg_out(h)
 
     def palette(self, w_t: torch.Tensor) -> torch.Tensor:
         """One RGB per part (B, P, 3) in [0, 1], from w_T only."""
         return torch.sigmoid(self.palette_head(w_t)).view(len(w_t), self.config["n_parts"], 3)
 
+    def _colour_field(self, pe: torch.Tensor, obj: torch.Tensor, w_s: torch.Tensor,
+                      rows: torch.Tensor | None = None) -> Callable[[torch.Tensor], torch.Tensor]:
+        n = len(pe)
+        weights = torch.softmax(self._part_logits(pe, obj, w_s, rows), -1)  # (N, P)
+        onehot = _onehot(obj if rows is None else obj.index_select(0, rows), len(w_s), pe.dtype)
+        # sum_p weights[n, p] * pal[obj[n], p, :] as one matmul over (object, part) pairs
+        mix = (onehot.unsqueeze(2) * weights.unsqueeze(1)).flatten(1)
+        return lambda w_t: _rows_matmul(mix, self.palette(w_t).flatten(0, 1), rows, n)
+
     def colour_field(self, points: torch.Tensor, obj: torch.Tensor, w_s: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
         """Colours at ``points`` (N, 3) of objects ``obj`` as a function of w_T (B, Dt) -> (N, 3): the part
         weights, which depend on w_S and the points only, are computed here once. The caller holds the result
         while w_S and the points stay fixed (the colour pre-fit, texture-only steps)."""
-        weights = torch.softmax(self.part_logits(points, obj, w_s), -1)  # (N, P)
-        onehot = _onehot(obj, len(w_s), points.dtype)
-        # sum_p weights[n, p] * pal[obj[n], p, :] as one matmul over (object, part) pairs
-        mix = (onehot.unsqueeze(2) * weights.unsqueeze(1)).flatten(1)
-        return lambda w_t: mix @ self.palette(w_t).flatten(0, 1)
+        return self._colour_field(posenc(points, self.config["pe_freqs"]), obj, w_s)
 
     def colors_at(self, points, obj, w_s, w_t) -> torch.Tensor:
         """Colours (N, 3) at ``points`` of objects ``obj`` (:meth:`colour_field` evaluated once)."""
         return self.colour_field(points, obj, w_s)(w_t)
+
+    def colour_rows(self, points: torch.Tensor, obj: torch.Tensor, w_s: torch.Tensor,
+                    w_t: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
+        """:meth:`colors_at` of chosen points only: ``f(rows)`` (sorted indices (U,)) -> colours (U, 3), with the same
+        values and gradients bit for bit. The position encoding of all points is computed here, so that autograd
+        sums the points' gradients in the order it does for :meth:`colors_at` (the networks are the cost)."""
+        pe = posenc(points, self.config["pe_freqs"])
+        return lambda rows: self._colour_field(pe, obj, w_s, rows)(w_t)
 
     # ------------------------------------------------------------------ everything
     def generate(self, w_s: torch.Tensor, w_t: torch.Tensor | None = None) -> PackedMesh:
