@@ -66,14 +66,16 @@ def charbonnier_delta_e(a_lab: torch.Tensor, b_lab: torch.Tensor, eps: float = 0
 
 
 def robust_colour_loss(render: torch.Tensor, photo: torch.Tensor, mask: torch.Tensor, valid: torch.Tensor | None = None,
-                       eps: float = 0.02, space: str = "lab") -> torch.Tensor:
+                       eps: float = 0.02, space: str = "lab", photo_in_space: torch.Tensor | None = None) -> torch.Tensor:
     """Per patch (B,): mask-weighted mean Charbonnier Delta E / 100 between ``render`` and ``photo``
     (B, 3, H, W) in sRGB [0, 1], over ``mask`` (B, 1, H, W) (the rendered objects' soft union) and
-    ``valid`` (B, 1, H, W) pixels that hold photo data."""
+    ``valid`` (B, 1, H, W) pixels that hold photo data. ``photo_in_space``: ``to_colour_space(photo, space, 1)``
+    where the caller holds it (a fit's photo patches do not change), instead of converting ``photo``."""
     m = mask.clamp(0.0, 1.0)
     if valid is not None:
         m = m * valid
-    d = charbonnier_delta_e(to_colour_space(render, space, 1), to_colour_space(photo, space, 1), eps, dim=1)[:, None]
+    target = to_colour_space(photo, space, 1) if photo_in_space is None else photo_in_space
+    d = charbonnier_delta_e(to_colour_space(render, space, 1), target, eps, dim=1)[:, None]
     return (d * m).sum(dim=(1, 2, 3)) / m.sum(dim=(1, 2, 3)).clamp_min(1.0)
 
 

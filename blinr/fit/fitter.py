@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from blinr.datasets.types import Detection, Frame
-from blinr.fit.appearance import prefit_texture, robust_colour_loss
+from blinr.fit.appearance import prefit_texture, robust_colour_loss, to_colour_space
 from blinr.fit.best import BestIterate, objective
 from blinr.fit.light import SunSky, make_light, part_specular
 from blinr.fit.losses import embedding_regulariser, masked_rgb_l2
@@ -364,6 +364,15 @@ def _metric_target(metric, photo: torch.Tensor, layers, cache: dict):
     return cache[key]
 
 
+def _photo_in_space(photo: torch.Tensor, space: str, cache: dict) -> torch.Tensor:
+    """The photo patches in the colour loss's space (:func:`blinr.fit.appearance.to_colour_space`), once per fit."""
+    key = ("photo_in_space", space)
+    if key not in cache:
+        with torch.no_grad():
+            cache[key] = to_colour_space(photo, space, 1)
+    return cache[key]
+
+
 def reindex_views(vs: ViewSet, keep: list[int], cams: list[Camera]) -> tuple[torch.Tensor, dict[int, int], np.ndarray]:
     """Renumber the views' objects to the ``keep`` list (in place) and return the object of each view
     (V,), each object's primary view (the one with the largest visible area) and its world -> primary
@@ -586,7 +595,8 @@ class FitProblem:
         rgb = masked_rgb_l2(out.rgb, vs.photo, out.alpha, vs.valid) if step.rgb else torch.zeros_like(perc)
         colour = torch.zeros_like(perc)
         if cfg.w_colour > 0 and "texture" in step.groups:
-            colour = robust_colour_loss(out.rgb, vs.photo, out.alpha, vs.valid, eps=cfg.colour_eps, space=cfg.colour_space)
+            colour = robust_colour_loss(out.rgb, vs.photo, out.alpha, vs.valid, eps=cfg.colour_eps, space=cfg.colour_space,
+                                        photo_in_space=_photo_in_space(vs.photo, cfg.colour_space, self.cache))
         per_view = cfg.w_rgb * rgb + cfg.w_perc * perc + cfg.w_colour * colour
         nviews = torch.bincount(obj_of_view, minlength=n).clamp_min(1).float()
         data = torch.zeros(n).index_add(0, obj_of_view, per_view) / nviews
