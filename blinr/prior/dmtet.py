@@ -83,10 +83,12 @@ class MarchingTets:
         E = len(self.edges)
         with torch.no_grad():
             ins = (sdf < 0).to(torch.uint8)
-            t = self.tets
-            case = ins[:, t[:, 0]] + 2 * ins[:, t[:, 1]] + 4 * ins[:, t[:, 2]] + 8 * ins[:, t[:, 3]]  # (B, T)
+            ins_v = ins.t().contiguous()  # (V, B): gathers of whole rows (column gathers of (B, V): ~4 x slower)
+            corner = ins_v.index_select(0, self.tets.reshape(-1)).view(-1, 4, B)  # (T, 4, B)
+            case = (corner[:, 0] + 2 * corner[:, 1] + 4 * corner[:, 2] + 8 * corner[:, 3]).t()  # (B, T)
             bi, ti = torch.nonzero((case > 0) & (case < 15), as_tuple=True)  # all-one-sign tets never get here
-            cross = ins[:, self.edges[:, 0]] != ins[:, self.edges[:, 1]]  # (B, E)
+            ends = ins_v.index_select(0, self.edges.reshape(-1)).view(-1, 2, B)
+            cross = (ends[:, 0] != ends[:, 1]).t()  # (B, E)
             vid = torch.cumsum(cross.reshape(-1), 0) - 1
             cb, ce = torch.nonzero(cross, as_tuple=True)
             ia = cb * V + self.edges[ce, 0]

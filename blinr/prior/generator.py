@@ -249,8 +249,12 @@ class Generator(TetGridPrior):
         if rows is not None:
             pe, obj = pe.index_select(0, rows), obj.index_select(0, rows)
         onehot = _onehot(obj, len(w_s), pe.dtype)  # per-object gathers as matmuls (fast backward on CPU)
-        h = self.act(self.seg_in(pe) + _rows_matmul(onehot, b1, rows, n))
-        h = self.act(self.seg_mid(h) * (1 + _rows_matmul(onehot, s2, rows, n)) + _rows_matmul(onehot, b2, rows, n))
+        if rows is None:
+            g1, g2, g3 = onehot @ b1, onehot @ s2, onehot @ b2
+        else:  # one matmul for the three (each sum has one non-zero term: the same values; columns reduce alike)
+            g1, g2, g3 = _RowsMatmul.apply(onehot, film, rows, n).split(sh, 1)
+        h = self.act(self.seg_in(pe) + g1)
+        h = self.act(self.seg_mid(h) * (1 + g2) + g3)
         return self.seg_out(h)
 
     def palette(self, w_t: torch.Tensor) -> torch.Tensor:
