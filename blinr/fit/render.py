@@ -366,7 +366,7 @@ class _PairGeometry:
     """The vertices of every (object, camera) pair in that camera's frame, and their faces per view."""
 
     verts_cam: torch.Tensor  # (Vp, 3) camera frame (OpenCV)
-    colors: torch.Tensor | None  # (Vp, 3); None until :func:`_with_colours` (after the culling)
+    colors: torch.Tensor | None  # (Vp, 3); None until :func:`_with_colours` (after rasterizing)
     vert_index: torch.Tensor  # (Vp,) index into the packed mesh's vertices
     faces: torch.Tensor  # (Fp, 3) into verts_cam
     face_image: torch.Tensor  # (Fp,) view index
@@ -412,14 +412,15 @@ def _cull_outside(g: _PairGeometry, vs: ViewSet) -> _PairGeometry:
                                face_object=g.face_object.index_select(0, keep))
 
 
-def _with_colours(g: _PairGeometry, mesh) -> _PairGeometry:
+def _with_colours(g: _PairGeometry, mesh, rast) -> _PairGeometry:
     """``g`` with the colours of its vertices. ``mesh.colors`` is (V, 3), or a colour field: a callable that maps
     mesh vertex indices (U,) to their colours (U, 3) (:func:`blinr.fit.fitter._generate`). A field is evaluated
-    only at the vertices of the faces left after the culling; the other vertices' colours are never read (zeros)."""
+    only at the vertices of the faces that cover a pixel of ``rast``: the only colours the render reads (the
+    others are zeros)."""
     if not callable(mesh.colors):
         return dataclasses.replace(g, colors=mesh.colors.index_select(0, g.vert_index))
     used = torch.zeros(mesh.verts.shape[0], dtype=torch.bool, device=g.faces.device)
-    used[g.vert_index.index_select(0, g.faces.reshape(-1))] = True
+    used[g.vert_index.index_select(0, g.faces.index_select(0, rast.pix_face).reshape(-1))] = True
     idx = torch.nonzero(used).flatten()
     c = mesh.colors(idx)
     return dataclasses.replace(g, colors=c.new_zeros(len(used), c.shape[1]).index_copy(0, idx, c).index_select(0, g.vert_index))
@@ -499,9 +500,9 @@ def render_views(
     g = _pair_geometry(mesh, R, t, s, vs, cull_backfaces)
     if cull_outside:
         g = _cull_outside(g, vs)
-    g = _with_colours(g, mesh)
     K = vs.K.to(dev, dtype)
     rast = dr.rasterize(g.verts_cam, g.faces, g.face_image, g.face_object, K, size=(Hs, Ws), num_images=B)
+    g = _with_colours(g, mesh, rast)
     shade = surface = None
     if light is not None:
         rgb, cov, surface = _lit_colour(g, rast, vs, light, specular)
