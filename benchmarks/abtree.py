@@ -1,5 +1,7 @@
 """Paired A/B benchmarks against another checkout (e.g. a worktree of the base commit): load that tree's copy of
-a module beside this tree's, with its ``import diffrender`` resolved to that tree's diffrender."""
+a module beside this tree's, with its ``import diffrender`` resolved to that tree's diffrender
+(:func:`load_from_tree`), or that tree's whole packages, swapped in while its code runs (:func:`load_tree_packages`,
+:func:`tree_modules`)."""
 
 from __future__ import annotations
 

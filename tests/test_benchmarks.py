@@ -72,3 +72,24 @@ def test_refine_latent_identity_pairs_cars_across_frames(monkeypatch):
     # same car: a or b or far across 3 frames = 3 x 3 pairs; different cars near each other: a-b across frames = 6
     assert out["joint_identity_pairs"] == [9, 6] and out["single_identity_pairs"] == [9, 6]
     assert out["joint_identity_auc"] == pytest.approx(1.0)
+
+
+def test_ab_tree_packages_are_a_separate_copy_swapped_in_while_used():
+    """abtree.load_tree_packages imports another tree's blinr as its own module objects and leaves this tree's in
+    sys.modules; tree_modules swaps them in for a block and back."""
+    import sys
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import abtree
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    import blinr.fit.appearance as ours
+
+    other = abtree.load_tree_packages(str(ROOT), ("blinr.fit.appearance",))
+    theirs = other["blinr.fit.appearance"]
+    assert theirs is not ours and sys.modules["blinr.fit.appearance"] is ours
+    assert theirs.robust_colour_loss is not ours.robust_colour_loss
+    with abtree.tree_modules(other):
+        assert sys.modules["blinr.fit.appearance"] is theirs and sys.modules["blinr"] is other["blinr"]
+    assert sys.modules["blinr.fit.appearance"] is ours
