@@ -41,23 +41,27 @@ def _latents(G, n, seed=3):
 
 
 def test_colour_rows_are_colors_at_bit_for_bit(prior):
-    """``colour_rows(...)(rows)`` gives ``colors_at(...)[rows]``, and the gradients of w_S, w_T and the points from
-    an upstream gradient on those rows equal the full evaluation's with zeros elsewhere, bit for bit."""
+    """``colour_rows`` gives ``colors_at(...)[rows]``, and the gradients of w_S, w_T and the points from an upstream
+    gradient on those rows (and on the points through another use, as the render's) equal the full evaluation's
+    with zeros elsewhere, bit for bit."""
     ws0, wt0 = _latents(prior, 3)
     geo = prior.geometry(ws0)
     gen = torch.Generator().manual_seed(0)
     rows = torch.nonzero(torch.rand(len(geo.verts), generator=gen) < 0.4).flatten()
-    up = torch.randn(len(rows), 3, generator=gen)
+    up, other = torch.randn(len(rows), 3, generator=gen), torch.randn(len(geo.verts), 3, generator=gen)
 
     def grads(subset: bool):
         ws, wt = ws0.clone().requires_grad_(), wt0.clone().requires_grad_()
         pts = geo.verts.clone().requires_grad_()
         if subset:
-            c = prior.colour_rows(pts, geo.vert_object, ws, wt)(rows)
-            (c * up).sum().backward()
+            pts_out, field = prior.colour_rows(pts, geo.vert_object, ws, wt)
+            used = (torch.sin(pts_out) * other).sum()  # the render's use of the points
+            c = field(rows)
+            ((c * up).sum() + used).backward()
         else:
             c = prior.colors_at(pts, geo.vert_object, ws, wt)
-            (c * torch.zeros_like(c).index_copy(0, rows, up)).sum().backward()
+            used = (torch.sin(pts) * other).sum()
+            ((c * torch.zeros_like(c).index_copy(0, rows, up)).sum() + used).backward()
             c = c[rows]
         return c.detach(), ws.grad, wt.grad, pts.grad
 

@@ -433,7 +433,7 @@ def _generate(G, objs: _Objects, step, cache: dict):
         if not getattr(G, "pointwise_colours", False):
             return G.generate(ws, wt)
         m = G.geometry(ws)  # the colours as a field: the render evaluates it at the vertices it draws only
-        m.colors = G.colour_rows(m.verts, m.vert_object, ws, wt)
+        m.verts, m.colors = G.colour_rows(m.verts, m.vert_object, ws, wt)
         return m
     geo = cache.get("geometry")
     if geo is None or not torch.equal(cache["geometry_ws"], ws.detach()):

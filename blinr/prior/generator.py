@@ -56,10 +56,29 @@ def mlp(dims, last_act=False) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-def posenc(p: torch.Tensor, n_freqs: int) -> torch.Tensor:
+def posenc(p: torch.Tensor, n_freqs: int, p_waves: torch.Tensor | None = None) -> torch.Tensor:
+    """(N, 3 + 6 F) points and their sines and cosines at F octaves; ``p_waves``: the same points as another tensor
+    for the waves (:meth:`Generator.colour_rows`)."""
     freqs = (2.0 ** torch.arange(n_freqs, dtype=p.dtype, device=p.device)) * math.pi
-    x = p.unsqueeze(-1) * freqs  # (N, 3, F)
+    x = (p if p_waves is None else p_waves).unsqueeze(-1) * freqs  # (N, 3, F)
     return torch.cat([p, torch.sin(x).flatten(1), torch.cos(x).flatten(1)], 1)
+
+
+class _ThreeUses(torch.autograd.Function):
+    """Three copies of ``x`` whose gradients are summed as (g0 + g1) + g2: the order autograd sums them in where
+    the render (g0), then the position encoding's concatenation (g1), then its waves (g2) use one tensor."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor):
+        return x.clone(), x.clone(), x.clone()
+
+    @staticmethod
+    def backward(ctx, *grads):
+        total = None
+        for g in grads:
+            if g is not None:
+                total = g if total is None else total + g
+        return total
 
 
 def _onehot(obj: torch.Tensor, n: int, dtype) -> torch.Tensor:
@@ -241,13 +260,14 @@ class Generator(TetGridPrior):
 
     def _part_logits(self, pe: torch.Tensor, obj: torch.Tensor, w_s: torch.Tensor,
                      rows: torch.Tensor | None = None) -> torch.Tensor:
-        """:meth:`part_logits` from the points' position encoding ``pe`` (N, E); with ``rows`` (sorted indices) at
-        those points only, the same values and gradients bit for bit (:class:`_RowsMatmul`)."""
-        sh, n = self.config["seg_hidden"], len(pe)
+        """:meth:`part_logits` from the points' position encoding ``pe`` (N, E) of objects ``obj`` (N,); with ``rows``
+        (sorted indices) ``pe`` holds those points' rows only, and the result too, with the same values and
+        gradients bit for bit (:class:`_RowsMatmul`)."""
+        sh, n = self.config["seg_hidden"], len(obj)
         film = self.seg_film(w_s)  # (B, 3 sh)
         b1, s2, b2 = film[:, :sh], film[:, sh : 2 * sh], film[:, 2 * sh :]
         if rows is not None:
-            pe, obj = pe.index_select(0, rows), obj.index_select(0, rows)
+            obj = obj.index_select(0, rows)
         onehot = _onehot(obj, len(w_s), pe.dtype)  # per-object gathers as matmuls (fast backward on CPU)
         if rows is None:
             g1, g2, g3 = onehot @ b1, onehot @ s2, onehot @ b2
@@ -263,7 +283,7 @@ class Generator(TetGridPrior):
 
     def _colour_field(self, pe: torch.Tensor, obj: torch.Tensor, w_s: torch.Tensor,
                       rows: torch.Tensor | None = None) -> Callable[[torch.Tensor], torch.Tensor]:
-        n = len(pe)
+        n = len(obj)
         weights = torch.softmax(self._part_logits(pe, obj, w_s, rows), -1)  # (N, P)
         onehot = _onehot(obj if rows is None else obj.index_select(0, rows), len(w_s), pe.dtype)
         # sum_p weights[n, p] * pal[obj[n], p, :] as one matmul over (object, part) pairs
@@ -281,12 +301,18 @@ class Generator(TetGridPrior):
         return self.colour_field(points, obj, w_s)(w_t)
 
     def colour_rows(self, points: torch.Tensor, obj: torch.Tensor, w_s: torch.Tensor,
-                    w_t: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
-        """:meth:`colors_at` of chosen points only: ``f(rows)`` (sorted indices (U,)) -> colours (U, 3), with the same
-        values and gradients bit for bit. The position encoding of all points is computed here, so that autograd
-        sums the points' gradients in the order it does for :meth:`colors_at` (the networks are the cost)."""
-        pe = posenc(points, self.config["pe_freqs"])
-        return lambda rows: self._colour_field(pe, obj, w_s, rows)(w_t)
+                    w_t: torch.Tensor) -> tuple[torch.Tensor, Callable[[torch.Tensor], torch.Tensor]]:
+        """:meth:`colors_at` of chosen points only: ``(points_out, f)``, ``f(rows)`` (sorted indices (U,)) -> colours
+        (U, 3). The caller uses ``points_out`` (the same values) instead of ``points`` from here on: its gradient and
+        the field's are summed as autograd sums them for ``points`` used by the caller and by :meth:`colors_at`,
+        so values and gradients are the same bit for bit (:class:`_ThreeUses`)."""
+        points_out, p_cat, p_waves = _ThreeUses.apply(points)
+
+        def f(rows: torch.Tensor) -> torch.Tensor:
+            pe = posenc(p_cat.index_select(0, rows), self.config["pe_freqs"], p_waves.index_select(0, rows))
+            return self._colour_field(pe, obj, w_s, rows)(w_t)
+
+        return points_out, f
 
     # ------------------------------------------------------------------ everything
     def generate(self, w_s: torch.Tensor, w_t: torch.Tensor | None = None) -> PackedMesh:
