@@ -133,10 +133,14 @@ def test_fit_is_the_same_with_and_without_the_colour_field(prior, monkeypatch):
     start = BOXES + np.array([0.3, -0.2, 0.0, 0.2, 0.0, 0.0, 0.08])
     dets = [Detection(box=b, score=0.9, label="car") for b in start]
     cfg = FitConfig(preset="none", steps=3, patch_size=48, mesh_cells=None, prefit_iters=0, flip_test=False)
-    runs = []
-    for pointwise in (True, False):
-        monkeypatch.setattr(Generator, "pointwise_colours", pointwise)
-        runs.append(fit_frame(frame, dets, {"CAM": photo}, cfg, prior=prior))
+    runs, threads = [], torch.get_num_threads()
+    torch.set_num_threads(1)  # 0.2 s a fit; two threads on a loaded 2-core machine: ~10 s
+    try:
+        for pointwise in (True, False):
+            monkeypatch.setattr(Generator, "pointwise_colours", pointwise)
+            runs.append(fit_frame(frame, dets, {"CAM": photo}, cfg, prior=prior))
+    finally:
+        torch.set_num_threads(threads)
     a, b = runs
     assert all(r.fitted for r in a)
     for ra, rb in zip(a, b, strict=True):
