@@ -629,7 +629,10 @@ class FitProblem:
         geo = G.geometry(ws)
         self.cache["geometry"], self.cache["geometry_ws"] = geo, ws.detach().clone()
         mesh = copy.copy(geo)
-        mesh.colors = G.colors_at(geo.verts, geo.vert_object, ws, wt)
+        if getattr(G, "pointwise_colours", False):  # a field: the render reads the colours of the drawn vertices only
+            mesh.colors = G.colour_rows(geo.verts, geo.vert_object, ws, wt)[1]
+        else:
+            mesh.colors = G.colors_at(geo.verts, geo.vert_object, ws, wt)
         out = self.render(mesh, None, keep_raster=True)
         w_avg = torch.as_tensor(G.w_avg_texture).float().reshape(-1)
         with torch.enable_grad():
