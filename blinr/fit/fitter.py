@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from blinr.datasets.types import Detection, Frame
-from blinr.fit.appearance import prefit_texture, robust_colour_loss
+from blinr.fit.appearance import prefit_texture, robust_colour_loss, to_colour_space
 from blinr.fit.best import BestIterate, objective
 from blinr.fit.light import SunSky, make_light, part_specular
 from blinr.fit.losses import embedding_regulariser, masked_rgb_l2
@@ -364,6 +364,15 @@ def _metric_target(metric, photo: torch.Tensor, layers, cache: dict):
     return cache[key]
 
 
+def _photo_in_space(photo: torch.Tensor, space: str, cache: dict) -> torch.Tensor:
+    """The photo patches in the colour loss's space (:func:`blinr.fit.appearance.to_colour_space`), once per fit."""
+    key = ("photo_in_space", space)
+    if key not in cache:
+        with torch.no_grad():
+            cache[key] = to_colour_space(photo, space, 1)
+    return cache[key]
+
+
 def reindex_views(vs: ViewSet, keep: list[int], cams: list[Camera]) -> tuple[torch.Tensor, dict[int, int], np.ndarray]:
     """Renumber the views' objects to the ``keep`` list (in place) and return the object of each view
     (V,), each object's primary view (the one with the largest visible area) and its world -> primary
@@ -415,11 +424,17 @@ def heading_observable(extent: torch.Tensor, views: list, cams: list[Camera], bo
 
 def _generate(G, objs: _Objects, step, cache: dict):
     """G.generate, reusing the extracted geometry and its colour field (``G.colour_field``) while w_S is frozen
-    (texture-only and pose-only steps), and the colours too while w_T is frozen as well."""
+    (texture-only and pose-only steps), and the colours too while w_T is frozen as well. Where w_S moves, a prior
+    with ``pointwise_colours`` gives them as a field (``G.colour_rows``, :func:`blinr.fit.render._with_colours`):
+    evaluated at the drawn vertices only, the same colours and gradients."""
     ws, wt = objs.params["shape"], objs.params["texture"]
     if step is None or "shape" in step.groups or not (hasattr(G, "geometry") and hasattr(G, "colour_field")):
         cache.pop("geometry", None)
-        return G.generate(ws, wt)
+        if not getattr(G, "pointwise_colours", False):
+            return G.generate(ws, wt)
+        m = G.geometry(ws)  # the colours as a field: the render evaluates it at the vertices it draws only
+        m.verts, m.colors = G.colour_rows(m.verts, m.vert_object, ws, wt)
+        return m
     geo = cache.get("geometry")
     if geo is None or not torch.equal(cache["geometry_ws"], ws.detach()):
         with torch.no_grad():
@@ -580,7 +595,8 @@ class FitProblem:
         rgb = masked_rgb_l2(out.rgb, vs.photo, out.alpha, vs.valid) if step.rgb else torch.zeros_like(perc)
         colour = torch.zeros_like(perc)
         if cfg.w_colour > 0 and "texture" in step.groups:
-            colour = robust_colour_loss(out.rgb, vs.photo, out.alpha, vs.valid, eps=cfg.colour_eps, space=cfg.colour_space)
+            colour = robust_colour_loss(out.rgb, vs.photo, out.alpha, vs.valid, eps=cfg.colour_eps, space=cfg.colour_space,
+                                        photo_in_space=_photo_in_space(vs.photo, cfg.colour_space, self.cache))
         per_view = cfg.w_rgb * rgb + cfg.w_perc * perc + cfg.w_colour * colour
         nviews = torch.bincount(obj_of_view, minlength=n).clamp_min(1).float()
         data = torch.zeros(n).index_add(0, obj_of_view, per_view) / nviews
@@ -613,7 +629,10 @@ class FitProblem:
         geo = G.geometry(ws)
         self.cache["geometry"], self.cache["geometry_ws"] = geo, ws.detach().clone()
         mesh = copy.copy(geo)
-        mesh.colors = G.colors_at(geo.verts, geo.vert_object, ws, wt)
+        if getattr(G, "pointwise_colours", False):  # a field: the render reads the colours of the drawn vertices only
+            mesh.colors = G.colour_rows(geo.verts, geo.vert_object, ws, wt)[1]
+        else:
+            mesh.colors = G.colors_at(geo.verts, geo.vert_object, ws, wt)
         out = self.render(mesh, None, keep_raster=True)
         w_avg = torch.as_tensor(G.w_avg_texture).float().reshape(-1)
         with torch.enable_grad():
