@@ -43,7 +43,7 @@ sys.path.insert(1, str(Path(__file__).resolve().parent))
 DEFAULT_SETS = "centerpoint,synth:1,synth:2,synth:3,synth:4,synth:5"
 NUSCENES_FRAMES = 12  # scene-0916 keyframes 0-11
 MIN_PIXELS = 200  # a held-out view counts when the car covers at least this many of its own pixels
-STRIPS = 3  # pictures per set for --figure
+STRIPS = 2  # pictures per set for --figure
 
 
 def make_run(name: str, work: Path) -> Path:
@@ -90,8 +90,12 @@ def _psnr(a: np.ndarray, b: np.ndarray, m: np.ndarray, gain: bool = False) -> fl
 def _track_rows(tid: int, members: list, photo, strips: list | None) -> list[dict[str, Any]]:
     """The held-out figures of one track's views (module docstring); up to ``STRIPS`` pictures (photo, prior's
     texture, photo texture from the other frames, from every frame) appended to ``strips``."""
-    from blinr.photo_texture import atlas_surface, blend, object_view, render_view, sample_view
+    from blinr.photo_texture import atlas_surface, blend, heading_agrees, object_view, render_view, sample_view
 
+    # the views a bake uses (blinr.photo_texture.bake_tracks): a heading that agrees with the track's, a photo
+    members = [m for m, ok in zip(members, heading_agrees(members), strict=True) if ok and photo(m[2]) is not None]
+    if not members:
+        return []
     mesh = members[0][1].mesh
     surface = atlas_surface(mesh)
     samples = [sample_view(mesh, surface, object_view(s, o, cam, photo(cam))) for s, o, cam in members]  # once each
@@ -123,11 +127,12 @@ def evaluate_run(path: Path, strips: list | None = None) -> dict[str, Any]:
 
     run = load_run(path, meshes=False)
     generate_meshes(run.scenes, run.problems, prior=run.prior_spec)
-    cache: dict[str, np.ndarray] = {}
+    cache: dict[str, np.ndarray | None] = {}
 
-    def photo(cam) -> np.ndarray:
+    def photo(cam) -> np.ndarray | None:
         if str(cam.image_path) not in cache:
-            cache[str(cam.image_path)] = np.ascontiguousarray(cv2.imread(str(cam.image_path), cv2.IMREAD_COLOR)[:, :, ::-1])
+            img = None if cam.image_path is None else cv2.imread(str(cam.image_path), cv2.IMREAD_COLOR)
+            cache[str(cam.image_path)] = None if img is None else np.ascontiguousarray(img[:, :, ::-1])
         return cache[str(cam.image_path)]
 
     rows, t0 = [], time.perf_counter()
@@ -164,7 +169,9 @@ def main() -> int:
     result: dict[str, Any] = {}
     strips: list = []
     for name in args.sets.split(","):
-        result[name] = evaluate_run(make_run(name, args.work), strips if args.figure and name.startswith("synth") else None)
+        mine: list | None = [] if args.figure and name.startswith("synth") else None
+        result[name] = evaluate_run(make_run(name, args.work), mine)
+        strips += mine or []
         print(name, json.dumps(result[name]), flush=True)
     if args.figure and strips:
         write_figure(strips, args.figure)

@@ -97,7 +97,8 @@ class BlinrSceneSettings(bpy.types.PropertyGroup):
     generate: BoolProperty(name="From latents", default=False,
                            description="Meshes from the fitted latents (the prior) where the run stored none (loads torch)")
     photo_textures: BoolProperty(name="Photo textures", default=False,
-                                 description="Texture each track drawn with one mesh (its joint fit's) from its photos")
+                                 description="Texture each track drawn with one mesh (its joint fit's, From latents) from its "
+                                 "photos (with Meshes; loads torch)")
     replay_dir: StringProperty(name="Replay output", subtype="DIR_PATH", default="//replay")
     replay_samples: IntProperty(name="Samples", default=8, min=1, max=4096)
     replay_scale: IntProperty(name="Resolution %", default=50, min=1, max=100)

@@ -18,7 +18,9 @@ class TexturedMesh:
     ``vertex_colors`` (V, 3) float32 in [0, 1] is optional. ``face_parts`` (F,) int, optional: each face's part,
     an index into ``part_names`` (the generative prior's parts, e.g. paint, glass, tyre; renderers give each part
     its material). ``smooth``: the faces sample a smooth surface (a generated car), so renderers shade them with
-    interpolated vertex normals; False for flat-sided meshes (boxes).
+    interpolated vertex normals; False for flat-sided meshes (boxes). ``emissive``: the texture already holds the
+    scene's light (a photo texture, :mod:`blinr.photo_texture`), so renderers draw its colours as they are
+    (emission), not lit a second time.
     """
 
     vertices: np.ndarray
@@ -30,6 +32,7 @@ class TexturedMesh:
     face_parts: np.ndarray | None = None
     part_names: tuple[str, ...] | None = None
     smooth: bool = False
+    emissive: bool = False
 
     def __post_init__(self) -> None:
         self.vertices = np.asarray(self.vertices, dtype=np.float32)

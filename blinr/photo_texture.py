@@ -15,19 +15,20 @@ bake textures). A view gives a texel its photo's colour where
 
 Views are blended by weight: the texel's cos^2 times the view's resolution at the car, (pixels per metre)^2 raised
 to ``sharpness``. One resolution per view keeps a texel's blend from changing facet by facet, and the power lets the
-nearest view dominate: the fitted poses of a track's frames differ by a few pixels, and a plain mean would draw
-every edge (a window frame, a wheel) several times. A car is left-right symmetric (the canonical y axis): a texel
+nearest view dominate where the fitted poses of a track's frames differ by a few pixels (a plain mean blurs an edge
+over all of them; in PSNR the two are the same within the noise, docs/benchmarks.md). Frames whose heading is a
+half turn from the track's are left out (:func:`heading_agrees`). A car is left-right symmetric (the canonical y axis): a texel
 that no view saw takes the colour of its mirror point (x, -y, z) where a view saw that, and otherwise keeps the
 prior's colour.
 
-The baked colours hold the scene's light as the photos did: a renderer draws them as emission or albedo under a
-neutral light. Frames: each view's ``canonical_to_camera`` maps the mesh's frame (with the fit's scale) into the
-OpenCV camera frame (x right, y down, z forward), metres.
+The baked colours hold the scene's light as the photos did: the baked mesh is ``emissive``, and renderers draw it
+unlit (the Blender layer as an emission material). Frames: each view's ``canonical_to_camera`` maps the mesh's
+frame (with the fit's scale) into the OpenCV camera frame (x right, y down, z forward), metres.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, replace
 from typing import NamedTuple
 
@@ -50,6 +51,12 @@ class PhotoView:
     canonical_to_camera: np.ndarray
     occluders: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
 
+    def __post_init__(self) -> None:
+        if self.photo.ndim != 3 or self.photo.shape[2] != 3:
+            raise ValueError(f"PhotoView.photo must be an RGB image (H, W, 3), got shape {self.photo.shape}")
+        if np.shape(self.K) != (3, 3) or np.shape(self.canonical_to_camera) != (4, 4):
+            raise ValueError("PhotoView: K must be 3x3 and canonical_to_camera 4x4")
+
 
 @dataclass(frozen=True)
 class BakeConfig:
@@ -58,8 +65,8 @@ class BakeConfig:
     ``depth_tol_rel`` (of the range): how far behind the nearest surface a texel may lie and still be that surface;
     ``max_raster``: the visibility crop is rasterized at most this many pixels wide or high (scaled down beyond);
     ``mirror``: fill texels no view saw from their mirror point (x, -y, z); ``sharpness``: the power of each view's
-    resolution at the car in its weight (0: every view alike, a plain mean, which ghosts where the fitted poses of
-    the views disagree by a few pixels; higher: the nearest view dominates)."""
+    resolution at the car in its weight (0: every view alike, a plain mean, which blurs an edge over views whose
+    fitted poses disagree by a few pixels; higher: the nearest view dominates)."""
 
     min_cos: float = 0.25
     edge_px: float = 3.0
@@ -68,6 +75,13 @@ class BakeConfig:
     max_raster: int = 400
     mirror: bool = True
     sharpness: float = 3.0
+
+    def __post_init__(self) -> None:
+        ok = (0.0 <= self.min_cos < 1.0 and self.edge_px > 0 and self.depth_tol >= 0 and self.depth_tol_rel >= 0
+              and isinstance(self.max_raster, int) and self.max_raster >= 2 and self.sharpness >= 0)
+        if not ok:
+            raise ValueError(f"BakeConfig: need 0 <= min_cos < 1, edge_px > 0, depth tolerances >= 0, an integer "
+                             f"max_raster >= 2 and sharpness >= 0; got {self}")
 
 
 @dataclass(frozen=True)
@@ -120,9 +134,9 @@ def _crop(uv: np.ndarray, width: int, height: int, max_raster: int) -> tuple[np.
 
 def _visibility(view: PhotoView, verts_cam: np.ndarray, faces: np.ndarray, cfg: BakeConfig
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """(crop intrinsics (3, 3), nearest depth (h, w), each pixel's distance to the object's visible outline in photo
-    pixels (h, w): 0 off the object)
-    of the object and its occluders in ``view``; None when the object is not in the photo."""
+    """The object and its occluders rasterized in ``view``: (crop intrinsics (3, 3), nearest depth (h, w), each
+    pixel's distance to the object's visible outline in photo pixels (h, w), 0 off the object); None when the
+    object is not in the photo."""
     import cv2
 
     import diffrender as dr
@@ -166,7 +180,8 @@ def _sample(photo: np.ndarray, px: np.ndarray) -> np.ndarray:
     return out.reshape(-1, 3)[:n]
 
 
-def _project_view(view: PhotoView, pts: np.ndarray, normals: np.ndarray, vis, cfg: BakeConfig
+def _project_view(view: PhotoView, pts: np.ndarray, normals: np.ndarray, vis: tuple[np.ndarray, np.ndarray, np.ndarray],
+                  cfg: BakeConfig
                   ) -> tuple[np.ndarray, np.ndarray]:
     """(weight (N,), colour (N, 3)) of the surface points ``pts`` (canonical) in one view; weight 0 where the view
     does not see them (the module's rules)."""
@@ -228,11 +243,11 @@ def sample_view(mesh: TexturedMesh, surface: Surface, view: PhotoView, config: B
     return ViewSamples(w, c, *_project_view(view, surface.points * flip, surface.normals * flip, vis, cfg))
 
 
-def blend(mesh: TexturedMesh, surface: Surface, samples: Sequence[ViewSamples | None]) -> tuple[TexturedMesh, BakeStats]:
+def blend(mesh: TexturedMesh, surface: Surface, samples: Iterable[ViewSamples | None]) -> tuple[TexturedMesh, BakeStats]:
     """``mesh`` with the texels of ``surface`` coloured by the weighted mean of the views' samples: their own
     point's where a view saw it, else their mirror point's, else the mesh's own colour. Returns the new mesh (same
-    vertices, faces and UVs; no parts, so a renderer gives it one material: the photo already shows glass, paint
-    and tyres) and what the bake did."""
+    vertices, faces and UVs; ``emissive`` and no parts, so a renderer draws it in one material, unlit: the photo
+    already shows glass, paint, tyres and the scene's light) and what the bake did."""
     from blinr.prior.export import dilate
 
     n = len(surface.points)
@@ -253,7 +268,7 @@ def blend(mesh: TexturedMesh, surface: Surface, samples: Sequence[ViewSamples | 
     texture = (np.clip(dilate(tex, surface.filled), 0, 1) * 255).round().astype(np.uint8)  # into the seams' margins
     stats = BakeStats(seen=float(direct.sum() / max(n, 1)), mirrored=float(mirrored.sum() / max(n, 1)), views=used)
     # the photo holds the glass's and the paint's look: no per-part materials on top of it (blinr.blender.mesh)
-    return replace(mesh, texture=texture, name=f"{mesh.name}_photo", face_parts=None, part_names=None), stats
+    return replace(mesh, texture=texture, name=f"{mesh.name}_photo", face_parts=None, part_names=None, emissive=True), stats
 
 
 def bake_photo_texture(mesh: TexturedMesh, views: Sequence[PhotoView], config: BakeConfig | None = None
@@ -261,7 +276,7 @@ def bake_photo_texture(mesh: TexturedMesh, views: Sequence[PhotoView], config: B
     """``mesh`` with its texture atlas replaced by its photos' colours (:func:`sample_view` of every view, then
     :func:`blend`); texels no view saw keep the mesh's own."""
     surface = atlas_surface(mesh)
-    return blend(mesh, surface, [sample_view(mesh, surface, v, config) for v in views])
+    return blend(mesh, surface, (sample_view(mesh, surface, v, config) for v in views))
 
 
 @torch.no_grad()
@@ -307,29 +322,48 @@ def track_mesh_views(scenes: Sequence[Scene]) -> dict[tuple[int, int], list[tupl
     return {k: v for k, v in groups.items() if len({s.frame_index for s, _, _ in v}) >= 2}
 
 
+def _occluder(obj: SceneObject, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices in ``camera``'s frame, faces) of what ``obj`` hides: its mesh, or its box where it has none."""
+    if obj.mesh is not None:
+        m = obj.canonical_to_camera(camera)
+        return obj.mesh.vertices @ m[:3, :3].T + m[:3, 3], obj.mesh.faces
+    from diffrender.primitives import box
+
+    v, f = box(tuple(float(x) for x in obj.box[3:6]))
+    m = camera.T_world_to_cam @ obj.T_obj_to_world
+    return v.numpy().astype(float) @ m[:3, :3].T + m[:3, 3], f.numpy()
+
+
 def object_view(scene: Scene, obj: SceneObject, camera: Camera, photo: np.ndarray) -> PhotoView:
-    """``obj`` seen by ``camera`` in ``photo``, the scene's other meshes as occluders (world -> that camera)."""
-    occ = tuple((x.mesh.vertices @ (m := x.canonical_to_camera(camera))[:3, :3].T + m[:3, 3], x.mesh.faces)
-                for x in scene.objects if x is not obj and x.mesh is not None)
+    """``obj`` seen by ``camera`` in ``photo``, the scene's other objects as occluders (their meshes, or their boxes
+    where they have none)."""
+    occ = tuple(_occluder(x, camera) for x in scene.objects if x is not obj)
     return PhotoView(photo, camera.K, obj.canonical_to_camera(camera), occ)
+
+
+def heading_agrees(members: Sequence[tuple[Scene, SceneObject, Camera]]) -> list[bool]:
+    """Per view, whether its object's heading is within 90 deg of the track's (the majority direction): a detection
+    whose heading flipped by a half turn would paint the car's rear onto its front."""
+    yaw = np.array([o.box[6] for _, o, _ in members], float)
+    axis = 0.5 * np.angle(np.exp(2j * yaw).sum())  # the heading's line, either direction
+    ref = axis if np.cos(yaw - axis).sum() >= 0 else axis + np.pi
+    return list(np.cos(yaw - ref) > 0)
 
 
 def bake_tracks(scenes: Sequence[Scene], photo: Callable[[Camera], np.ndarray | None], config: BakeConfig | None = None
                 ) -> dict[int, BakeStats]:
     """Every track drawn with one mesh over several frames (:func:`track_mesh_views`) gets the texture of its photos
-    (``photo(camera)``, None: no photo): every camera of every frame it is in, the other cars of that frame as
-    occluders; its objects then share the baked mesh. Returns track id -> what its bake did (tracks no photo
-    showed keep their mesh and are left out)."""
+    (``photo(camera)``, None: no photo): every camera of every frame it is in whose heading agrees with the track's
+    (:func:`heading_agrees`), the other objects of that frame as occluders; its objects then share the baked mesh.
+    Returns track id -> what its bake did (tracks no photo showed keep their mesh and are left out)."""
     stats = {}
     for (tid, _), members in track_mesh_views(scenes).items():
         mesh = members[0][1].mesh
         surface = atlas_surface(mesh)
-        samples = []  # one view at a time: every view's occluders at once would be large
-        for s, o, cam in members:
-            img = photo(cam)
-            if img is not None:
-                samples.append(sample_view(mesh, surface, object_view(s, o, cam, img), config))
-        baked, st = blend(mesh, surface, samples)
+        views = ((s, o, cam, photo(cam)) for (s, o, cam), ok in zip(members, heading_agrees(members), strict=True) if ok)
+        # one view at a time: every view's occluders and samples at once would be large
+        baked, st = blend(mesh, surface, (sample_view(mesh, surface, object_view(s, o, cam, img), config)
+                                          for s, o, cam, img in views if img is not None))
         if st.views:
             for _, o, _ in members:
                 o.mesh = baked

@@ -175,13 +175,24 @@ def test_replay_draws_a_joint_fitted_car_in_its_photos_texture(tmp_path, monkeyp
         p.unlink()
     monkeypatch.setattr(blinr.prior, "load_prior", lambda *a, **k: "G")
     monkeypatch.setattr(export, "to_textured_mesh", lambda G, ws, wt, **kw: ball)  # one car for the whole track
-    out = render_replay(run, tmp_path / "replay", samples=1, generate=True, photo_textures=True, save_blend=False)
+    import cv2
+
+    out = render_replay(run, tmp_path / "replay", samples=4, generate=True, photo_textures=True, photos=True,
+                        save_blend=False)
     assert not any("photo textures" in p for p in out["problems"])
     atlases = [np.array(im.pixels[:]).reshape(32, 32, 4)[..., :3] for im in bpy.data.images if im.size[:] == (32, 32)]
     assert atlases  # the track's mesh carries its atlas, with the photos' colours, not the prior's grey
     assert all(np.abs(px - 128 / 255).max() > 0.1 for px in atlases)
+    grey = render_replay(run, tmp_path / "grey", samples=4, generate=True, photos=True, save_blend=False)
+    baked, plain = (cv2.imread(str(o["frames"][0])).astype(int) for o in (out, grey))
+    photo = cv2.imread(str(tmp_path / "img" / "000000.png")).astype(int)
+    car = np.abs(baked - plain).max(2) > 30  # where the two renders differ: the car, drawn grey in one of them
+    assert car.sum() > 100
+    # drawn in the photo's own view, the photo-textured car matches the photo (emitted, not lit a second time);
+    # the prior's grey car does not
+    assert np.median(np.abs(baked - photo).max(2)[car]) < 20 < np.median(np.abs(plain - photo).max(2)[car])
     out = render_replay(run, tmp_path / "replay2", samples=1, photo_textures=True, save_blend=False)  # GLBs gone: none
-    assert any("photo textures: no track" in p for p in out["problems"])
+    assert any("photo textures: no track was textured" in p for p in out["problems"])
 
 
 def test_blinr_synth_and_build_addon_commands(tmp_path, capsys):

@@ -124,7 +124,8 @@ def test_a_run_s_tracks_get_their_photos_textures(tmp_path):
     run = load_run(write_demo_run(tmp_path / "run", frames=3, width=320, height=240, image_dir=tmp_path / "img"))
     per_frame = [o.mesh for s in run.scenes for o in s.objects if o.mesh is not None]
     assert len(per_frame) == 3 and len({id(m) for m in per_frame}) == 3
-    assert bake_track_textures(run.scenes, run.problems) == {}  # one frame per mesh: nothing to bake
+    assert bake_track_textures(run.scenes, run.problems) == {}  # one frame per mesh: nothing to bake, and it says so
+    assert len(run.problems) == 1 and "no track was textured" in run.problems.pop()
     ball = sphere_mesh()
     shared = TexturedMesh(ball.vertices * 0.45, ball.faces, uvs=ball.uvs, texture=ball.texture)  # the car's size
     for s in run.scenes:
@@ -136,3 +137,40 @@ def test_a_run_s_tracks_get_their_photos_textures(tmp_path):
     baked = {id(o.mesh) for s in run.scenes for o in s.objects if o.mesh is not None}
     assert len(baked) == 1 and baked != {id(shared)} and stats[next(iter(stats))].views >= 2
     assert not run.problems
+
+
+def test_views_whose_heading_flipped_are_left_out_and_boxes_occlude():
+    """A half-turned heading (a detector's flip) does not paint the rear onto the front; an object drawn as a box
+    hides what is behind it like a mesh does."""
+    from blinr.photo_texture import _occluder, heading_agrees
+    from blinr.scene import Camera, Scene, SceneObject
+
+    def member(yaw):
+        return (None, SceneObject(0, np.array([0, 0, 0, 4.5, 1.8, 1.5, yaw])), None)
+
+    yaws = [0.1, -0.05, 0.1 + np.pi, 0.0, 2 * np.pi + 0.02]
+    assert heading_agrees([member(y) for y in yaws]) == [True, True, False, True, True]
+    assert heading_agrees([member(np.pi + y) for y in yaws]) == [True, True, False, True, True]  # the majority decides
+    cam = Camera("c", K, look_at((10.0, 0.0, 1.0), (0.0, 0.0, 0.5)), W, H)
+    boxed = SceneObject(1, np.array([5.0, 0.0, 0.75, 4.0, 1.8, 1.5, 0.3]))  # no mesh
+    v, f = _occluder(boxed, cam)
+    assert v.shape == (8, 3) and f.shape == (12, 3)
+    corners = v @ np.linalg.inv(cam.T_world_to_cam)[:3, :3].T + np.linalg.inv(cam.T_world_to_cam)[:3, 3]
+    assert np.allclose(corners.mean(0), boxed.box[:3]) and np.allclose(np.ptp(corners[:, 2]), 1.5)
+    scene = Scene(0, 0.0, [cam], [SceneObject(0, np.array([0, 0, 0.5, 2, 2, 1, 0.0])), boxed])
+    from blinr.photo_texture import object_view
+
+    assert len(object_view(scene, scene.objects[0], cam, np.zeros((H, W, 3), np.uint8)).occluders) == 1
+
+
+def test_bad_views_and_settings_are_refused():
+    with pytest.raises(ValueError, match="RGB image"):
+        PhotoView(np.zeros((H, W), np.uint8), K, np.eye(4))
+    with pytest.raises(ValueError, match="3x3"):
+        PhotoView(np.zeros((H, W, 3), np.uint8), np.eye(4), np.eye(4))
+    with pytest.raises(ValueError, match="edge_px > 0"):
+        BakeConfig(edge_px=0.0)
+    with pytest.raises(ValueError, match="min_cos"):
+        BakeConfig(min_cos=1.5)
+    with pytest.raises(ValueError, match="UVs"):
+        bake_photo_texture(TexturedMesh(np.zeros((3, 3)), np.array([[0, 1, 2]])), [])

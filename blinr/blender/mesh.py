@@ -43,7 +43,10 @@ def image_from_array(name: str, rgb: np.ndarray, *, pack: bool = True):
     return img
 
 
-def _material(name: str, *, image=None, vertex_colors: bool = False, color=(0.6, 0.6, 0.6, 1.0), roughness: float = 0.6):
+def _material(name: str, *, image=None, vertex_colors: bool = False, color=(0.6, 0.6, 0.6, 1.0), roughness: float = 0.6,
+              emissive: bool = False):
+    """A Principled material coloured by ``image``, the vertex colours 'Col' or ``color``; ``emissive``: the colour
+    is emitted as it is and nothing is reflected (a texture that already holds the scene's light)."""
     import bpy
 
     mat = bpy.data.materials.new(name)
@@ -57,7 +60,11 @@ def _material(name: str, *, image=None, vertex_colors: bool = False, color=(0.6,
         tex = nt.nodes.new("ShaderNodeTexImage")
         tex.image = image
         tex.interpolation = "Linear"
-        nt.links.new(tex.outputs["Color"], bsdf.inputs["Base Color"])
+        nt.links.new(tex.outputs["Color"], bsdf.inputs["Emission Color" if emissive else "Base Color"])
+        if emissive:
+            bsdf.inputs["Base Color"].default_value = (0.0, 0.0, 0.0, 1.0)
+            bsdf.inputs["Specular IOR Level"].default_value = 0.0
+            bsdf.inputs["Emission Strength"].default_value = 1.0
     elif vertex_colors:
         attr = nt.nodes.new("ShaderNodeAttribute")
         attr.attribute_name = "Col"
@@ -134,7 +141,7 @@ def mesh_data_from_numpy(mesh: TexturedMesh, name: str | None = None, *, require
         rgba = np.concatenate([mesh.vertex_colors, np.ones((len(mesh.vertices), 1), np.float32)], axis=1)
         col.data.foreach_set("color", np.ascontiguousarray(rgba, dtype=np.float32).ravel())
     if mesh.texture is not None:
-        kw = {"image": image_from_array(f"{name}_texture", mesh.texture)}
+        kw = {"image": image_from_array(f"{name}_texture", mesh.texture), "emissive": mesh.emissive}
     elif mesh.vertex_colors is not None:
         kw = {"vertex_colors": True}
     else:

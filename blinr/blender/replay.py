@@ -218,15 +218,6 @@ class _Prepared:
     labels: dict
 
 
-def _bake_photo_textures(run) -> None:
-    """Each track drawn with one mesh over several frames gets the texture of its photos (a problem if none is)."""
-    from blinr.blender.runs import bake_track_textures
-
-    if not bake_track_textures(run.scenes, run.problems):
-        run.problems.append("photo textures: no track is drawn with one mesh over several frames (a joint fit's, with "
-                            "--generate), so no texture was baked")
-
-
 def _prepare(run_path, *, camera, meshes: bool = True, boxes: bool = True, labels: bool = True, photos: bool = False,
              ground: bool | None = None, max_frames: int | None = None, reset: bool = True, track_colors: bool = False,
              generate: bool = False, photo_textures: bool = False) -> _Prepared:
@@ -252,7 +243,9 @@ def _prepare(run_path, *, camera, meshes: bool = True, boxes: bool = True, label
             run.problems.append(f"{bare} fitted object(s) have latents but no stored mesh (blinr track stores none): drawn "
                                 "as boxes only; --generate draws the fitted cars from their latents (about 3 s a car)")
     if meshes and photo_textures:
-        _bake_photo_textures(run)
+        from blinr.blender.runs import bake_track_textures
+
+        bake_track_textures(run.scenes, run.problems)
     if reset:
         reset_blender()
         scene = bpy.context.scene
@@ -374,7 +367,8 @@ def add_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
     ap.add_argument("--generate", action="store_true", help="draw the fitted cars: meshes from the fitted latents (the prior) "
                     "where no GLB was stored, as in runs of blinr track (about 3 s a car); without it those are boxes only")
     ap.add_argument("--photo-textures", action="store_true", help="texture each track drawn with one mesh (its joint "
-                    "fit's, with --generate) from its photos: every camera of every frame, occluders respected")
+                    "fit's, with --generate) from its photos: every camera of every frame, the other cars (meshes or "
+                    "boxes) as occluders")
     ap.add_argument("--max-frames", type=int, default=None, help="render only the first N frames (default all)")
     ap.add_argument("--threads", type=int, default=None, help="render threads (default: Blender's, all cores)")
     return ap

@@ -11,12 +11,16 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from blinr.blender.util import BlenderInputError
 from blinr.mesh import TexturedMesh
 from blinr.scene import Camera, Scene, SceneObject
+
+if TYPE_CHECKING:
+    from blinr.photo_texture import BakeConfig, BakeStats
 
 DEFAULT_CANONICAL_EXTENT = 0.9  # the prior's canonical car spans about [-0.45, 0.45] along its length
 
@@ -224,10 +228,12 @@ def generate_meshes(scenes: list[Scene], problems: list[str], *, prior: str = "s
     return len(cache)
 
 
-def bake_track_textures(scenes: list[Scene], problems: list[str], config=None) -> dict[int, object]:
+def bake_track_textures(scenes: list[Scene], problems: list[str], config: BakeConfig | None = None
+                        ) -> dict[int, BakeStats]:
     """Give every track that is drawn with one mesh over several frames (its joint fit's car) the texture of its
     photos (:func:`blinr.photo_texture.bake_tracks`), read from the cameras' ``image_path``. Returns track id ->
-    :class:`blinr.photo_texture.BakeStats`; a missing photo is one entry in ``problems``."""
+    :class:`blinr.photo_texture.BakeStats`. A camera without a photo, a photo missing or of another size, and a
+    bake that textured no track are each one entry in ``problems``."""
     import cv2
 
     from blinr.photo_texture import bake_tracks
@@ -235,13 +241,19 @@ def bake_track_textures(scenes: list[Scene], problems: list[str], config=None) -
     photos: dict[str, np.ndarray | None] = {}
 
     def photo(cam: Camera) -> np.ndarray | None:
-        key = str(cam.image_path)
+        key = f"camera {cam.name} without a photo" if cam.image_path is None else str(cam.image_path)
         if key not in photos:
             img = None if cam.image_path is None else cv2.imread(key, cv2.IMREAD_COLOR)
-            if cam.image_path is not None and (img is None or img.shape[:2] != (cam.height, cam.width)):
+            if cam.image_path is None:
+                problems.append(f"photo textures: {key} (no image_path): its views are not used")
+            elif img is None or img.shape[:2] != (cam.height, cam.width):
                 problems.append(f"photo {cam.image_path} missing or of another size: not used for the photo textures")
                 img = None
             photos[key] = None if img is None else np.ascontiguousarray(img[:, :, ::-1])
         return photos[key]
 
-    return bake_tracks(scenes, photo, config)
+    stats = bake_tracks(scenes, photo, config)
+    if not stats:
+        problems.append("photo textures: no track was textured (none is drawn with one mesh over several frames, a "
+                        "joint fit's with --generate / From latents, or no photo showed one)")
+    return stats
