@@ -16,7 +16,6 @@ bpy = pytest.importorskip("bpy")
 
 from blinr.blender.testing import write_demo_run  # noqa: E402
 from blinr.blender.util import reset_blender  # noqa: E402
-from blinr.mesh import TexturedMesh  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -165,11 +164,9 @@ def test_replay_draws_a_joint_fitted_car_in_its_photos_texture(tmp_path, monkeyp
     export = pytest.importorskip("blinr.prior.export")
     import blinr.prior
     from blinr.blender.replay import render_replay
-    from diffrender.primitives import uv_sphere
+    from blinr.blender.testing import uv_ball
 
-    v, f = uv_sphere(10, 20)
-    vmap, faces, uvs = export.uv_unwrap(v.numpy() * 0.45, f.numpy())
-    ball = TexturedMesh(v.numpy()[vmap] * 0.45, faces, uvs=uvs, texture=np.full((32, 32, 3), 128, np.uint8), name="ball")
+    ball = uv_ball()
     run = write_demo_run(tmp_path / "run", frames=2, width=160, height=120, image_dir=tmp_path / "img")
     for p in (run / "meshes").glob("*.glb"):
         p.unlink()

@@ -242,3 +242,31 @@ def test_report_links_the_recording(tmp_path, capsys):
     assert main(["report", str(run), "--out", str(tmp_path / "rep2")]) == 0
     assert "run.rrd" not in (tmp_path / "rep2" / "index.html").read_text()
     assert not (tmp_path / "rep2" / "run.rrd").exists()
+
+
+def test_photo_textures_reach_the_recording(tmp_path, monkeypatch):
+    """--photo-textures: a joint-fitted track (one mesh in every frame; the prior stubbed with a UV-mapped sphere)
+    is logged with its baked atlas and texture coordinates (v flipped to rerun's top-left origin)."""
+    from rerun.chunk import RrdReader
+
+    import blinr.prior
+    import blinr.prior.export as export
+    from blinr.blender.testing import uv_ball, write_demo_run
+
+    ball = uv_ball()
+    run = write_demo_run(tmp_path / "run", frames=2, width=160, height=120, image_dir=tmp_path / "img")
+    for p in (run / "meshes").glob("*.glb"):
+        p.unlink()
+    last = run / "frames" / "000001.json"  # track 1's joint fit: one car for the whole track
+    rec = json.loads(last.read_text())
+    rec["joint_fits"] = [{"track_id": 1, "w_shape": [0.1] * 4, "w_texture": [0.2] * 4}]
+    last.write_text(json.dumps(rec))
+    monkeypatch.setattr(blinr.prior, "load_prior", lambda *a, **k: "G")
+    monkeypatch.setattr(export, "to_textured_mesh", lambda G, ws, wt, **kw: ball)  # the joint-fitted track only
+    out = tmp_path / "pt.rrd"
+    assert main(["export", "rerun", str(run), "--out", str(out), "--photo-textures"]) == 0
+    mesh = _entity(list(RrdReader(out).stream()), "/world/meshes/track_1")
+    uv = np.asarray(_column(mesh, "Mesh3D:vertex_texcoords")[0][1], float)
+    assert np.allclose(uv[:, 1], 1.0 - ball.uvs[:, 1], atol=1e-6) and np.allclose(uv[:, 0], ball.uvs[:, 0], atol=1e-6)
+    tex = np.asarray(_column(mesh, "Mesh3D:albedo_texture_buffer")[0][1], np.uint8).ravel()
+    assert tex.size == 32 * 32 * 3 and np.abs(tex.astype(int) - 128).max() > 25  # the photos' colours, baked

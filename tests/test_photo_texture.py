@@ -8,11 +8,11 @@ import pytest
 import torch
 
 import diffrender as dr
-from blinr.blender.testing import look_at
+from blinr.blender.testing import look_at, uv_ball
 from blinr.mesh import TexturedMesh
 from blinr.photo_texture import BakeConfig, PhotoView, bake_photo_texture, render_view
-from blinr.prior.export import texel_points, uv_unwrap
-from diffrender.primitives import box, uv_sphere
+from blinr.prior.export import texel_points
+from diffrender.primitives import box
 
 W, H = 160, 120
 K = np.array([[150.0, 0, (W - 1) / 2], [0, 150.0, (H - 1) / 2], [0, 0, 1]])
@@ -26,9 +26,7 @@ def truth(p: np.ndarray) -> np.ndarray:
 
 
 def sphere_mesh() -> TexturedMesh:
-    v, f = uv_sphere(12, 24)
-    vmap, faces, uvs = uv_unwrap(v.numpy(), f.numpy())
-    return TexturedMesh(v.numpy()[vmap], faces, uvs=uvs, texture=np.full((64, 64, 3), GREY, np.uint8), smooth=True)
+    return uv_ball(1.0, rings=12, segments=24, texture_size=64, grey=GREY)
 
 
 def photo_of(mesh: TexturedMesh, M: np.ndarray, occluder: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
@@ -126,8 +124,7 @@ def test_a_run_s_tracks_get_their_photos_textures(tmp_path):
     assert len(per_frame) == 3 and len({id(m) for m in per_frame}) == 3
     assert bake_track_textures(run.scenes, run.problems) == {}  # one frame per mesh: nothing to bake, and it says so
     assert len(run.problems) == 1 and "no track was textured" in run.problems.pop()
-    ball = sphere_mesh()
-    shared = TexturedMesh(ball.vertices * 0.45, ball.faces, uvs=ball.uvs, texture=ball.texture)  # the car's size
+    shared = uv_ball()  # the car's size
     for s in run.scenes:
         for o in s.objects:
             if o.mesh is not None:

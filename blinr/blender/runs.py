@@ -199,11 +199,12 @@ def load_run(path: str | Path, *, meshes: bool = True, frames: list[int] | None 
 
 
 def generate_meshes(scenes: list[Scene], problems: list[str], *, prior: str = "shipped", texture_size: int = 256,
-                    textured: bool = True) -> int:
+                    textured: bool | set[int] = True) -> int:
     """Give every object that has fitted latents but no mesh the mesh of those latents from ``prior`` (a prior
     spec, the run's :attr:`LoadedRun.prior_spec`; ``blinr.prior.export.to_textured_mesh``, or with ``textured``
-    False ``to_coloured_mesh``: vertex colours only, no UV unwrap or texture bake; torch and the prior load
-    here). Returns how many were made; a prior that does not load is one entry in ``problems`` and no meshes."""
+    False ``to_coloured_mesh``: vertex colours only, no UV unwrap or texture bake; a set of track ids: textured for
+    those tracks' objects only; torch and the prior load here). Returns how many were made; a prior that does not
+    load is one entry in ``problems`` and no meshes."""
     todo = [o for s in scenes for o in s.objects if o.mesh is None and o.w_shape is not None and o.w_texture is not None]
     if not todo:
         return 0
@@ -219,10 +220,11 @@ def generate_meshes(scenes: list[Scene], problems: list[str], *, prior: str = "s
         return 0
     cache: dict = {}
     for o in todo:
-        key = (tuple(o.w_shape), tuple(o.w_texture))
+        tex = o.track_id in textured if isinstance(textured, set) else bool(textured)
+        key = (tuple(o.w_shape), tuple(o.w_texture), tex)
         if key not in cache:
             w_s, w_t, name = torch.as_tensor(o.w_shape).float(), torch.as_tensor(o.w_texture).float(), f"gen_{len(cache):04d}"
-            cache[key] = (to_textured_mesh(G, w_s, w_t, texture_size=texture_size, name=name) if textured
+            cache[key] = (to_textured_mesh(G, w_s, w_t, texture_size=texture_size, name=name) if tex
                           else to_coloured_mesh(G, w_s, w_t, name=name))
         o.mesh = cache[key]
     return len(cache)

@@ -22,6 +22,19 @@ def look_at(eye, target, up=(0, 0, 1)) -> np.ndarray:
     return T
 
 
+def uv_ball(radius: float = 0.45, *, rings: int = 10, segments: int = 20, texture_size: int = 32, grey: int = 128):
+    """A UV-mapped sphere (xatlas) with a uniformly grey atlas: a stand-in for a generated car (canonical frame,
+    ``radius`` 0.45 spans a car's normalised length) in tests of texture baking."""
+    from blinr.mesh import TexturedMesh
+    from blinr.prior.export import uv_unwrap
+    from diffrender.primitives import uv_sphere
+
+    v, f = uv_sphere(rings, segments, radius)
+    vmap, faces, uvs = uv_unwrap(v.numpy(), f.numpy())
+    return TexturedMesh(v.numpy()[vmap], faces, uvs=uvs, texture=np.full((texture_size, texture_size, 3), grey, np.uint8),
+                        name="ball")
+
+
 def _textured_box_glb(path: Path, size=(0.9, 0.4, 0.3), color=(200, 40, 40)) -> None:
     import trimesh
     from PIL import Image

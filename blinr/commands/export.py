@@ -1,6 +1,6 @@
 """``blinr export``: a run folder in another tool's format.
 
-- ``blinr export rerun RUN [--out RUN.rrd] [--spawn] [--no-meshes] [--dataroot D] [--overwrite]``: one
+- ``blinr export rerun RUN [--out RUN.rrd] [--spawn] [--no-meshes] [--photo-textures] [--dataroot D] [--overwrite]``: one
   rerun recording of the run (``blinr.export.rerun``; needs the ``viewer`` extra).
 """
 
@@ -25,6 +25,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="boxes only: skip the fitted meshes (no prior is loaded)")
     r.add_argument("--dataroot", type=Path, default=None,
                    help="nuScenes dataroot, if not where the run found it (ground truth, ego poses)")
+    r.add_argument("--photo-textures", action="store_true", help="textured meshes, each joint-fitted track in the "
+                   "texture of its photos (docs/replay.md, Photo textures; about 3 s a car to generate, plus the bake)")
     r.add_argument("--overwrite", action="store_true", help="replace an existing recording at --out")
     r.set_defaults(func=_rerun)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
@@ -37,7 +39,8 @@ def _rerun(args: argparse.Namespace) -> int:
     from blinr.export.rerun import export_rerun
 
     out = args.out or args.run.with_name(args.run.name + ".rrd")
-    res = export_rerun(args.run, out, dataroot=args.dataroot, meshes=args.meshes, overwrite=args.overwrite)
+    res = export_rerun(args.run, out, dataroot=args.dataroot, meshes=args.meshes, overwrite=args.overwrite,
+                       photo_textures=args.photo_textures)
     for p in res.problems:
         print(f"note: {p}", file=sys.stderr)
     print(f"rerun recording of {res.frames} frames ({res.meshes} meshes), {res.bytes / 1e6:.1f} MB, "

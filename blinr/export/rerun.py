@@ -120,10 +120,12 @@ def export_rerun(
     dataroot: str | os.PathLike | None = None,
     meshes: bool = True,
     overwrite: bool = False,
+    photo_textures: bool = False,
 ) -> RerunExport:
     """Write the recording of the run folder ``run_path`` to ``out`` (atomically; an existing ``out`` is
     refused unless ``overwrite``). ``meshes``: also the fitted meshes (GLBs of the run, else generated
-    from the latents with the run's prior)."""
+    from the latents with the run's prior); ``photo_textures``: textured meshes, and each track drawn with one mesh
+    (its joint fit's) in the texture of its photos (:func:`blinr.blender.runs.bake_track_textures`)."""
     from blinr.io import OutputExistsError
 
     rr = _import_rerun()
@@ -131,7 +133,7 @@ def export_rerun(
     out = Path(out)
     if out.exists() and not overwrite:
         raise OutputExistsError(f"{out}: exists (pass --overwrite to replace it)")
-    loaded = _load(run_path, meshes)
+    loaded = _load(run_path, meshes, photo_textures)
     gt, ego = _ground_truth(loaded, dataroot)
     cams = sorted({c.name for s in loaded.scenes for c in s.cameras})
     tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
@@ -149,17 +151,21 @@ def export_rerun(
     return RerunExport(out, len(loaded.scenes), out.stat().st_size, time.perf_counter() - t0, n_meshes, loaded.problems)
 
 
-def _load(run_path, meshes: bool):
+def _load(run_path, meshes: bool, photo_textures: bool = False):
     """The run's scenes (tracks as objects, with the GLB meshes) and records; ExportError for a bad folder."""
-    from blinr.blender.runs import generate_meshes, load_run
+    from blinr.blender.runs import bake_track_textures, generate_meshes, load_run, track_mesh_latents
     from blinr.blender.util import BlenderInputError
 
     try:
         loaded = load_run(run_path, meshes=meshes, objects="tracks")
     except BlenderInputError as exc:
         raise ExportError(str(exc)) from None
-    if meshes:  # the GLBs the run wrote, else the prior's mesh of the fit's latents (vertex colours: fast)
-        generate_meshes(loaded.scenes, loaded.problems, prior=loaded.prior_spec, textured=False)
+    if meshes:  # the GLBs the run wrote, else the prior's mesh of the fit's latents (vertex colours: fast; with
+        # photo textures, UV-mapped for the joint-fitted tracks, the ones a bake textures)
+        joint = set(track_mesh_latents(loaded.records.values())) if photo_textures else False
+        generate_meshes(loaded.scenes, loaded.problems, prior=loaded.prior_spec, textured=joint)
+    if meshes and photo_textures:
+        bake_track_textures(loaded.scenes, loaded.problems)
     return loaded
 
 
@@ -219,6 +225,18 @@ def _log_cameras(rec, cameras, problems: list[str], where: str) -> None:
             problems.append(f"{where}: camera {cam.name}: photo {cam.image_path} missing")
 
 
+def _mesh3d(rr, m, tid: int):
+    """A TexturedMesh as rerun's Mesh3D: its texture atlas where it has one (rerun's texture coordinates start at
+    the image's top left, v down: ours have v up), else its vertex colours, else the track's colour."""
+    if m.texture is not None and m.uvs is not None:
+        uv = np.stack([m.uvs[:, 0], 1.0 - m.uvs[:, 1]], 1)
+        return rr.Mesh3D(vertex_positions=m.vertices, triangle_indices=m.faces, vertex_texcoords=uv,
+                         albedo_texture=np.ascontiguousarray(m.texture))
+    colours = None if m.vertex_colors is None else (np.asarray(m.vertex_colors) * 255).astype(np.uint8)
+    return rr.Mesh3D(vertex_positions=m.vertices, triangle_indices=m.faces, vertex_colors=colours,
+                     albedo_factor=None if colours is not None else track_colour(tid))
+
+
 def _log_tracks(rec, scene, record) -> None:
     import rerun as rr
 
@@ -263,10 +281,7 @@ class _TrackState:
             T = o.T_obj_to_world @ np.diag([o.scale, o.scale, o.scale, 1.0])
             rec.log(path, rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
             if self.mesh_ids.get(tid) != id(o.mesh):
-                m = o.mesh
-                colours = None if m.vertex_colors is None else (np.asarray(m.vertex_colors) * 255).astype(np.uint8)
-                rec.log(path, rr.Mesh3D(vertex_positions=m.vertices, triangle_indices=m.faces, vertex_colors=colours,
-                                        albedo_factor=None if colours is not None else track_colour(tid)))
+                rec.log(path, _mesh3d(rr, o.mesh, tid))
                 self.mesh_ids[tid] = id(o.mesh)
                 self.meshes += 1
         for tid in self.live - seen:
