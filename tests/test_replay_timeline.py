@@ -15,7 +15,7 @@ def _obj(oid, x, yaw, track=None, mesh=None):
     return SceneObject(object_id=oid, box=np.array([x, 0.0, 0.5, 4.0, 2.0, 1.5, yaw]), scale=2.0, track_id=track, mesh=mesh)
 
 
-MESH = object()  # a stand-in: the timeline only notes which fit brought a mesh
+MESH, OTHER = object(), object()  # stand-ins: the timeline only notes which fit brought which mesh
 
 
 @pytest.fixture()
@@ -23,7 +23,7 @@ def frames():
     return [
         Scene(0, 0.0, objects=[_obj(0, 0.0, 3.1, track=7, mesh=MESH), _obj(1, 5.0, 0.0)]),
         Scene(1, 0.5, objects=[_obj(0, 1.0, -3.1, track=7)]),
-        Scene(2, 1.0, objects=[_obj(0, 2.0, -3.0, track=7, mesh=MESH)]),
+        Scene(2, 1.0, objects=[_obj(0, 2.0, -3.0, track=7, mesh=OTHER)]),
         Scene(3, 1.5, objects=[]),
     ]
 
@@ -39,6 +39,17 @@ def test_poses_unwrap_the_yaw(frames):
 def test_a_track_keeps_its_last_mesh_until_a_new_fit_brings_one(frames):
     k = next(k for k in replay_timeline(frames).keys if k.key == 7)
     assert k.mesh_frames == [0, 2] and k.shown == {0: 0, 1: 0, 2: 2}  # frame 3: absent, nothing shown
+
+
+def test_a_track_drawn_with_one_mesh_gets_it_once():
+    """A joint fit's car (the same mesh in every frame) is one Blender mesh shown throughout, not one per frame."""
+    frames = [Scene(i, 0.5 * i, objects=[_obj(0, float(i), 0.0, track=3, mesh=MESH)]) for i in range(4)]
+    frames[2].objects[0].mesh = OTHER
+    k = replay_timeline(frames).keys[0]
+    assert k.mesh_frames == [0, 2, 3] and k.shown == {0: 0, 1: 0, 2: 2, 3: 3}
+    frames[2].objects[0].mesh = MESH
+    k = replay_timeline(frames).keys[0]
+    assert k.mesh_frames == [0] and k.shown == {0: 0, 1: 0, 2: 0, 3: 0}
 
 
 def test_pass_index_colour_and_fps(frames):

@@ -36,9 +36,10 @@ def frame_rate(timestamps: Sequence[float], indices: Sequence[int]) -> float:
 @dataclass
 class KeyTimeline:
     """One object key over the run: ``poses`` (frame, centre (3,), unwrapped yaw, scale) in frame order,
-    ``present`` frames, ``mesh_frames`` the frames whose fit brings a mesh, ``shown[frame]`` the frame of the
-    mesh visible then (absent: none yet), ``pass_index`` (object-index pass: 1 + track id or object id) and
-    ``color_id`` (what the colour is derived from)."""
+    ``present`` frames, ``mesh_frames`` the frames whose fit brings a new mesh (the same mesh object on later
+    frames, a joint fit's car, is drawn on), ``shown[frame]`` the frame of the mesh visible then (absent: none
+    yet), ``pass_index`` (object-index pass: 1 + track id or object id) and ``color_id`` (what the colour is
+    derived from)."""
 
     key: object
     name: str
@@ -80,10 +81,10 @@ def replay_timeline(frames: Sequence[Scene], index_by: str = "auto") -> ReplayTi
                         tracked=tracked, first=first, present={fi for fi, _ in seq})
         yaws = np.unwrap([float(o.box[6]) for _, o in seq])
         k.poses = [(fi, np.asarray(o.box[:3], float), float(yaw), float(o.scale)) for (fi, o), yaw in zip(seq, yaws, strict=True)]
-        current = None
+        current, drawn = None, None
         for fi, o in seq:
-            if o.mesh is not None:
-                current = fi
+            if o.mesh is not None and o.mesh is not drawn:  # a new mesh (one drawn on: a joint fit's car, kept)
+                current, drawn = fi, o.mesh
                 k.mesh_frames.append(fi)
             if current is not None:
                 k.shown[fi] = current
