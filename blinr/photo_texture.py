@@ -311,14 +311,27 @@ def render_view(mesh: TexturedMesh, view: PhotoView, config: BakeConfig | None =
     return rgb, (inner > cfg.edge_px) & rast.mask[0].numpy(), photo
 
 
+def in_photo(obj: SceneObject, camera: Camera) -> bool:
+    """Whether ``obj``'s box reaches into ``camera``'s image (its corners in front of the camera, as the bake's
+    crop takes them): a cheap test before a view's photo is read and its occluders are built."""
+    from blinr.frames import box7_corners, project_points
+
+    uv, z = project_points(camera.K, camera.T_world_to_cam, box7_corners(obj.box[None])[0])
+    if not (z > 0.1).any():
+        return False
+    u, v = uv[z > 0.1].T
+    return bool(u.max() >= 0 and u.min() < camera.width and v.max() >= 0 and v.min() < camera.height)
+
+
 def track_mesh_views(scenes: Sequence[Scene]) -> dict[tuple[int, int], list[tuple[Scene, SceneObject, Camera]]]:
-    """(track id, id of its mesh) -> every (scene, object, camera) of a track drawn with one textured mesh in two
-    or more frames (a joint fit's car: :func:`blinr.blender.runs.load_run`)."""
+    """(track id, id of its mesh) -> every (scene, object, camera) whose camera sees the object (:func:`in_photo`),
+    of a track drawn with one textured mesh and seen in two or more frames (a joint fit's car:
+    :func:`blinr.blender.runs.load_run`)."""
     groups: dict[tuple[int, int], list] = {}
     for s in scenes:
         for o in s.objects:
             if o.mesh is not None and o.mesh.uvs is not None and o.mesh.texture is not None and o.track_id is not None:
-                groups.setdefault((o.track_id, id(o.mesh)), []).extend((s, o, cam) for cam in s.cameras)
+                groups.setdefault((o.track_id, id(o.mesh)), []).extend((s, o, c) for c in s.cameras if in_photo(o, c))
     return {k: v for k, v in groups.items() if len({s.frame_index for s, _, _ in v}) >= 2}
 
 
@@ -335,9 +348,9 @@ def _occluder(obj: SceneObject, camera: Camera) -> tuple[np.ndarray, np.ndarray]
 
 
 def object_view(scene: Scene, obj: SceneObject, camera: Camera, photo: np.ndarray) -> PhotoView:
-    """``obj`` seen by ``camera`` in ``photo``, the scene's other objects as occluders (their meshes, or their boxes
-    where they have none)."""
-    occ = tuple(_occluder(x, camera) for x in scene.objects if x is not obj)
+    """``obj`` seen by ``camera`` in ``photo``, the scene's other objects in that photo as occluders (their meshes,
+    or their boxes where they have none)."""
+    occ = tuple(_occluder(x, camera) for x in scene.objects if x is not obj and in_photo(x, camera))
     return PhotoView(photo, camera.K, obj.canonical_to_camera(camera), occ)
 
 

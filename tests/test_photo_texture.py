@@ -158,6 +158,13 @@ def test_views_whose_heading_flipped_are_left_out_and_boxes_occlude():
     from blinr.photo_texture import object_view
 
     assert len(object_view(scene, scene.objects[0], cam, np.zeros((H, W, 3), np.uint8)).occluders) == 1
+    from blinr.photo_texture import in_photo
+
+    behind = SceneObject(2, np.array([14.0, 0.0, 0.75, 4.0, 1.8, 1.5, 0.0]))  # 4 m behind the camera
+    aside = SceneObject(3, np.array([5.0, 30.0, 0.75, 4.0, 1.8, 1.5, 0.0]))  # far outside its field of view
+    assert in_photo(boxed, cam) and not in_photo(behind, cam) and not in_photo(aside, cam)
+    scene.objects += [behind, aside]  # neither can hide anything in this photo: no occluders built for them
+    assert len(object_view(scene, scene.objects[0], cam, np.zeros((H, W, 3), np.uint8)).occluders) == 1
 
 
 def test_bad_views_and_settings_are_refused():
