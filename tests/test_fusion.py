@@ -134,6 +134,10 @@ def test_parked_moving_decision_with_hysteresis():
     assert set(_walk("moving", [3.0] * 8, sigma=1.0)) == {"moving"}
     # a parked car with noisy positions never leaves parked
     assert set(_walk("moving", [0.0] * 12, sigma=0.3)[3:]) == {"parked"}
+    # two precise observations can already tell a parked car (min_obs 2); with min_obs 3 it waits for a third
+    assert _walk("moving", [0.0] * 3)[:2] == ["moving", "parked"]
+    m = MotionMode(MotionConfig(min_obs=3))
+    assert [m.observe(k * 0.5, np.zeros(3), np.eye(3) * 0.05**2) for k in range(3)] == [None, None, "parked"]
 
 
 def test_window_velocity_weighs_by_covariance():

@@ -187,6 +187,27 @@ def test_lost_tracks_die_after_n_life(name):
     assert states[5] == [] and tr.tracks == []
 
 
+def test_a_parked_track_outlives_a_moving_one_by_n_life_parked():
+    """A parked car missed for 3 frames keeps its identity with ``n_life_parked`` 3 (its fused pose does not drift),
+    and gets a new one without; a moving track is still removed after ``n_life`` misses."""
+    def ids_after_gap(cfg, speed):
+        seen = [[(car(speed * 0.5 * t, 0.0), "A", None)] for t in range(5)]
+        back = [[(car(speed * 0.5 * t, 0.0), "A", None)] for t in range(8, 10)]
+        ids, results = run(InrTracker(cfg), seen + [[]] * 3 + back)
+        return ids["A"], results
+
+    ids, results = ids_after_gap(preset("lidar").with_(n_life_parked=3), 0.0)
+    assert results[4].tracks[0].motion["mode"] == "parked" and len(set(ids)) == 1
+    assert [t.state for t in results[7].tracks] == ["lost"] and results[7].reported == []  # alive, reported once
+    ids, _ = ids_after_gap(preset("lidar").with_(n_life_parked=None), 0.0)
+    assert len(set(ids)) == 2  # removed at its second miss, as a moving track
+    ids, results = ids_after_gap(preset("lidar").with_(n_life_parked=3), 10.0)
+    assert results[4].tracks[0].motion["mode"] == "moving" and len(set(ids)) == 2
+    assert [t.state for t in results[6].tracks] == ["removed"]
+    with pytest.raises(ValueError, match="n_life_parked"):
+        InrTracker(preset("lidar").with_(n_life_parked=-1))
+
+
 def test_lidar_preset_follows_ab3dmot_output_rules():
     """``lidar``: every detection is tracked, a lost track is reported once as its constant-velocity
     prediction and removed at its second miss (AB3DMOT's max_age 2); pairs below GIoU -0.4 never match."""

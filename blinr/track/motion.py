@@ -40,7 +40,7 @@ class MotionConfig:
     """Motion-mode decision and process noise (standard deviations per second, scaled by the frame gap)."""
 
     window: int = 6  # observations in the decision window
-    min_obs: int = 3  # observations before a track can be called parked
+    min_obs: int = 2  # observations before a track can be called parked (3 in sessions 8-11; docs/benchmarks.md, session 12)
     park_speed: float = 1.5  # m/s: a moving track confidently slower becomes parked
     move_speed: float = 2.5  # m/s: a parked track confidently faster becomes moving
     confidence: float = 1.0  # sigmas of the window's speed for "confidently"

@@ -10,13 +10,14 @@ Per frame (:meth:`InrTracker.step`):
    it; a pair is kept if it is not gated and its affinity >= ``accept``;
 4. matched: Kalman update (with orientation correction), state ``tracked``, lost counter 0,
    embedding EMA, score = the observation's; unmatched track: ``lost``, counter + 1, removed when
-   the counter exceeds ``n_life``; unmatched observation: a new track;
+   the counter exceeds ``n_life`` (``n_life_parked`` for a parked track, where set); unmatched observation: a new
+   track;
 5. if cameras are given, a track whose centre is outside every camera's horizontal field of view
    (widened by ``fov_tolerance_deg``) is removed.
 
 Reported per frame: matched and new tracks, and (``report_lost`` > 0, AB3DMOT's output rule) a lost
 track's Kalman prediction for its first ``report_lost`` lost frames; a lost *parked* track (fusion) for its first
-``report_lost_parked`` (2): its fused pose does not drift while a detection is missed.
+``report_lost_parked`` (2; 1 in ``lidar``): its fused pose does not drift while a detection is missed.
 
 Embedding EMA: the paper prints beta = 2/(T-1) (T = observations so far), undefined at T = 1 and
 above 1 at T = 2. ``ema="running"`` (preset ``paper``) uses the usual EMA weight 2/(T+1), i.e.
@@ -65,6 +66,7 @@ class TrackerConfig:
     fit_min_score: float = 0.4  # detections below are tracked with their own box, not fitted (--method inr)
     fit_max_per_frame: int = 100  # at most this many are fitted per frame (best scores); the rest keep their own box
     n_life: int = 7  # a lost track is removed when its lost counter exceeds this
+    n_life_parked: int | None = None  # ... a lost parked track (fusion) when it exceeds this (None: n_life)
     ema: str = "running"  # running (2 / (T + 1)) | fixed (ema_alpha)
     ema_alpha: float = 0.2  # weight of the new embedding (fixed EMA)
     fov_tolerance_deg: float = 15.0
@@ -90,8 +92,11 @@ class TrackerConfig:
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not lo <= v <= hi:
                 raise ValueError(f"TrackerConfig.{name} must be a number in [{lo:g}, {hi:g}], got {v!r}")
-        for name, lo in (("n_life", 0), ("report_lost", 0), ("report_lost_parked", 0), ("fit_max_per_frame", 1)):
+        for name, lo in (("n_life", 0), ("n_life_parked", 0), ("report_lost", 0), ("report_lost_parked", 0),
+                         ("fit_max_per_frame", 1)):
             v = getattr(self, name)
+            if name == "n_life_parked" and v is None:
+                continue
             if not isinstance(v, int) or isinstance(v, bool) or v < lo:
                 raise ValueError(f"TrackerConfig.{name} must be an integer >= {lo}, got {v!r}")
         if not isinstance(self.accept, (int, float)) or isinstance(self.accept, bool) or not np.isfinite(self.accept):
@@ -116,11 +121,14 @@ PRESETS: dict[str, TrackerConfig] = {
     # the paper's tracker for LiDAR boxes, with AB3DMOT's published nuScenes CenterPoint car rules where
     # they apply (REFERENCE 4, blinr.track.ab3dmot's "nuscenes" preset): every detection is tracked (its
     # min_score 0), pairs are gated at its 3D GIoU threshold -0.4 and otherwise acceptable, its max_age 2
-    # (lost once: reported as its prediction; twice: removed). Only detections >= 0.4 (fit_min_score, the
-    # reference code's threshold) are fitted.
+    # (lost once: reported as its prediction; twice: removed). A parked track, whose fused pose does not drift, lives
+    # 3 lost frames and is reported for the first, as every lost track (CenterPoint AMOTA 0.8241 -> 0.8283, IDS 12 ->
+    # 5; simulated LiDAR-like boxes on scene-0916 and 5 synthetic streets 0.670 -> 0.691 mean, IDS 29.3 -> 17.6;
+    # docs/benchmarks.md, session 12). Only detections >= 0.4 (fit_min_score, the reference code's threshold) are fitted.
     "lidar": replace(
         _PAPER, name="lidar", min_score=_AB3DMOT.min_score, accept=0.0, n_life=_AB3DMOT.max_age - 1,
-        report_lost=_AB3DMOT.max_age - 1, weights=AffinityWeights(giou_gate=_AB3DMOT.threshold),
+        n_life_parked=3, report_lost=_AB3DMOT.max_age - 1, report_lost_parked=1,
+        weights=AffinityWeights(giou_gate=_AB3DMOT.threshold),
         fusion=FusionConfig(detector=NOISE_MODELS["lidar"]),
     ),
 }
@@ -313,6 +321,11 @@ class InrTracker:
             }
             self._ema(t, o.embedding)
 
+    def _life(self, t: Track) -> int:
+        """Lost frames a track survives: ``n_life``, or ``n_life_parked`` for a parked one (its fused pose holds)."""
+        parked = t.fusion is not None and t.fusion.motion.mode == "parked"
+        return self.config.n_life if not parked or self.config.n_life_parked is None else self.config.n_life_parked
+
     def _age_unmatched(self, matched: set[int]) -> None:
         """Unmatched tracks are lost; one lost for more than ``n_life`` frames is removed."""
         for r, t in enumerate(self.tracks):
@@ -321,7 +334,7 @@ class InrTracker:
                 t.state = "lost"
                 t.detection_index = None
                 t.affinity = None
-                if t.lost_count > self.config.n_life:
+                if t.lost_count > self._life(t):
                     t.state, t.removed_reason = "removed", "lost_too_long"
 
     def _start_tracks(self, unmatched: Sequence[tuple[Observation, Any]]) -> None:
