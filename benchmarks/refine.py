@@ -19,10 +19,12 @@ Reported per set and tracker:
 Sets: ``centerpoint`` (scene-0916, LiDAR boxes, ``--preset lidar``), ``persistent:S`` / ``iid:S`` (scene-0916,
 simulated camera detections, seed S, per-car or independent errors: ``blinr detections simulate --errors``),
 ``synth-persistent:S`` / ``synth-iid:S`` (a built-in synthetic street of seed S with ego motion, parked and moving
-cars; detections simulated with seed S). ``NAME+vel``: the same set's detections given velocities, their car's true
-one plus noise (0.4 m/s per axis for CenterPoint, as the ``lidar`` noise model says; 1.5 for camera detections, whose
-velocities the default ``camera`` model does not use: ``--tracker-set`` style overrides in ``VELOCITY_CAMERA`` below
-turn them on for the ``new+vel`` row), since the files here carry none.
+cars; detections simulated with seed S); ``lidar:S`` / ``synth-lidar:S``: the same scenes with simulated LiDAR-like
+boxes (``--errors lidar``), tracked with ``--preset lidar``, the LiDAR preset's check beyond CenterPoint's one scene.
+``NAME+vel``: the same set's detections given velocities, their car's true one plus noise (0.4 m/s per axis for
+CenterPoint, as the ``lidar`` noise model says; 1.5 for camera detections, whose velocities the default ``camera``
+model does not use: ``--tracker-set`` style overrides in ``VELOCITY_CAMERA`` below turn them on for the ``new+vel``
+row), since the files here carry none.
 
     python benchmarks/refine.py [--sets centerpoint,persistent:0,...] [--work runs/refine] [--quick]
 
@@ -46,8 +48,10 @@ sys.path.insert(0, str(REPO))
 DATA = Path(os.environ.get("BLINR_SHARED_DATA", REPO.parent / "shared" / "data")) / "nuscenes" / "scene-0916"
 DEFAULT_SETS = ("centerpoint,centerpoint+vel,persistent:0,persistent:1,persistent:2,iid:0,persistent:0+vel,"
                 "synth-persistent:1,synth-persistent:2,synth-persistent:3,synth-persistent:4,synth-persistent:5,"
-                "synth-iid:1,synth-iid:2,synth-iid:3,synth-iid:4,synth-iid:5")
+                "synth-iid:1,synth-iid:2,synth-iid:3,synth-iid:4,synth-iid:5,"
+                "lidar:0,lidar:1,synth-lidar:1,synth-lidar:2,synth-lidar:3,synth-lidar:4,synth-lidar:5")
 QUICK_SETS = "synth-persistent:1,synth-iid:1"
+LIDAR_PRESET = {"lidar": "lidar"}  # simulated LiDAR-like boxes are tracked with the lidar preset, as CenterPoint's
 SYNTH_FRAMES = 12
 
 
@@ -87,7 +91,7 @@ def _nuscenes_set(name: str, work: Path) -> tuple[Any, Path, str | None]:
     else:
         mode, seed = name.split(":")
         dets = simulate_detections(seq, seed=int(seed), config=simulator_config(mode))
-        preset, config = None, {"detections": "simulated", "errors": mode, "seed": int(seed)}
+        preset, config = LIDAR_PRESET.get(mode), {"detections": "simulated", "errors": mode, "seed": int(seed)}
     return seq, fit_run(seq, dets, work / f"inr_{name.replace(':', '')}", preset, config), preset
 
 
@@ -100,7 +104,8 @@ def _synth_set(name: str, work: Path) -> tuple[Any, Path, str | None]:
     seq = make_sequence(make_scenario(int(seed), frames=SYNTH_FRAMES), work / f"synth{seed}" / "images")
     dets = simulate_detections(seq, seed=int(seed), config=simulator_config(mode))
     config = {"detections": "simulated", "errors": mode, "seed": int(seed), "frames": SYNTH_FRAMES}
-    return seq, fit_run(seq, dets, work / f"inr_synth{mode}{seed}", None, config), None
+    preset = LIDAR_PRESET.get(mode)
+    return seq, fit_run(seq, dets, work / f"inr_synth{mode}{seed}", preset, config), preset
 
 
 def replay(seq, run: Path, method: str, preset: str | None, overrides: dict[str, Any], joint: Any = None,

@@ -91,9 +91,13 @@ def test_persistent_errors_are_drawn_once_per_car_and_iid_streams_are_unchanged(
     assert cfg == persistent_errors() and cfg.sigma_size_bias == 0.08 and cfg.sigma_depth_bias == 0.08
     with pytest.raises(ValueError, match="unknown detection error mode"):
         simulator_config("gaussian")
+    lidar = simulator_config("lidar", fp_rate=0.0)
+    assert lidar.sigma_depth_bias == 0.0 and lidar.sigma_depth_rel == 0.005 and lidar.fp_rate == 0.0
     # iid detections are what they were before the mode existed (the per-car size biases have their own stream)
     assert _key(simulate_detections(scene, 4, SimulatorConfig(sigma_size_bias=0.0))) == _key(simulate_detections(scene, 4))
     ratios = {}
+    lidar = _relative_range_errors(scene, simulator_config("lidar"))
+    assert float(np.median([np.abs(v[:, 0]).mean() for v in lidar.values()])) < 0.02  # ~0.1 m + 0.5 % of the range
     for mode in ("persistent", "iid"):
         cars = _relative_range_errors(scene, simulator_config(mode))
         assert len(cars) >= 40

@@ -30,9 +30,10 @@ def register(subparsers) -> None:
     common(s)
     s.add_argument("--seed", type=int, default=0, help="seed of the simulated errors")
     s.add_argument("--cameras", default="all", help="CAM_FRONT,... or all (detections are made in these cameras)")
-    s.add_argument("--errors", choices=("iid", "persistent"), default="iid",
+    s.add_argument("--errors", choices=("iid", "persistent", "lidar"), default="iid",
                    help="iid: mostly independent noise per frame (default); persistent: each car's depth and size errors "
-                        "drawn once per car plus a small jitter per frame, as real monocular detectors err")
+                        "drawn once per car plus a small jitter per frame, as real monocular detectors err; lidar: the "
+                        "small errors of LiDAR boxes (track them with --preset lidar)")
     s.add_argument("--velocity-sigma", type=float, default=None, metavar="M_PER_S",
                    help="give each detection its car's true velocity plus this noise (m/s per axis), as detectors that "
                         "estimate velocity do (default: no velocities)")

@@ -30,7 +30,9 @@ For each frame and each ground-truth box of the selected classes:
 mostly independent noise per frame, a 3 % per-car depth bias) and ``persistent`` (:func:`persistent_errors`:
 what real monocular detectors do, misjudging the same car the same way frame after frame: a per-car depth bias of
 8 % and a per-car size bias of 8 %, plus a small jitter per frame, 2 % in depth and 2 % in size). The per-car size
-biases come from a second random stream, so ``iid`` detections are the same as before the mode existed.
+biases come from a second random stream, so ``iid`` detections are the same as before the mode existed. ``lidar``
+(:func:`lidar_errors`): the small errors of LiDAR boxes, for the ``lidar`` tracker preset on scenes without LiDAR
+detections.
 
 Same sequence, config and seed -> the same detections.
 """
@@ -82,7 +84,7 @@ class SimulatorConfig:
         return d
 
 
-ERROR_MODES = ("iid", "persistent")
+ERROR_MODES = ("iid", "persistent", "lidar")
 
 
 def persistent_errors(config: SimulatorConfig | None = None) -> SimulatorConfig:
@@ -92,11 +94,19 @@ def persistent_errors(config: SimulatorConfig | None = None) -> SimulatorConfig:
                    sigma_size=0.02)
 
 
+def lidar_errors(config: SimulatorConfig | None = None) -> SimulatorConfig:
+    """``config`` (default: the defaults) with the errors of LiDAR boxes (a CenterPoint-like detector): 0.1 m + 0.5 % of
+    the range along the ray and 1.5 px across it, no per-car bias, heading 3 deg with 2 % flips, size 3 %. Misses,
+    false positives and scores are the defaults' (what checks a LiDAR tracker on scenes without LiDAR detections)."""
+    return replace(config or SimulatorConfig(), sigma_depth_0=0.1, sigma_depth_rel=0.005, sigma_depth_bias=0.0,
+                   sigma_px=1.5, sigma_yaw_deg=3.0, p_flip=0.02, sigma_size=0.03)
+
+
 def simulator_config(errors: str = "iid", **overrides) -> SimulatorConfig:
     """The simulator's config for an error mode (:data:`ERROR_MODES`), then ``overrides`` (field -> value)."""
     if errors not in ERROR_MODES:
         raise ValueError(f"unknown detection error mode {errors!r}; choose from {', '.join(ERROR_MODES)}")
-    base = persistent_errors() if errors == "persistent" else SimulatorConfig()
+    base = {"persistent": persistent_errors, "lidar": lidar_errors}.get(errors, SimulatorConfig)()
     return replace(base, **overrides)
 
 
