@@ -371,8 +371,11 @@ def main(argv=None) -> int:
                          "given again: beside2_SET_..., ...)")
     ap.add_argument("--sequence", nargs="*", default=[], help="blinr sequence folders (GT and detections) instead of scene-0916")
     ap.add_argument("--grid", default=None, help="write a photo | render | overlay grid of 24 random fits of the first set")
+    ap.add_argument("--prior", default="shipped",
+                    help="prior spec(s), comma-separated (blinr.prior.load_prior_spec): the first one's keys as above, "
+                         "every other's prefixed with its spec and '_' (e.g. --prior shipped,materials: materials_...)")
     args = ap.parse_args(argv)
-    from blinr.prior import load_prior
+    from blinr.prior import check_prior_spec, load_prior_spec
 
     base = parse_settings(args.set, "--set")
     variants = [("", FitConfig(**base))]
@@ -381,23 +384,35 @@ def main(argv=None) -> int:
         prefix = "beside_" if k == 0 else f"beside{k + 1}_"
         result[f"{prefix}set"] = parse_settings(beside, "--beside")
         variants.append((prefix, FitConfig(**{**base, **result[f"{prefix}set"]})))
-    prior = load_prior()
+    specs = [check_prior_spec(p.strip()) for p in args.prior.split(",") if p.strip()]
+    result["priors"] = specs
     sets = load_sets(args)
+    for spec_k, spec in enumerate(specs):
+        prior = load_prior_spec(spec)
+        tag = "" if spec_k == 0 else f"{spec}_"
+        _score_variants(result, variants, sets, args, prior, tag)
+    print(json.dumps(result, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
+    return 0
+
+
+def _score_variants(result: dict, variants, sets, args, prior, tag: str) -> None:
+    """Fit and score every set with every variant's config and ``prior``; keys prefixed with ``tag``."""
     for prefix, cfg in variants:
+        prefix = tag + prefix
         pooled: tuple[list, list] = ([], [])
         for name, (seq, dets, sun) in sets.items():
             frames = frames_of(args, seq)
             result[f"{name}_frames"] = frames if len(frames) < len(seq.frames) else "all"
-            grid = args.grid if (not prefix and name == next(iter(sets))) else None
+            grid = None
+            if args.grid and prefix == tag and name == next(iter(sets)):
+                grid = args.grid if not tag else str(Path(args.grid).with_name(tag + Path(args.grid).name))
             s, scores = score_set(prefix + name, seq, dets, frames, cfg, prior, grid, sun)
             pooled[0].extend(scores[0])
             pooled[1].extend(scores[1])
             result.update({f"{prefix}{name}_{k}": v for k, v in s.items()})
-            if name == "centerpoint" and not prefix:
-                result.update({k: v for k, v in s.items() if k not in ("latent_calibration", "lights")})
+            if name == "centerpoint" and prefix == tag:
+                result.update({tag + k: v for k, v in s.items() if k not in ("latent_calibration", "lights")})
         result[f"{prefix}track_logistic_pooled"] = logistic_fit(*pooled)
-    print(json.dumps(result, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
-    return 0
 
 
 if __name__ == "__main__":

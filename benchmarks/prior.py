@@ -41,23 +41,28 @@ def main(argv=None) -> int:
     ap.add_argument("--heldout", type=int, default=None, help="held-out cars (default 20, quick 4)")
     ap.add_argument("--samples", type=int, default=None, help="random samples for closedness (default 1000, quick 50)")
     ap.add_argument("--repeats", type=int, default=None)
-    ap.add_argument("--prior", default=None, help="get3d:PATH[?options]: GET3D speed only (docs/get3d.md)")
+    ap.add_argument("--prior", default=None,
+                    help="shipped / materials: that spec's weights (as --weights); get3d:PATH[?options]: GET3D speed only "
+                         "(docs/get3d.md)")
+    ap.add_argument("--heldout-recipe", choices=("plain", "materials"), default=None,
+                    help="held-out cars: plain make_car, or with materials (default: materials for the materials prior)")
     ap.add_argument("--random-init", action="store_true", help="with --prior get3d:PATH: write a random full-size checkpoint")
     ap.add_argument("--threads", type=int, default=None, help="with --prior: torch threads (default: torch's)")
     args = ap.parse_args(argv)
-    if args.prior is not None:
+    if args.prior is not None and args.prior not in ("shipped", "materials"):
         return get3d_speed(args)
     import torch
     import trimesh
 
     from blinr.prior.evaluate import fit_latents, heldout_cars, mesh_metrics
-    from blinr.prior.generator import WEIGHTS_PATH, load_prior
+    from blinr.prior.generator import MATERIALS_WEIGHTS_PATH, WEIGHTS_PATH, load_prior
 
     n_held = args.heldout or (4 if args.quick else 20)
     n_samp = args.samples or (50 if args.quick else 1000)
     reps = args.repeats or (5 if args.quick else 15)
-    wpath = Path(args.weights) if args.weights else WEIGHTS_PATH
+    wpath = Path(args.weights) if args.weights else (MATERIALS_WEIGHTS_PATH if args.prior == "materials" else WEIGHTS_PATH)
     G = load_prior("cpu", wpath)
+    recipe = args.heldout_recipe or ("materials" if G.config.get("n_slots") else "plain")
 
     # speed: 8 textured meshes + backward to the latents, with 1 and 2 intra-op threads (on a shared
     # 2-core machine one thread is often faster); the faster setting is reported and used below
@@ -96,7 +101,7 @@ def main(argv=None) -> int:
 
     # held-out reconstruction
     t0 = time.time()
-    cars = heldout_cars(n_held, resolution=0.03)
+    cars = heldout_cars(n_held, resolution=0.03, materials=recipe == "materials")
     w_s, w_t = fit_latents(G, cars, steps=150, chamfer_steps=30)
     r = mesh_metrics(G, w_s, w_t, cars)
     fit_s = time.time() - t0
@@ -115,6 +120,8 @@ def main(argv=None) -> int:
         "chamfer_heldout_pct_max": round(float(np.max(r["chamfer_pct"])), 3),
         "colour_err_heldout": round(float(np.mean(r["colour_err"])), 4),
         "n_heldout": n_held,
+        "heldout_recipe": recipe,
+        "specular_err_heldout": round(float(np.mean(r["specular_err"])), 4) if len(r["specular_err"]) else None,
         "weights_mb": round(wpath.stat().st_size / 2**20, 2),
         "train_minutes": G.meta.get("train_minutes"),
         "fit_s": round(fit_s, 1),

@@ -14,10 +14,14 @@ def register(subparsers) -> None:
     t = sub.add_parser("train", help="train G on procedural cars (resumable: rerun the same command)")
     t.add_argument("--out", default="runs/prior_train", help="run folder: data cache, checkpoint.pt, train_log.jsonl, prior.pt")
     t.add_argument("--weights-out", default=None, help="where to write the final weights (default OUT/prior.pt)")
-    t.add_argument("--n-train", type=int, default=4000, help="number of procedural training cars")
-    t.add_argument("--steps", type=int, default=4000, help="optimisation steps")
-    t.add_argument("--batch", type=int, default=48, help="cars per step")
-    t.add_argument("--lr", type=float, default=2e-3, help="Adam learning rate")
+    t.add_argument("--recipe", choices=("shipped", "materials"), default="shipped",
+                   help="shipped: the shipped prior (prior.pt); materials: the materials prior (prior_materials.pt), "
+                        "fine-tuned from --base (docs in blinr/prior/MODEL_CARD.md)")
+    t.add_argument("--base", default=None, help="with --recipe materials: the weights it starts from (default: shipped)")
+    t.add_argument("--n-train", type=int, default=None, help="number of procedural training cars (default 4000)")
+    t.add_argument("--steps", type=int, default=None, help="optimisation steps (default: shipped 4000, materials 12000)")
+    t.add_argument("--batch", type=int, default=None, help="cars per step (default 48)")
+    t.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 2e-3)")
     t.add_argument("--seed", type=int, default=0, help="seed of the training cars and the initialisation")
     t.add_argument("--max-minutes", type=float, default=None, help="stop (and save) after this many minutes of training")
     t.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1 is fastest on a shared 2-core CPU)")
@@ -57,8 +61,15 @@ def _train(args) -> int:
 
     out = Path(args.out)
     weights_out = Path(args.weights_out) if args.weights_out else out / "prior.pt"
-    cfg = TrainConfig(n_train=args.n_train, steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed, threads=args.threads,
-                      ckpt_every=args.ckpt_every)
+    given = {k: getattr(args, k) for k in ("n_train", "steps", "batch", "lr") if getattr(args, k) is not None}
+    if args.recipe == "materials":
+        from blinr.prior.generator import WEIGHTS_PATH
+        from blinr.prior.train_materials import MaterialTrainConfig, _sha256, train_materials
+
+        cfg = MaterialTrainConfig(**given, seed=args.seed, threads=args.threads, ckpt_every=args.ckpt_every,
+                                  base_sha256=_sha256(Path(args.base) if args.base else WEIGHTS_PATH))
+    else:
+        cfg = TrainConfig(**given, seed=args.seed, threads=args.threads, ckpt_every=args.ckpt_every)
     ckpt = out / "checkpoint.pt"
     if weights_out.exists() and not args.overwrite and ckpt.is_file() and not args.no_resume:
         ck = load_checkpoint(ckpt)
@@ -67,9 +78,14 @@ def _train(args) -> int:
             print(json.dumps({"weights": str(weights_out), "steps_done": int(ck["step"]), "already_trained": True}))
             return 0
     check_new_output(weights_out, args.overwrite)
-    G = train(
-        out, cfg, resume=not args.no_resume, progress=not args.no_progress, weights_out=weights_out, max_minutes=args.max_minutes
-    )
+    if args.recipe == "materials":
+        G = train_materials(out, cfg, resume=not args.no_resume, progress=not args.no_progress, weights_out=weights_out,
+                            base=args.base, max_minutes=args.max_minutes)
+    else:
+        G = train(
+            out, cfg, resume=not args.no_resume, progress=not args.no_progress, weights_out=weights_out,
+            max_minutes=args.max_minutes
+        )
     print(json.dumps({"weights": str(weights_out), **{k: G.meta[k] for k in ("steps_done", "train_minutes")}}))
     return 0
 

@@ -61,8 +61,9 @@ def _add_run_options(q, methods=("inr", "ab3dmot")) -> None:
         "--prior",
         type=_prior_spec,
         default="shipped",
-        metavar="{shipped,standin,get3d:PATH}",
-        help="inr: the generative prior (standin: a template car, no weights; get3d:PATH[?options]: a GET3D "
+        metavar="{shipped,materials,standin,get3d:PATH}",
+        help="inr: the generative prior (materials: the shipped geometry with material slots, colour and specular "
+        "weight per slot, blinr/prior/MODEL_CARD.md; standin: a template car, no weights; get3d:PATH[?options]: a GET3D "
         "checkpoint, docs/get3d.md)",
     )
     q.add_argument(

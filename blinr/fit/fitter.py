@@ -575,7 +575,8 @@ class FitProblem:
     def render(self, mesh, background: torch.Tensor | None, keep_raster: bool = False):
         """:func:`render_views` of the current pose with the config's image formation (and the frame's light)."""
         R, t, s = self.objs.pose()
-        spec = None if self.light is None else part_specular(self.G, mesh, self.objs.params["shape"], self.cache)
+        spec = None if self.light is None else part_specular(self.G, mesh, self.objs.params["shape"], self.cache,
+                                                             self.objs.params["texture"])
         return render_views(mesh, R, t, s, self.vs, background=background, shading=self.cfg.shading,
                             cull_backfaces=self.cfg.cull_backfaces, keep_raster=keep_raster, light=self.light, specular=spec)
 

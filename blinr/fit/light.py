@@ -1,5 +1,6 @@
 """Image formation of a fit (``FitConfig.light = "sun_sky"``): one sun and sky per frame, shared by every car
-of it, an exposure gain per camera, and a specular weight per vertex from the prior's parts.
+of it, an exposure gain per camera, and a specular weight per vertex from the prior's material head (the ``materials``
+prior) or from its parts (fixed weights per part, PART_SPECULAR).
 
 A rendered pixel of camera c is, in sRGB,
 
@@ -145,12 +146,19 @@ class SunSky:
 
 
 @torch.no_grad()
-def part_specular(G, mesh, w_s: torch.Tensor, cache: dict) -> torch.Tensor | None:
-    """(V, 1) specular weight of every vertex of ``mesh``: the prior's soft part weights times PART_SPECULAR
-    (None for a prior without ``part_logits`` over those parts: the constant DEFAULT_SPECULAR). Cached per vertex
-    tensor (the geometry stays while w_S is frozen)."""
+def part_specular(G, mesh, w_s: torch.Tensor, cache: dict, w_t: torch.Tensor | None = None) -> torch.Tensor | None:
+    """(V, 1) specular weight of every vertex of ``mesh``. A prior with a material head (``specular_field``, the
+    ``materials`` prior) gives it from its slot field at w_S and its per-slot weights at the current ``w_t``;
+    otherwise the prior's soft part weights times PART_SPECULAR (None for a prior without ``part_logits`` over those
+    parts: the constant DEFAULT_SPECULAR). The point-dependent part is cached per vertex tensor (the geometry stays
+    while w_S is frozen); no gradient flows to the latents through it."""
     from blinr.prior.generator import has_part_field
 
+    if hasattr(G, "specular_field") and w_t is not None:
+        if cache.get("specular_field_of") is not mesh.verts:
+            cache["specular_field"] = G.specular_field(mesh.verts.detach(), mesh.vert_object, w_s.detach())
+            cache["specular_field_of"] = mesh.verts
+        return cache["specular_field"](w_t.detach())
     if not has_part_field(G):
         return None
     if cache.get("specular_of") is not mesh.verts:

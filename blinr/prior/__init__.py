@@ -1,13 +1,14 @@
 """The generative car prior: procedural cars, generator G, training, export (docs/architecture.md).
 
-A prior is named by a spec (``blinr track --prior SPEC``): ``shipped`` (blinr's own generator and weights),
-``standin`` (a template car, no weights; tests) or ``get3d:PATH[?options]`` (a GET3D checkpoint, the paper's
-prior; docs/get3d.md).
+A prior is named by a spec (``blinr track --prior SPEC``): ``shipped`` (blinr's own generator and weights, the
+default), ``materials`` (the shipped geometry with a texture field over material slots, colour and specular weight
+per slot: ``blinr/prior/weights/prior_materials.pt``, MODEL_CARD.md), ``standin`` (a template car, no weights;
+tests) or ``get3d:PATH[?options]`` (a GET3D checkpoint, the paper's prior; docs/get3d.md).
 """
 
 from __future__ import annotations
 
-PRIOR_SPECS = ("shipped", "standin", "get3d:PATH")
+PRIOR_SPECS = ("shipped", "materials", "standin", "get3d:PATH")
 
 
 def load_prior(device="cpu", path=None):
@@ -19,7 +20,7 @@ def load_prior(device="cpu", path=None):
 
 def check_prior_spec(spec: str) -> str:
     """``spec`` if it names a prior (no file is read); ``ValueError`` saying which specs exist otherwise."""
-    if spec in ("shipped", "standin"):
+    if spec in ("shipped", "materials", "standin"):
         return spec
     if isinstance(spec, str) and spec.startswith("get3d:"):
         from blinr.prior.get3d.checkpoint import parse_spec
@@ -34,6 +35,10 @@ def load_prior_spec(spec: str, device="cpu"):
     check_prior_spec(spec)
     if spec == "shipped":
         return load_prior(device=device)
+    if spec == "materials":
+        from blinr.prior.generator import MATERIALS_WEIGHTS_PATH
+
+        return load_prior(device=device, path=MATERIALS_WEIGHTS_PATH)
     if spec == "standin":
         from blinr.prior.standin import TemplatePrior
 

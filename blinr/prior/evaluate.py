@@ -17,8 +17,24 @@ from blinr.prior.procedural import ProceduralCar, make_car
 from blinr.prior.train import HELDOUT_SEED, chamfer_loss
 
 
-def heldout_cars(n: int, start: int = HELDOUT_SEED, resolution: float = 0.03) -> list[ProceduralCar]:
+def heldout_cars(n: int, start: int = HELDOUT_SEED, resolution: float = 0.03, materials: bool = False) -> list[ProceduralCar]:
+    """Held-out procedural cars (seeds from ``start``); with ``materials`` the materials recipe's
+    (:func:`blinr.prior.materials.make_material_car`: the same shapes and palettes, with slots and materials)."""
+    if materials:
+        from blinr.prior.materials import make_material_car
+
+        return [make_material_car(start + i, resolution=resolution) for i in range(n)]
     return [make_car(start + i, resolution=resolution) for i in range(n)]
+
+
+def predicted_specular(G, verts: torch.Tensor, obj: torch.Tensor, w_s: torch.Tensor, w_t: torch.Tensor) -> torch.Tensor:
+    """(N,) specular weights a prior gives the fitter's light (:func:`blinr.fit.light.part_specular`) at points."""
+    from types import SimpleNamespace
+
+    from blinr.fit.light import DEFAULT_SPECULAR, part_specular
+
+    spec = part_specular(G, SimpleNamespace(verts=verts, vert_object=obj), w_s, {}, w_t)
+    return torch.full((len(verts),), DEFAULT_SPECULAR) if spec is None else spec[:, 0]
 
 
 def _targets(G, cars, n_pts=2048, seed=0):
@@ -69,7 +85,7 @@ def mesh_metrics(G, w_s, w_t, cars: list[ProceduralCar], n_samples: int = 10000,
 
     with torch.no_grad():
         m = G.generate(w_s, w_t)
-    chamfer, colour, closed, faces = [], [], [], []
+    chamfer, colour, closed, faces, specular = [], [], [], [], []
     for i, car in enumerate(cars):
         v, f, c = (x.cpu().numpy() for x in m.object_mesh(i))
         gt = car.normalised_mesh()
@@ -90,6 +106,13 @@ def mesh_metrics(G, w_s, w_t, cars: list[ProceduralCar], n_samples: int = 10000,
         chamfer.append(100.0 * 0.5 * (d_ab + d_ba) / length)
         _, nn = cKDTree(gt.vertices).query(v)
         colour.append(float(np.abs(c - gt.vertex_colors[nn]).mean()))
+        if getattr(car, "vertex_slots", None) is not None:  # a materials car: its specular weights are known
+            with torch.no_grad():
+                vt = torch.as_tensor(v, device=G.device)
+                sp = predicted_specular(G, vt, torch.zeros(len(v), dtype=torch.long, device=G.device), w_s[i : i + 1],
+                                        w_t[i : i + 1]).cpu().numpy()
+            specular.append(float(np.abs(sp - car.slot_specular[car.vertex_slots][nn]).mean()))
     return dict(
-        chamfer_pct=np.asarray(chamfer), colour_err=np.asarray(colour), closed=np.asarray(closed), faces=np.asarray(faces)
+        chamfer_pct=np.asarray(chamfer), colour_err=np.asarray(colour), closed=np.asarray(closed), faces=np.asarray(faces),
+        specular_err=np.asarray(specular),
     )

@@ -27,6 +27,7 @@ from blinr.prior.dmtet import MarchingTets, PackedMesh
 from blinr.prior.tetgrid import kuhn_tet_grid
 
 WEIGHTS_PATH = Path(__file__).parent / "weights" / "prior.pt"
+MATERIALS_WEIGHTS_PATH = Path(__file__).parent / "weights" / "prior_materials.pt"  # prior spec "materials"
 
 DEFAULT_CONFIG = dict(
     z_dim=32,
@@ -219,7 +220,7 @@ class Generator(TetGridPrior):
                 y = nn.functional.interpolate(x, size=n1, mode="trilinear", align_corners=True)
                 return y.permute(0, 2, 3, 4, 1).reshape(len(t), -1)
 
-            H = Generator({**self.config, "cells": cells, "deform_scale": self.deform_scale}).to(self.device, dtype)
+            H = type(self)({**self.config, "cells": cells, "deform_scale": self.deform_scale}).to(self.device, dtype)
             state = {k: v for k, v in self.state_dict().items() if k not in ("grid_verts", "boundary")}
             with torch.no_grad():
                 state["sdf_mean"] = resample(self.sdf_mean[None])[0]
@@ -349,6 +350,16 @@ def has_part_field(G) -> bool:
     return hasattr(G, "part_logits") and isinstance(config, dict) and config.get("n_parts") == len(PARTS)
 
 
+def generator_class(config: dict) -> type:
+    """The class of a prior file's config: :class:`Generator`, or with material slots (``n_slots``, the
+    ``materials`` recipe) :class:`blinr.prior.material_generator.MaterialGenerator`."""
+    if isinstance(config, dict) and config.get("n_slots"):
+        from blinr.prior.material_generator import MaterialGenerator
+
+        return MaterialGenerator
+    return Generator
+
+
 def load_prior(device="cpu", path=None) -> Generator:
     path = Path(path) if path is not None else WEIGHTS_PATH
     if not path.exists():
@@ -359,7 +370,7 @@ def load_prior(device="cpu", path=None) -> Generator:
         raise ValueError(f"{path}: not a blinr prior file ({exc})") from None
     if not isinstance(ck, dict) or not {"config", "state"} <= set(ck):
         raise ValueError(f"{path}: not a blinr prior file (fields 'config' and 'state' expected)")
-    G = Generator(ck["config"])
+    G = generator_class(ck["config"])(ck["config"])
     missing, unexpected = G.load_state_dict({k: v.float() for k, v in ck["state"].items()}, strict=False)
     missing = [k for k in missing if k not in ("grid_verts", "boundary")]
     if missing or unexpected:

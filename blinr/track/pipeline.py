@@ -240,7 +240,7 @@ def load_fitter(options: dict[str, Any] | None = None, patch_dir: str | Path | N
     elif prior is not None:
         state["prior"] = prior
     else:
-        raise ValueError("prior must be 'shipped', 'standin', 'get3d:PATH' or a prior object")
+        raise ValueError("prior must be 'shipped', 'materials', 'standin', 'get3d:PATH' or a prior object")
 
     def fn(frame: Frame, dets: list[Detection], cameras: list[Camera]) -> list[Any]:
         sub = dataclasses.replace(frame, cameras=list(cameras))
