@@ -182,6 +182,13 @@ def test_a_lidar_box_is_not_moved_beyond_its_own_uncertainty_by_a_fit():
     fused, noise2 = observation_noise(Observation(box=fit, score=0.9, camera=cam.name, detection_box=box), [cam], cfg)
     assert 0.0 < np.linalg.norm(fused[:3] - box[:3]) < 0.1
     assert np.linalg.det(noise2.cov) < np.linalg.det(detection_noise(box, NOISE_MODELS["lidar"], cam).cov)
+    # a LiDAR box keeps its own size (fit_size False in the lidar preset); a camera detection takes the fit's
+    fit[3:6] = box[3:6] * 0.95
+    fused, _ = observation_noise(Observation(box=fit, score=0.9, camera=cam.name, detection_box=box), [cam], cfg)
+    assert np.array_equal(fused[3:6], box[3:6])
+    fused, _ = observation_noise(Observation(box=fit, score=0.9, camera=cam.name, detection_box=box), [cam],
+                                 preset("paper").fusion)
+    assert np.allclose(fused[3:6] / box[3:6], 0.95, atol=0.01)
 
 
 def test_fusion_config_from_tracker_set_dicts_and_refusals():

@@ -39,7 +39,8 @@ class FusionConfig:
     """``detector``: the detections' :class:`NoiseModel`; ``fit_across_px``: the per-frame fit's error across the
     viewing ray, pixels (None: fits are not counted, only their detections); ``motion``: mode decision and process
     noise; ``init_speed``: standard deviation (m/s) of a new track's unknown velocity; ``max_views``: the most
-    observations a parked car's joint estimate (:func:`parked_estimate`) holds; ``gate_nis``: a track and an
+    observations a parked car's joint estimate (:func:`parked_estimate`) holds; ``fit_size``: a fit's size counts (its
+    apparent size at the fused range), else the detection's; ``gate_nis``: a track and an
     observation whose bird's-eye centres differ by a squared Mahalanobis distance above it (2 dof; 30 is ~5.5 sigma)
     are not matched (None: no such gate)."""
 
@@ -48,6 +49,7 @@ class FusionConfig:
     motion: MotionConfig = field(default_factory=MotionConfig)
     init_speed: float = 10.0
     max_views: int = 30  # observations of a parked car in its joint estimate (the latest)
+    fit_size: bool = True  # a fit's size (its apparent size at the fused range) is the observation's; False: the detection's
     gate_nis: float | None = 30.0  # pairs whose centres differ beyond their uncertainties (2-dof NIS) are not matched
 
     def with_(self, **kw: Any) -> FusionConfig:
@@ -98,6 +100,8 @@ def observation_noise(o: Observation, cameras: Sequence[Camera] | None, cfg: Fus
         box = o.box if cfg.fit_across_px is not None else det_box
     else:
         box, noise = fuse_fit(det_box, noise, o.box, cam, cfg.fit_across_px)
+        if not cfg.fit_size:
+            box = np.concatenate([box[:3], det_box[3:6], box[6:7]])
     return box, noise.with_velocity(o.velocity, cfg.detector.velocity)
 
 

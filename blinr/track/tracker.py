@@ -129,7 +129,10 @@ PRESETS: dict[str, TrackerConfig] = {
         _PAPER, name="lidar", min_score=_AB3DMOT.min_score, accept=0.0, n_life=_AB3DMOT.max_age - 1,
         n_life_parked=3, report_lost=_AB3DMOT.max_age - 1, report_lost_parked=1,
         weights=AffinityWeights(giou_gate=_AB3DMOT.threshold),
-        fusion=FusionConfig(detector=NOISE_MODELS["lidar"]),
+        # a LiDAR box's size is the measurement: the fits' sizes (~3 % small on every set, docs/benchmarks.md session 10)
+        # made the reported sizes worse than the detections' on LiDAR-like boxes (1.03 x mean; 0.55 x with the
+        # detections' sizes; CenterPoint 0.981 -> 0.959 x; session 12)
+        fusion=FusionConfig(detector=NOISE_MODELS["lidar"], fit_size=False),
     ),
 }
 # the preset a user gets: measured against ``reference`` on scene-0916 (docs/benchmarks.md, session 4)
