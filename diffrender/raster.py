@@ -420,8 +420,9 @@ def _barycentrics(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torc
                   pix: torch.Tensor, pix_face: torch.Tensor, nb: int, size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
     """Differentiable perspective-correct barycentrics (M, 3) and camera z (M,) of the covered pixels ``pix``.
 
-    The planes get autograd only for the visible faces (a mark / cumsum compaction: no sort); an empty render
-    keeps the graph connected (backward works on it).
+    The planes are set up for the visible faces only (a mark / cumsum compaction: no sort); one autograd node
+    (:class:`_BaryFn`, an analytic backward) joins them to ``verts_cam`` (autograd through the ops when ``Kinv``
+    needs a gradient); an empty render keeps the graph connected (backward works on it).
     """
     h, w = size
     dtype = verts_cam.dtype
@@ -432,16 +433,76 @@ def _barycentrics(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torc
     seen[pix_face] = True
     vis = torch.nonzero(seen).flatten()
     slot = (torch.cumsum(seen, 0) - 1)[pix_face]
-    C, nv0 = _plane_rows(gather(verts_cam, gather(faces, vis)))
-    G = apply_matrix(C, Kinv.transpose(1, 2), gather(face_image, vis), batched=True)  # C @ Kinv per face
-    # t = G (u, v, 1) = C d for the ray d = Kinv (u, v, 1) of each pixel centre: (b1, b2, 1) n.d
     rem = pix.int() if nb * h * w < 2**31 else pix  # (int32 division is several times faster)
     rem = rem % (h * w) if nb > 1 else rem
-    p = torch.stack([rem % w, rem // w, torch.ones_like(rem)], -1).to(dtype)
-    t = torch.bmm(gather(G, slot), p[:, :, None])[:, :, 0]
+    u, v = (rem % w).to(dtype), (rem // w).to(dtype)
+    fv, fimg = gather(faces, vis), gather(face_image, vis)
+    if Kinv.requires_grad:
+        return _bary_forward(verts_cam, fv, fimg, Kinv, slot, u, v)[:2]
+    return _BaryFn.apply(verts_cam, fv, fimg, Kinv, slot, u, v)
+
+
+def _bary_forward(verts_cam, fv, fimg, Kinv, slot, u, v):
+    """Barycentrics (M, 3), depth (M,) of the pixels (u, v) of faces ``slot`` (rows of the visible faces ``fv``,
+    images ``fimg``), and what the backward reads: the faces' vertices, plane rows C, n . v0, and t (M, 3)."""
+    tri = gather(verts_cam, fv)
+    C, nv0 = _plane_rows(tri)
+    G = apply_matrix(C, Kinv.transpose(1, 2), fimg, batched=True)  # C @ Kinv per face
+    # t = G (u, v, 1) = C d for the ray d = Kinv (u, v, 1) of each pixel centre: (b1, b2, 1) n.d
+    Gs = gather(G, slot)
+    t = Gs[:, :, 0] * u[:, None]  # (mul, add in this order: the rounding of the bmm it replaces)
+    t += Gs[:, :, 1] * v[:, None]
+    t += Gs[:, :, 2]
     tn = t[:, 2:]
     b12 = t[:, :2] / tn
-    return torch.cat([1 - b12.sum(1, keepdim=True), b12], 1), gather(nv0, slot) / tn[:, 0]
+    return torch.cat([1 - b12.sum(1, keepdim=True), b12], 1), gather(nv0, slot) / tn[:, 0], tri, C, nv0, t
+
+
+class _BaryFn(torch.autograd.Function):
+    """:func:`_bary_forward` with an analytic backward to the vertices (one node instead of ~40)."""
+
+    @staticmethod
+    def forward(ctx, verts_cam, fv, fimg, Kinv, slot, u, v):
+        bary, depth, tri, C, nv0, t = _bary_forward(verts_cam, fv, fimg, Kinv, slot, u, v)
+        ctx.save_for_backward(fv, fimg, Kinv, slot, u, v, tri, C, t, bary, depth)
+        ctx.num_verts = verts_cam.shape[0]
+        return bary, depth
+
+    @staticmethod
+    def backward(ctx, g_bary, g_depth):
+        # per-pixel work on (M,) columns: CPU kernels are slow on narrow (M, 3) broadcasts and reductions
+        fv, fimg, Kinv, slot, u, v, tri, C, t, bary, depth = ctx.saved_tensors
+        nf, m = tri.shape[0], t.shape[0]
+        inv = t[:, 2].reciprocal()
+        # b_k = t_k / t_n (k = 1, 2), b_0 = 1 - b_1 - b_2, z = n.v0 / t_n
+        if g_bary is not None:
+            g1, g2 = g_bary[:, 1] - g_bary[:, 0], g_bary[:, 2] - g_bary[:, 0]
+            gt = [g1 * inv, g2 * inv, torch.addcmul(g1 * bary[:, 1], g2, bary[:, 2]).mul_(inv).neg_()]
+        else:
+            gt = [t.new_zeros(m), t.new_zeros(m), t.new_zeros(m)]
+        g_nv0 = None
+        if g_depth is not None:
+            gzi = g_depth * inv
+            gt[2] = torch.addcmul(gt[2], gzi, depth, value=-1)
+            g_nv0 = t.new_zeros(nf).index_add_(0, slot, gzi)
+        # t = G (u, v, 1): dG = sum over the face's pixels of g_t (u, v, 1)^T; G = C Kinv: dC = dG Kinv^T
+        dG = t.new_zeros(3, 3, nf)
+        for i in range(3):
+            dG[i, 0].index_add_(0, slot, gt[i] * u)
+            dG[i, 1].index_add_(0, slot, gt[i] * v)
+            dG[i, 2].index_add_(0, slot, gt[i])
+        dC = apply_matrix(dG.permute(2, 0, 1), Kinv, fimg, batched=True)
+        # C rows (e2 x v0, v0 x e1, e1 x e2) of y = (v0, e1, e2); n.v0 = C_2 . v0
+        y = torch.cat([tri[:, :1], tri[:, 1:] - tri[:, :1]], 1)
+        if g_nv0 is not None:
+            dC[:, 2] += g_nv0[:, None] * tri[:, 0]
+        # row k = y[k - 1] x y[k]; for a x b: d a = b x g, d b = g x a
+        gy = torch.roll(torch.linalg.cross(y, dC, dim=-1), -1, 1) + torch.linalg.cross(dC, torch.roll(y, 1, 1), dim=-1)
+        if g_nv0 is not None:
+            gy[:, 0] += g_nv0[:, None] * C[:, 2]
+        g_tri = torch.cat([gy[:, :1] - gy[:, 1:].sum(1, keepdim=True), gy[:, 1:]], 1)
+        g_v = g_tri.new_zeros(ctx.num_verts, 3).index_add_(0, fv.reshape(-1), g_tri.reshape(-1, 3))
+        return g_v, None, None, None, None, None, None
 
 
 def interpolate(attr: torch.Tensor, rast: Raster, faces: torch.Tensor, *, packed: bool = False) -> torch.Tensor:
@@ -455,9 +516,40 @@ def interpolate(attr: torch.Tensor, rast: Raster, faces: torch.Tensor, *, packed
         attr = attr[:, None]
     nb, (h, w) = rast.num_images, rast.size
     faces = faces.to(device=attr.device, dtype=torch.long)
-    a = gather(attr, gather(faces, rast.pix_face))  # (M, 3, C)
-    vals = torch.bmm(rast.pix_bary[:, None, :].to(attr.dtype), a)[:, 0]
+    vals = _InterpFn.apply(attr, rast.pix_bary.to(attr.dtype), gather(faces, rast.pix_face))
     if packed:
         return vals
     out = vals.new_zeros((nb * h * w, attr.shape[-1])).index_put_((rast.pix,), vals)
     return out.view(nb, h, w, attr.shape[-1])
+
+
+def _interp_forward(attr: torch.Tensor, bary: torch.Tensor, vi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """sum_k bary[:, k] attr[vi[:, k]] (M, C), and the gathered attributes (M, 3, C)."""
+    a = gather(attr, vi)
+    vals = a[:, 0] * bary[:, :1]  # (mul, add in this order: the rounding of a (1, 3) x (3, C) bmm)
+    vals += a[:, 1] * bary[:, 1:2]
+    vals += a[:, 2] * bary[:, 2:]
+    return vals, a
+
+
+class _InterpFn(torch.autograd.Function):
+    """:func:`_interp_forward` as one autograd node: attr's gradient is one index_add of b_k g, the barycentrics'
+    the dot products of g with the three vertices' attributes."""
+
+    @staticmethod
+    def forward(ctx, attr, bary, vi):
+        vals, a = _interp_forward(attr, bary, vi)
+        ctx.save_for_backward(bary, vi, a if ctx.needs_input_grad[1] else None)
+        ctx.num_verts = attr.shape[0]
+        return vals
+
+    @staticmethod
+    def backward(ctx, g):
+        bary, vi, a = ctx.saved_tensors
+        g_attr = g_bary = None
+        if ctx.needs_input_grad[0]:
+            g_attr = g.new_zeros(ctx.num_verts, g.shape[1]).index_add_(
+                0, vi.reshape(-1), (bary[:, :, None] * g[:, None, :]).reshape(-1, g.shape[1]))
+        if ctx.needs_input_grad[1]:
+            g_bary = torch.bmm(g[:, None, :], a.transpose(1, 2))[:, 0]
+        return g_attr, g_bary, None
