@@ -145,24 +145,24 @@ def antialias(color: torch.Tensor, rast: Raster, verts_cam: torch.Tensor, faces:
     B > 1), as nvdiffrast does without a topology hash. Differentiable w.r.t. ``color`` and ``verts_cam``
     (the edge positions).
     """
-    base, flat, fresh = _base_image(color, rast, background)
-    shape = base.shape
+    _check_color(color, rast, background)
     faces = faces.to(device=verts_cam.device, dtype=torch.long)
     if faces.shape[0] == 0 or rast.pix.numel() == 0:
-        return base
+        return _base_image(color, rast, background)[0]
     Kb, Kinv = _intrinsics(rast, K, verts_cam)
     topo = _topology_of(rast, faces, topology)
     with torch.no_grad():
         v = verts_cam.detach()
         edges = _edge_frames(_contour_corners(rast, v, faces, topo), v, Kb, Kinv, rast)
         cand = _edge_pixels(edges, chunk, v.dtype)
-        if cand is None:
-            return base
-        win = _winning_edges(cand, edges, rast, faces, verts_cam.dtype)
-        if win is None:
-            return base
-    dist = _winner_distance(verts_cam, Kb, rast.near, edges.clip, win).to(flat.dtype)[:, None]
-    return _blend(flat, dist, win, fresh, shape)
+        win = None if cand is None else _winning_edges(cand, edges, rast, faces, verts_cam.dtype)
+    if win is None:
+        return _base_image(color, rast, background)[0]
+    dist = _winner_distance(verts_cam, Kb, rast.near, edges.clip, win).to(color.dtype)[:, None]
+    if background is not None and torch.is_tensor(background) and background.requires_grad:
+        base, flat, fresh = _base_image(color, rast, background)  # autograd through the composite (to the background)
+        return _blend(flat, dist, win, fresh, base.shape)
+    return _composite_blend(color, rast, background, dist, win)
 
 
 @dataclass
@@ -218,6 +218,13 @@ class _Winners:
     edge_image: torch.Tensor
 
 
+def _check_color(color: torch.Tensor, rast: Raster, background) -> None:
+    fresh = background is not None
+    if color.dim() == 2 and (not fresh or color.shape[0] != rast.pix.numel()):
+        raise ValueError(f"antialias: a packed color must be (M, C) with M = {rast.pix.numel()} covered pixels and "
+                         f"needs a background, got {tuple(color.shape)}, background {'set' if fresh else 'None'}")
+
+
 def _base_image(color: torch.Tensor, rast: Raster, background) -> tuple[torch.Tensor, torch.Tensor, bool]:
     """The image before blending (``color`` over ``background``), its (B * H * W, C) view and whether it is a new
     tensor (then the blend may write into it)."""
@@ -225,9 +232,7 @@ def _base_image(color: torch.Tensor, rast: Raster, background) -> tuple[torch.Te
     c_dim = color.shape[-1]
     fresh = background is not None
     is_packed = color.dim() == 2
-    if is_packed and (not fresh or color.shape[0] != rast.pix.numel()):
-        raise ValueError(f"antialias: a packed color must be (M, C) with M = {rast.pix.numel()} covered pixels and "
-                         f"needs a background, got {tuple(color.shape)}, background {'set' if fresh else 'None'}")
+    _check_color(color, rast, background)
     shape = torch.Size((nb, h, w, c_dim))
     if fresh and (rast.pix.numel() or is_packed):
         # composite(color, rast.mask, background) as a fill and one scatter of the covered pixels (same values,
@@ -456,3 +461,65 @@ def _blend(flat: torch.Tensor, dist: torch.Tensor, win: _Winners, fresh: bool, s
     if fresh:
         return flat.index_put_((win.pix,), out).view(shape)
     return flat.index_put((win.pix,), out).view(shape)
+
+
+def _blend_weights(dist: torch.Tensor, inside: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The weights (N, 3) of (col(q), col(q + step), col(q - step)) at coverage 0.5 + ``dist`` (N, 1) (see
+    :func:`_blend`) and their derivative in dist (N, 3)."""
+    poly = torch.tensor([[[-1.0, 1.0, 0.0], [2.0, 0.0, -2.0]], [[1.0, 0.0, -1.0], [2.0, -2.0, 0.0]]],
+                        dtype=dist.dtype, device=dist.device)[inside.long()]
+    wts = torch.addcmul(poly[:, 0], poly[:, 1], dist).mul_(dist) + torch.tensor([0.0, 0.5, 0.5], dtype=dist.dtype,
+                                                                                  device=dist.device)
+    return wts, torch.addcmul(poly[:, 0], poly[:, 1], dist, value=2.0)
+
+
+def _composite_blend(color: torch.Tensor, rast: Raster, background, dist: torch.Tensor, win: _Winners) -> torch.Tensor:
+    """``_blend(_base_image(color, rast, background), dist, win)`` as one autograd node (:class:`_BlendFn`; the
+    background gets no gradient)."""
+    nb, (h, w) = rast.num_images, rast.size
+    c_dim = color.shape[-1]
+    shape = torch.Size((nb, h, w, c_dim))
+    if background is None:
+        return _BlendFn.apply(color.reshape(nb * h * w, c_dim), dist, None, rast.pix, win, shape)
+    bg = torch.as_tensor(background, dtype=color.dtype, device=color.device)
+    src = color if color.dim() == 2 else gather(color.reshape(nb * h * w, c_dim), rast.pix)
+    return _BlendFn.apply(src, dist, bg, rast.pix, win, shape)
+
+
+class _BlendFn(torch.autograd.Function):
+    """The base image (``src``: the packed covered pixels over ``bg``, or with ``bg`` None the whole (B H W, C)
+    image) with the winners' pixels blended across their edges (:func:`_blend`), differentiable w.r.t. ``src`` and
+    ``dist``: one node instead of the scatters' and the blend's."""
+
+    @staticmethod
+    def forward(ctx, src, dist, bg, pix, win, shape):
+        if bg is None:
+            flat = src.clone()
+        else:
+            flat = torch.empty((shape.numel() // shape[-1], shape[-1]), dtype=src.dtype, device=src.device)
+            flat.view(shape).copy_(bg.expand(shape))
+            flat.index_put_((pix,), src)
+        wts, dwts = _blend_weights(dist, win.inside)
+        col3 = gather(flat, win.idx3)  # (N, 3, C)
+        out = col3[:, 0] * wts[:, :1]  # (mul, add in this order: the rounding of a (1, 3) x (3, C) bmm)
+        out += col3[:, 1] * wts[:, 1:2]
+        out += col3[:, 2] * wts[:, 2:]
+        flat.index_put_((win.pix,), out)
+        ctx.save_for_backward(pix, win.pix, win.idx3, wts, dwts, col3)
+        ctx.packed = bg is not None
+        return flat.view(shape)
+
+    @staticmethod
+    def backward(ctx, g):
+        pix, wpix, idx3, wts, dwts, col3 = ctx.saved_tensors
+        c_dim = g.shape[-1]
+        g = g.reshape(-1, c_dim)
+        g_out = g.index_select(0, wpix)  # (N, C)
+        g_src = g_dist = None
+        if ctx.needs_input_grad[0]:
+            gf = g.index_fill(0, wpix, 0)
+            gf.index_add_(0, idx3.reshape(-1), (wts[:, :, None] * g_out[:, None, :]).reshape(-1, c_dim))
+            g_src = gf.index_select(0, pix) if ctx.packed else gf
+        if ctx.needs_input_grad[1]:
+            g_dist = (torch.bmm(col3, g_out[:, :, None])[:, :, 0] * dwts).sum(1, keepdim=True)
+        return g_src, g_dist, None, None, None, None
