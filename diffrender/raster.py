@@ -255,7 +255,8 @@ def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Te
             rows = _face_rows(tri, n, nv0, facing, face_image, K, Kinv, (h, w), near, cull_backfaces)
             _scan_rows(rows, buf, chunk, w, near)
         covered, pix, pix_face, face, obj = _resolve(buf, face_object)
-    pix_bary, pix_depth = _barycentrics(verts_cam, faces, face_image, Kinv, pix, pix_face, nb, (h, w))
+    pix_bary, pix_depth = _barycentrics(verts_cam, faces, face_image, Kinv, pix, pix_face, nb, (h, w),
+                                        rows if faces.shape[0] else None)
     return Raster(face=face.view(nb, h, w), object=obj.view(nb, h, w), mask=covered.view(nb, h, w), pix=pix,
                   pix_face=pix_face, pix_bary=pix_bary, K=K, face_image=face_image, face_object=face_object,
                   size=(h, w), near=near, facing=facing, pix_depth=pix_depth, Kinv=Kinv)
@@ -268,7 +269,9 @@ class _FaceRows:
     table (F', 20): see :func:`_row_table`; rows (F',) long: the pixel rows each face spans (0: skipped);
     rowbase (F',) long: the flat pixel index of (x = 0, first row); E (F', 3, 3): the sign-normalised edge
     functions of the pixel (u, v, 1), flat_edge (F', 3): which of them are horizontal, has_flat: any is;
-    gid (F',): the global face id of each scanned face (None: all faces, in order; _face_rows always sets it).
+    gid (F',): the global face id of each scanned face (None: all faces, in order; _face_rows always sets it);
+    G (F', 3, 3): the plane rows C Kinv of each face (see :func:`_plane_rows`), nv0 (F',) its n . v0 (what the
+    barycentrics reuse).
     """
 
     table: torch.Tensor
@@ -278,6 +281,8 @@ class _FaceRows:
     flat_edge: torch.Tensor
     has_flat: bool
     gid: torch.Tensor | None
+    G: torch.Tensor | None = None
+    nv0: torch.Tensor | None = None
 
 
 @torch.no_grad()
@@ -314,7 +319,7 @@ def _face_rows(tri: torch.Tensor, n: torch.Tensor, nv0: torch.Tensor, sgn: torch
     inv_z = G[:, 2] / torch.where(sgn != 0, nv0, torch.ones_like(nv0))[:, None]
     table = _row_table(E, flat_edge, lo[:, :1].clamp(-1, w), hi[:, :1].clamp(-1, w), y0, inv_z)
     rowbase = fimg * (h * w) + y0.long() * w  # flat index of (x = 0, y0) per face
-    return _FaceRows(table, rows, rowbase, E, flat_edge, bool(flat_edge.any()), gid)
+    return _FaceRows(table, rows, rowbase, E, flat_edge, bool(flat_edge.any()), gid, G, nv0)
 
 
 def _edge_functions(G: torch.Tensor, sgn: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -417,29 +422,35 @@ def _resolve(buf: torch.Tensor, face_object: torch.Tensor) -> tuple[torch.Tensor
 
 
 def _barycentrics(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Tensor, Kinv: torch.Tensor,
-                  pix: torch.Tensor, pix_face: torch.Tensor, nb: int, size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+                  pix: torch.Tensor, pix_face: torch.Tensor, nb: int, size: tuple[int, int],
+                  rows: _FaceRows | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Differentiable perspective-correct barycentrics (M, 3) and camera z (M,) of the covered pixels ``pix``.
 
-    The planes are set up for the visible faces only (a mark / cumsum compaction: no sort); one autograd node
-    (:class:`_BaryFn`, an analytic backward) joins them to ``verts_cam`` (autograd through the ops when ``Kinv``
-    needs a gradient); an empty render keeps the graph connected (backward works on it).
+    One autograd node (:class:`_BaryFn`, an analytic backward) joins them to ``verts_cam``; its forward reuses the
+    plane rows the scan set up (``rows``, the same values). When ``Kinv`` needs a gradient: autograd through the
+    ops, with the planes set up for the visible faces only (a mark / cumsum compaction: no sort). An empty render
+    keeps the graph connected (backward works on it).
     """
     h, w = size
     dtype = verts_cam.dtype
     if not pix.numel():
         zero = verts_cam.sum() * 0
         return verts_cam.new_zeros((0, 3)) + zero, verts_cam.new_zeros((0,)) + zero
-    seen = torch.zeros(faces.shape[0], dtype=torch.bool, device=pix.device)
-    seen[pix_face] = True
-    vis = torch.nonzero(seen).flatten()
-    slot = (torch.cumsum(seen, 0) - 1)[pix_face]
     rem = pix.int() if nb * h * w < 2**31 else pix  # (int32 division is several times faster)
     rem = rem % (h * w) if nb > 1 else rem
     u, v = (rem % w).to(dtype), (rem // w).to(dtype)
-    fv, fimg = gather(faces, vis), gather(face_image, vis)
-    if Kinv.requires_grad:
-        return _bary_forward(verts_cam, fv, fimg, Kinv, slot, u, v)[:2]
-    return _BaryFn.apply(verts_cam, fv, fimg, Kinv, slot, u, v)
+    if Kinv.requires_grad or rows is None or rows.G is None:
+        seen = torch.zeros(faces.shape[0], dtype=torch.bool, device=pix.device)
+        seen[pix_face] = True
+        vis = torch.nonzero(seen).flatten()
+        slot = (torch.cumsum(seen, 0) - 1)[pix_face]
+        return _bary_forward(verts_cam, gather(faces, vis), gather(face_image, vis), Kinv, slot, u, v)[:2]
+    # the scanned faces' rows: slot = the index of each pixel's face among them
+    gid = rows.gid
+    inv = torch.empty(faces.shape[0], dtype=torch.long, device=pix.device)
+    inv[gid] = torch.arange(gid.shape[0], device=pix.device)
+    slot = inv[pix_face]
+    return _BaryFn.apply(verts_cam, rows.G, rows.nv0, slot, u, v, gather(faces, gid), gather(face_image, gid), Kinv)
 
 
 def _bary_forward(verts_cam, fv, fimg, Kinv, slot, u, v):
@@ -459,19 +470,27 @@ def _bary_forward(verts_cam, fv, fimg, Kinv, slot, u, v):
 
 
 class _BaryFn(torch.autograd.Function):
-    """:func:`_bary_forward` with an analytic backward to the vertices (one node instead of ~40)."""
+    """:func:`_bary_forward` from the faces' plane rows ``G`` = C Kinv (F', 3, 3) and n . v0 (F',) (the scan's,
+    no autograd), with an analytic backward to the vertices (one node instead of ~40); ``fv`` (F', 3), ``fimg``
+    (F',): the faces' vertices and images."""
 
     @staticmethod
-    def forward(ctx, verts_cam, fv, fimg, Kinv, slot, u, v):
-        bary, depth, tri, C, nv0, t = _bary_forward(verts_cam, fv, fimg, Kinv, slot, u, v)
-        ctx.save_for_backward(fv, fimg, Kinv, slot, u, v, tri, C, t, bary, depth)
-        ctx.num_verts = verts_cam.shape[0]
+    def forward(ctx, verts_cam, G, nv0, slot, u, v, fv, fimg, Kinv):
+        Gs = gather(G, slot)
+        t = Gs[:, :, 0] * u[:, None]  # (mul, add in this order: the rounding of the bmm of _bary_forward)
+        t += Gs[:, :, 1] * v[:, None]
+        t += Gs[:, :, 2]
+        tn = t[:, 2:]
+        b12 = t[:, :2] / tn
+        bary, depth = torch.cat([1 - b12.sum(1, keepdim=True), b12], 1), gather(nv0, slot) / tn[:, 0]
+        ctx.save_for_backward(verts_cam, fv, fimg, Kinv, slot, u, v, t, bary, depth)
         return bary, depth
 
     @staticmethod
     def backward(ctx, g_bary, g_depth):
         # per-pixel work on (M,) columns: CPU kernels are slow on narrow (M, 3) broadcasts and reductions
-        fv, fimg, Kinv, slot, u, v, tri, C, t, bary, depth = ctx.saved_tensors
+        verts_cam, fv, fimg, Kinv, slot, u, v, t, bary, depth = ctx.saved_tensors
+        tri = gather(verts_cam, fv)
         nf, m = tri.shape[0], t.shape[0]
         inv = t[:, 2].reciprocal()
         # b_k = t_k / t_n (k = 1, 2), b_0 = 1 - b_1 - b_2, z = n.v0 / t_n
@@ -499,10 +518,10 @@ class _BaryFn(torch.autograd.Function):
         # row k = y[k - 1] x y[k]; for a x b: d a = b x g, d b = g x a
         gy = torch.roll(torch.linalg.cross(y, dC, dim=-1), -1, 1) + torch.linalg.cross(dC, torch.roll(y, 1, 1), dim=-1)
         if g_nv0 is not None:
-            gy[:, 0] += g_nv0[:, None] * C[:, 2]
+            gy[:, 0] += g_nv0[:, None] * torch.linalg.cross(y[:, 1], y[:, 2], dim=-1)
         g_tri = torch.cat([gy[:, :1] - gy[:, 1:].sum(1, keepdim=True), gy[:, 1:]], 1)
-        g_v = g_tri.new_zeros(ctx.num_verts, 3).index_add_(0, fv.reshape(-1), g_tri.reshape(-1, 3))
-        return g_v, None, None, None, None, None, None
+        g_v = torch.zeros_like(verts_cam).index_add_(0, fv.reshape(-1), g_tri.reshape(-1, 3))
+        return g_v, None, None, None, None, None, None, None, None
 
 
 def interpolate(attr: torch.Tensor, rast: Raster, faces: torch.Tensor, *, packed: bool = False) -> torch.Tensor:
