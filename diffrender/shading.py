@@ -133,7 +133,35 @@ def face_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
 
 
 def vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """Area-weighted unit vertex normals (V, 3) (zero for unused vertices). Differentiable."""
-    fn = face_normals(verts, faces.long())
-    vn = torch.zeros_like(verts).index_add(0, faces.reshape(-1).long(), fn.repeat_interleave(3, 0))
-    return vn / vn.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    """Area-weighted unit vertex normals (V, 3) (zero for unused vertices). Differentiable (one autograd node
+    with an analytic backward)."""
+    return _VertexNormals.apply(verts, faces.long())
+
+
+def _vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    fn = face_normals(verts, faces)
+    vn = torch.zeros_like(verts).index_add(0, faces.reshape(-1), fn.repeat_interleave(3, 0))
+    c = vn.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    return vn / c, vn, c
+
+
+class _VertexNormals(torch.autograd.Function):
+    """:func:`vertex_normals`: out = vn / max(|vn|, 1e-12), vn = sum of the adjacent faces' (v1 - v0) x (v2 - v0)."""
+
+    @staticmethod
+    def forward(ctx, verts, faces):
+        out, vn, c = _vertex_normals(verts, faces)
+        ctx.save_for_backward(verts, faces, out, c)
+        return out
+
+    @staticmethod
+    def backward(ctx, g):
+        verts, faces, out, c = ctx.saved_tensors
+        # through the normalisation (no gradient through the clamp below 1e-12)
+        g_vn = (g - torch.where(c > 1e-12, (g * out).sum(-1, keepdim=True), 0) * out) / c
+        g_fn = g_vn.index_select(0, faces.reshape(-1)).view(-1, 3, 3).sum(1)
+        tri = verts.index_select(0, faces.reshape(-1)).view(-1, 3, 3)
+        a, b = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+        g_a, g_b = torch.linalg.cross(b, g_fn, dim=-1), torch.linalg.cross(g_fn, a, dim=-1)
+        g_tri = torch.stack([-(g_a + g_b), g_a, g_b], 1)
+        return torch.zeros_like(verts).index_add_(0, faces.reshape(-1), g_tri.view(-1, 3)), None
