@@ -480,9 +480,9 @@ class _BaryFn(torch.autograd.Function):
         t = Gs[:, :, 0] * u[:, None]  # (mul, add in this order: the rounding of the bmm of _bary_forward)
         t += Gs[:, :, 1] * v[:, None]
         t += Gs[:, :, 2]
-        tn = t[:, 2:]
-        b12 = t[:, :2] / tn
-        bary, depth = torch.cat([1 - b12.sum(1, keepdim=True), b12], 1), gather(nv0, slot) / tn[:, 0]
+        tn = t[:, 2]
+        b1, b2 = t[:, 0] / tn, t[:, 1] / tn  # (on columns: the same values as t[:, :2] / tn and their sum)
+        bary, depth = torch.stack([1 - (b1 + b2), b1, b2], 1), gather(nv0, slot) / tn
         ctx.save_for_backward(verts_cam, fv, fimg, Kinv, slot, u, v, t, bary, depth)
         return bary, depth
 
