@@ -519,7 +519,7 @@ class _BaryFn(torch.autograd.Function):
         gy = torch.roll(torch.linalg.cross(y, dC, dim=-1), -1, 1) + torch.linalg.cross(dC, torch.roll(y, 1, 1), dim=-1)
         if g_nv0 is not None:
             gy[:, 0] += g_nv0[:, None] * torch.linalg.cross(y[:, 1], y[:, 2], dim=-1)
-        g_tri = torch.cat([gy[:, :1] - gy[:, 1:].sum(1, keepdim=True), gy[:, 1:]], 1)
+        g_tri = torch.cat([gy[:, :1] - (gy[:, 1:2] + gy[:, 2:]), gy[:, 1:]], 1)
         g_v = torch.zeros_like(verts_cam).index_add_(0, fv.reshape(-1), g_tri.reshape(-1, 3))
         return g_v, None, None, None, None, None, None, None, None
 

@@ -158,8 +158,11 @@ class _VertexNormals(torch.autograd.Function):
     def backward(ctx, g):
         verts, faces, out, c = ctx.saved_tensors
         # through the normalisation (no gradient through the clamp below 1e-12)
-        g_vn = (g - torch.where(c > 1e-12, (g * out).sum(-1, keepdim=True), 0) * out) / c
-        g_fn = g_vn.index_select(0, faces.reshape(-1)).view(-1, 3, 3).sum(1)
+        # (sums of 3 on columns: CPU reductions over a size-3 axis are slow)
+        g_dot = g[:, :1] * out[:, :1] + g[:, 1:2] * out[:, 1:2] + g[:, 2:] * out[:, 2:]
+        g_vn = (g - torch.where(c > 1e-12, g_dot, 0) * out) / c
+        g3 = g_vn.index_select(0, faces.reshape(-1)).view(-1, 3, 3)
+        g_fn = g3[:, 0] + g3[:, 1] + g3[:, 2]
         tri = verts.index_select(0, faces.reshape(-1)).view(-1, 3, 3)
         a, b = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
         g_a, g_b = torch.linalg.cross(b, g_fn, dim=-1), torch.linalg.cross(g_fn, a, dim=-1)
