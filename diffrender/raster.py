@@ -158,6 +158,15 @@ def _clipped_bbox_slow(tri: torch.Tensor, K: torch.Tensor, near: float) -> tuple
     return torch.where(ok[..., None], uv, big).amin(1), torch.where(ok[..., None], uv, -big).amax(1)
 
 
+def _min_max_rows(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``x.amin(1), x.amax(1)`` of a (N, k, ...) tensor with a small k, as k - 1 elementwise minima and maxima (the
+    same values: CPU reductions over a short axis are several times slower)."""
+    lo, hi = x[:, 0], x[:, 0]
+    for i in range(1, x.shape[1]):
+        lo, hi = torch.minimum(lo, x[:, i]), torch.maximum(hi, x[:, i])
+    return lo, hi
+
+
 def clipped_bbox(tri: torch.Tensor, K: torch.Tensor, near: float,
                  idx: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Screen bbox (lo (N, 2), hi (N, 2)) of the part of each triangle/segment (N, k, 3) with z >= near.
@@ -170,7 +179,7 @@ def clipped_bbox(tri: torch.Tensor, K: torch.Tensor, near: float,
     front = z >= near
     uvw = tri @ K.transpose(-1, -2) if idx is None else apply_matrix(tri, K, idx)
     uv = uvw[..., :2] / uvw[..., 2:3].clamp_min(near * 0.5)
-    lo, hi = uv.amin(1), uv.amax(1)
+    lo, hi = _min_max_rows(uv)
     any_front = front.any(1)
     crossing = torch.nonzero(any_front & ~front.all(1)).flatten()
     if crossing.numel():
@@ -379,8 +388,8 @@ def _row_spans(fr: _FaceRows, fid: torch.Tensor, dy: torch.Tensor, w: int, clamp
     inf = float("inf")
     tr = gather(fr.table, fid)
     yy = tr[:, 16] + dy
-    q = torch.addcmul(tr[:, 8:16], tr[:, :8], yy[:, None])
-    lu = q.view(-1, 2, 4).amax(2)  # (lower, -upper)
+    q = torch.addcmul(tr[:, 8:16], tr[:, :8], yy[:, None]).view(-1, 2, 4)
+    lu = torch.maximum(torch.maximum(q[:, :, 0], q[:, :, 1]), torch.maximum(q[:, :, 2], q[:, :, 3]))  # (lower, -upper)
     if fr.has_flat:  # rows outside a horizontal edge's half-plane are empty
         e_ = gather(fr.E, fid)
         bad = (fr.flat_edge[fid] & (e_[:, :, 1] * yy[:, None] + e_[:, :, 2] < 0)).any(1)
@@ -389,7 +398,7 @@ def _row_spans(fr: _FaceRows, fid: torch.Tensor, dy: torch.Tensor, w: int, clamp
     lu = torch.nan_to_num(lu, nan=inf, posinf=inf, neginf=-inf)
     xs = torch.ceil(lu - 1e-4).clamp(clamp_lo, clamp_hi)  # (xl, -xr)
     xl = xs[:, 0]
-    span = (1 - xs.sum(1)).clamp_min(0).long()
+    span = (1 - (xs[:, 0] + xs[:, 1])).clamp_min(0).long()
     zr = torch.stack([torch.addcmul(tr[:, 19], tr[:, 17], xl).addcmul_(tr[:, 18], yy), tr[:, 17]], 1)
     lr = torch.stack([gather(fr.rowbase, fid) + dy * w + xl.long(), fid if fr.gid is None else gather(fr.gid, fid)], 1)
     return zr, lr, span

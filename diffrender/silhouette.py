@@ -323,8 +323,8 @@ def _edge_frames(ci: torch.Tensor, v: torch.Tensor, Kb: torch.Tensor, Kinv: torc
             & (zs.amax(1) >= near))
     # the boxes of pixels within half a pixel of the segments
     wh = torch.tensor([w, h], dtype=ab.dtype, device=ab.device)
-    b0 = torch.ceil(ab.amin(1) - 0.5).clamp(min=torch.zeros_like(wh), max=wh)
-    b1 = torch.floor(ab.amax(1) + 0.5).clamp(min=-torch.ones_like(wh), max=wh - 1)
+    b0 = torch.ceil(torch.minimum(ab[:, 0], ab[:, 1]) - 0.5).clamp(min=torch.zeros_like(wh), max=wh)
+    b1 = torch.floor(torch.maximum(ab[:, 0], ab[:, 1]) + 0.5).clamp(min=-torch.ones_like(wh), max=wh - 1)
     bwh = torch.where(good[:, None], (b1 - b0 + 1).clamp_min(0), 0).long()
     # the step is one pixel along the axis closest to the inward normal
     n_in = perp * sgn[:, None]
@@ -388,8 +388,8 @@ def _winning_edges(cand: _Candidates, edges: _Edges, rast: Raster, faces: torch.
     step = sxy[:, 1] * w + sxy[:, 0]
     wh_l = edges.wh.long()
     fwd_xy, bwd_xy = pxy + sxy, pxy - sxy
-    fwd_in = ((fwd_xy >= 0) & (fwd_xy < wh_l)).all(1)
-    bwd_in = ((bwd_xy >= 0) & (bwd_xy < wh_l)).all(1)
+    fwd_in, bwd_in = (fwd_xy >= 0) & (fwd_xy < wh_l), (bwd_xy >= 0) & (bwd_xy < wh_l)
+    fwd_in, bwd_in = fwd_in[:, 0] & fwd_in[:, 1], bwd_in[:, 0] & bwd_in[:, 1]  # (no reduction over a short axis)
     p_fwd = (pix + step).clamp(0, npix - 1)  # one step further into the object (read only where fwd_in)
     p_bwd = (pix - step).clamp(0, npix - 1)  # one step out
     face_flat, obj_flat = rast.face.reshape(-1), rast.object.reshape(-1)
@@ -399,7 +399,8 @@ def _winning_edges(cand: _Candidates, edges: _Edges, rast: Raster, faces: torch.
     fwd_ok = fwd_in & mask_flat[p_fwd] & (obj_flat[p_fwd] == le[:, 6])
     # outside: background, or something behind the edge that is not the surface continuing past it
     fv = gather(faces, face_flat[p_bwd].clamp_min(0))
-    touch = (fv[:, :, None] == e_v[:, None, :]).flatten(1).any(1)
+    touch = (fv == e_v[:, :1]) | (fv == e_v[:, 1:])
+    touch = touch[:, 0] | touch[:, 1] | touch[:, 2]
     bwd_ok = bwd_in & (~mask_flat[p_bwd] | ((depth_flat[p_bwd] > z_edge * (1 + 1e-4)) & ~touch))
     ok = torch.nonzero(fwd_ok & bwd_ok).flatten()
     if ok.numel() == 0:
