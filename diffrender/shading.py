@@ -67,6 +67,9 @@ def shade_lambert(albedo: torch.Tensor, normals: torch.Tensor, light_dir, ambien
     light = light / light.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     # n . l / |n| on one channel instead of normalising the 3-channel normals (fewer full-size ops)
     # (a matmul for the dot product and rsqrt of the squared norm: cheaper backward than a generic norm)
+    if (light.dim() == 1 and normals.dim() >= 2 and albedo.shape[:-1] == normals.shape[:-1] and not light.requires_grad
+            and isinstance(ambient, (int, float)) and isinstance(diffuse, (int, float))):
+        return _LambertFn.apply(albedo, normals, light, float(ambient), float(diffuse), bool(two_sided))
     if light.dim() == 1 and normals.dim() >= 1:
         dot = normals @ light[:, None]
     else:
@@ -74,6 +77,45 @@ def shade_lambert(albedo: torch.Tensor, normals: torch.Tensor, light_dir, ambien
     ndl = dot * torch.rsqrt((normals * normals).sum(-1, keepdim=True).clamp_min(1e-24))
     ndl = ndl.abs() if two_sided else ndl.clamp_min(0)
     return albedo * (ambient + diffuse * ndl)
+
+
+def _sum_last(x: torch.Tensor) -> torch.Tensor:
+    """``x.sum(-1, keepdim=True)`` (on columns for a few channels: CPU reductions over a short axis are slow)."""
+    if x.shape[-1] > 4:
+        return x.sum(-1, keepdim=True)
+    out = x[..., :1]
+    for i in range(1, x.shape[-1]):
+        out = out + x[..., i:i + 1]
+    return out
+
+
+class _LambertFn(torch.autograd.Function):
+    """:func:`shade_lambert` with a unit light (3,) that needs no gradient: the same forward ops, one autograd node
+    with an analytic backward to the albedo and the normals."""
+
+    @staticmethod
+    def forward(ctx, albedo, normals, light, ambient, diffuse, two_sided):
+        dot = normals @ light[:, None]
+        q = (normals * normals).sum(-1, keepdim=True)
+        r = torch.rsqrt(q.clamp_min(1e-24))
+        s = dot * r
+        f = ambient + diffuse * (s.abs() if two_sided else s.clamp_min(0))
+        ctx.save_for_backward(albedo, normals, light, dot, q, r, s, f)
+        ctx.diffuse, ctx.two_sided = diffuse, two_sided
+        return albedo * f
+
+    @staticmethod
+    def backward(ctx, g):
+        albedo, normals, light, dot, q, r, s, f = ctx.saved_tensors
+        g_albedo = g * f if ctx.needs_input_grad[0] else None
+        g_normals = None
+        if ctx.needs_input_grad[1]:
+            g_s = _sum_last(g * albedo) * ctx.diffuse
+            g_s = g_s * (torch.sign(s) if ctx.two_sided else (s >= 0).to(s.dtype))
+            # s = dot rsqrt(max(q, 1e-24)): d/d dot = r, d/dq = -dot r^3 / 2 (0 below the clamp)
+            g_q = torch.where(q >= 1e-24, g_s * dot * r * r * r * -0.5, 0)
+            g_normals = g_s * r * light + (2 * g_q) * normals
+        return g_albedo, g_normals, None, None, None, None
 
 
 def _unit(x: torch.Tensor) -> torch.Tensor:
