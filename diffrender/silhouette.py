@@ -339,9 +339,9 @@ def _edge_frames(ci: torch.Tensor, v: torch.Tensor, Kb: torch.Tensor, Kinv: torc
 
 @torch.no_grad()
 def _box_pixel_distances(le: torch.Tensor, fe: torch.Tensor, local: torch.Tensor, dtype: torch.dtype):
-    """Pixels ``local`` (N,) of the edges' boxes (their columns ``le``, ``fe`` of :class:`_Edges`): x, y, the
-    signed distance to the segment (beyond an end: to that endpoint) times the side sign (> 0 inside), and the
-    segment parameter t of the pixel's foot on the edge's line."""
+    """Pixels ``local`` (N,) of the edges' boxes (their columns ``le``, ``fe`` of :class:`_Edges`; the first 3 and 6
+    rows are enough): x, y, the signed distance to the segment (beyond an end: to that endpoint) times the side sign
+    (> 0 inside), and the segment parameter t of the pixel's foot on the edge's line."""
     px = le[0] + local % le[2]
     py = le[1] + local // le[2]
     qx, qy = px.to(dtype) - fe[0], py.to(dtype) - fe[1]
@@ -360,11 +360,12 @@ def _edge_pixels(edges: _Edges, chunk: int, dtype: torch.dtype) -> _Candidates |
     el, ef, bwh = edges.longs, edges.floats, edges.boxes
     cand = []
     for e, local in expand(bwh[:, 0] * bwh[:, 1], chunk):
-        le = el.index_select(1, e)
-        fe = ef.index_select(1, e)
-        px, py, d, t = _box_pixel_distances(le, fe, local, dtype)
+        # the columns the distances read for every box pixel; all of them for the pairs kept only
+        px, py, d, t = _box_pixel_distances(el[:3].index_select(1, e), ef[:6].index_select(1, e), local, dtype)
         keep = torch.nonzero(d.abs() < 0.5).flatten()
-        cand.append((e[keep], torch.stack([px[keep], py[keep]], -1), d[keep], t[keep], le[:, keep].T, fe[:, keep].T))
+        ek = e[keep]
+        cand.append((ek, torch.stack([px[keep], py[keep]], -1), d[keep], t[keep], el.index_select(1, ek).T,
+                     ef.index_select(1, ek).T))
     if not cand:
         return None
     return _Candidates(*(cand[0] if len(cand) == 1 else (torch.cat(c) for c in zip(*cand, strict=True))))
