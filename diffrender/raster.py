@@ -133,7 +133,8 @@ def apply_matrix(x: torch.Tensor, M: torch.Tensor, idx: torch.Tensor, batched: b
     """
     if M.shape[0] == 1 and not batched:
         return x @ M[0].transpose(0, 1)
-    Mi = M.expand(x.shape[0], 3, 3) if M.shape[0] == 1 else gather(M, idx)
+    # (a row-major M: index_select of a transposed one, such as LAPACK's inverse, is ~20 x slower)
+    Mi = M.expand(x.shape[0], 3, 3) if M.shape[0] == 1 else gather(M.contiguous(), idx)
     if x.dim() == 2:
         return torch.bmm(Mi, x[:, :, None])[:, :, 0]
     return torch.bmm(x, Mi.transpose(-1, -2))
