@@ -4,7 +4,8 @@ Design (see REFERENCE section 7): every face enumerates the pixel centres inside
 box of its near-clipped polygon; each candidate is tested against the face with a ray/triangle test in
 camera space (exact for faces crossing the near plane, no clipped geometry needed); visibility is one
 ``scatter_reduce(amin)`` over int64 keys ``depth_bits << 32 | face_id``; perspective-correct barycentrics
-are then recomputed with autograd only for the covered pixels.
+are then recomputed for the covered pixels only, from the scan's plane rows, as one autograd node with an
+analytic backward (as are interpolation, vertex normals, Lambert shading and the antialias blend).
 """
 
 from __future__ import annotations
@@ -465,7 +466,7 @@ def _barycentrics(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torc
 
 def _bary_forward(verts_cam, fv, fimg, Kinv, slot, u, v):
     """Barycentrics (M, 3), depth (M,) of the pixels (u, v) of faces ``slot`` (rows of the visible faces ``fv``,
-    images ``fimg``), and what the backward reads: the faces' vertices, plane rows C, n . v0, and t (M, 3)."""
+    images ``fimg``), differentiable through its ops, and the faces' vertices, plane rows C, n . v0 and t (M, 3)."""
     tri = gather(verts_cam, fv)
     C, nv0 = _plane_rows(tri)
     G = apply_matrix(C, Kinv.transpose(1, 2), fimg, batched=True)  # C @ Kinv per face
