@@ -456,12 +456,19 @@ def _barycentrics(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torc
         vis = torch.nonzero(seen).flatten()
         slot = (torch.cumsum(seen, 0) - 1)[pix_face]
         return _bary_forward(verts_cam, gather(faces, vis), gather(face_image, vis), Kinv, slot, u, v)[:2]
-    # the scanned faces' rows: slot = the index of each pixel's face among them
+    # the scanned faces' rows, of the faces that won a pixel only (many scanned faces win none: at patch resolution
+    # about half; the backward's per-face work is then on those alone): slot = each pixel's face among them
     gid = rows.gid
     inv = torch.empty(faces.shape[0], dtype=torch.long, device=pix.device)
     inv[gid] = torch.arange(gid.shape[0], device=pix.device)
-    slot = inv[pix_face]
-    return _BaryFn.apply(verts_cam, rows.G, rows.nv0, slot, u, v, gather(faces, gid), gather(face_image, gid), Kinv)
+    scanned = inv[pix_face]
+    seen = torch.zeros(gid.shape[0], dtype=torch.bool, device=pix.device)
+    seen[scanned] = True
+    vis = torch.nonzero(seen).flatten()
+    slot = (torch.cumsum(seen, 0) - 1)[scanned]
+    fid = gid.index_select(0, vis)
+    return _BaryFn.apply(verts_cam, rows.G.index_select(0, vis), rows.nv0.index_select(0, vis), slot, u, v,
+                         gather(faces, fid), gather(face_image, fid), Kinv)
 
 
 def _bary_forward(verts_cam, fv, fimg, Kinv, slot, u, v):
