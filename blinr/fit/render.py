@@ -377,7 +377,8 @@ def _front_faces(verts_cam: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     """(F,) True for the faces turned towards the camera (n . v0 < 0 with n = e1 x e2: CCW seen from outside)."""
     with torch.no_grad():
         tri = verts_cam.detach().index_select(0, faces.reshape(-1)).view(-1, 3, 3)  # (cheaper than [faces])
-        return (torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]) * tri[:, 0]).sum(-1) < 0
+        d = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]) * tri[:, 0]
+        return d[:, 0] + d[:, 1] + d[:, 2] < 0  # (the sum of 3 on columns: CPU reductions over a size-3 axis are slow)
 
 
 def _pair_geometry(mesh, R: torch.Tensor, t: torch.Tensor, s: torch.Tensor, vs: ViewSet, backfaces: bool) -> _PairGeometry:
@@ -530,12 +531,14 @@ def _outside_window(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: to
     their image's pixel-centre window [0, W-1] x [0, H-1] by more than ``margin`` pixels."""
     tri = verts_cam.index_select(0, faces.reshape(-1)).view(-1, 3, 3)  # (F, 3, 3) camera frame
     z = tri[..., 2]
-    ahead = (z > 1e-3).all(1)
+    ahead = (z[:, 0] > 1e-3) & (z[:, 1] > 1e-3) & (z[:, 2] > 1e-3)
     k = K.reshape(-1, 9).index_select(0, face_image)  # (F, 9): rows of each face's K, elementwise (a bmm: ~1.6 x slower)
     zc = z.clamp_min(1e-3)
     u = (tri[..., 0] * k[:, 0:1] + tri[..., 1] * k[:, 1:2] + tri[..., 2] * k[:, 2:3]) / zc
     v = (tri[..., 0] * k[:, 3:4] + tri[..., 1] * k[:, 4:5] + tri[..., 2] * k[:, 5:6]) / zc
-    (u0, u1), (v0, v1) = u.aminmax(dim=1), v.aminmax(dim=1)
+    # minima and maxima over the 3 corners as elementwise ops (CPU reductions over a size-3 axis are slow)
+    u0, u1 = torch.minimum(torch.minimum(u[:, 0], u[:, 1]), u[:, 2]), torch.maximum(torch.maximum(u[:, 0], u[:, 1]), u[:, 2])
+    v0, v1 = torch.minimum(torch.minimum(v[:, 0], v[:, 1]), v[:, 2]), torch.maximum(torch.maximum(v[:, 0], v[:, 1]), v[:, 2])
     return ahead & ((u1 < -margin) | (u0 > W - 1 + margin) | (v1 < -margin) | (v0 > H - 1 + margin))
 
 
