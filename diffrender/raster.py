@@ -182,8 +182,11 @@ def clipped_bbox(tri: torch.Tensor, K: torch.Tensor, near: float,
     uvw = tri @ K.transpose(-1, -2) if idx is None else apply_matrix(tri, K, idx)
     uv = uvw[..., :2] / uvw[..., 2:3].clamp_min(near * 0.5)
     lo, hi = _min_max_rows(uv)
-    any_front = front.any(1)
-    crossing = torch.nonzero(any_front & ~front.all(1)).flatten()
+    # any / all over the k corners as elementwise ops (CPU reductions over a short axis are slow)
+    any_front, all_front = front[:, 0], front[:, 0]
+    for i in range(1, front.shape[1]):
+        any_front, all_front = any_front | front[:, i], all_front & front[:, i]
+    crossing = torch.nonzero(any_front & ~all_front).flatten()
     if crossing.numel():
         Kc = K[crossing] if idx is None else gather(K, idx[crossing])
         clo, chi = _clipped_bbox_slow(tri[crossing], Kc, near)
@@ -261,7 +264,8 @@ def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Te
         if faces.shape[0]:
             tri = gather(verts_cam.detach(), faces)
             n = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # the last plane row of every face
-            nv0 = (n * tri[:, 0]).sum(-1)  # (culling and the contours need n . v0 of all of them)
+            d = n * tri[:, 0]  # n . v0 (culling and the contours need it for all of them; the sum of 3 on columns)
+            nv0 = d[:, 0] + d[:, 1] + d[:, 2]
             facing = torch.sign(nv0)
             rows = _face_rows(tri, n, nv0, facing, face_image, K, Kinv, (h, w), near, cull_backfaces)
             _scan_rows(rows, buf, chunk, w, near)
@@ -314,7 +318,8 @@ def _face_rows(tri: torch.Tensor, n: torch.Tensor, nv0: torch.Tensor, sgn: torch
         tri, n, nv0, sgn, fimg = tri[gid], n[gid], nv0[gid], sgn[gid], face_image[gid]
     lo, hi, any_front = clipped_bbox(tri, K, near, fimg)
     size2 = (tri[:, 1:] - tri[:, :1]).square().sum((1, 2))
-    ok = any_front & (n.square().sum(-1) > 1e-14 * size2.square()) & (sgn != 0)
+    n2 = n.square()
+    ok = any_front & (n2[:, 0] + n2[:, 1] + n2[:, 2] > 1e-14 * size2.square()) & (sgn != 0)
     y0 = torch.ceil(lo[:, 1]).clamp(0, h)
     rows = (torch.floor(hi[:, 1]).clamp(-1, h - 1) - y0 + 1).clamp_min(0)
     # only the faces whose box holds a pixel centre get row constants: the rest (most faces of a finely meshed car
