@@ -535,14 +535,20 @@ class _BaryFn(torch.autograd.Function):
             dG[i, 2].index_add_(0, slot, gt[i])
         dC = apply_matrix(dG.permute(2, 0, 1), Kinv, fimg, batched=True)
         # C rows (e2 x v0, v0 x e1, e1 x e2) of y = (v0, e1, e2); n.v0 = C_2 . v0
-        y = torch.cat([tri[:, :1], tri[:, 1:] - tri[:, :1]], 1)
+        v0 = tri[:, 0]
+        e1, e2 = tri[:, 1] - v0, tri[:, 2] - v0
+        dC0, dC1, dC2 = dC[:, 0], dC[:, 1], dC[:, 2]
         if g_nv0 is not None:
-            dC[:, 2] += g_nv0[:, None] * tri[:, 0]
-        # row k = y[k - 1] x y[k]; for a x b: d a = b x g, d b = g x a
-        gy = torch.roll(torch.linalg.cross(y, dC, dim=-1), -1, 1) + torch.linalg.cross(dC, torch.roll(y, 1, 1), dim=-1)
+            dC2 = dC2 + g_nv0[:, None] * v0
+        # row k = y[k - 1] x y[k]; for a x b: d a = b x g, d b = g x a, so gy[k] = y[k + 1] x dC[k + 1] + dC[k] x y[k - 1]
+        # (per row on (F', 3): no roll / cat copies of (F', 3, 3))
+        cross = torch.linalg.cross
+        gy0 = cross(e1, dC1, dim=-1) + cross(dC0, e2, dim=-1)
+        gy1 = cross(e2, dC2, dim=-1) + cross(dC1, v0, dim=-1)
+        gy2 = cross(v0, dC0, dim=-1) + cross(dC2, e1, dim=-1)
         if g_nv0 is not None:
-            gy[:, 0] += g_nv0[:, None] * torch.linalg.cross(y[:, 1], y[:, 2], dim=-1)
-        g_tri = torch.cat([gy[:, :1] - (gy[:, 1:2] + gy[:, 2:]), gy[:, 1:]], 1)
+            gy0 = gy0 + g_nv0[:, None] * cross(e1, e2, dim=-1)
+        g_tri = torch.stack([gy0 - (gy1 + gy2), gy1, gy2], 1)
         g_v = torch.zeros_like(verts_cam).index_add_(0, fv.reshape(-1), g_tri.reshape(-1, 3))
         return g_v, None, None, None, None, None, None, None, None
 
