@@ -4,7 +4,8 @@ Design (see REFERENCE section 7): every face enumerates the pixel centres inside
 box of its near-clipped polygon; each candidate is tested against the face with a ray/triangle test in
 camera space (exact for faces crossing the near plane, no clipped geometry needed); visibility is one
 ``scatter_reduce(amin)`` over int64 keys ``depth_bits << 32 | face_id``; perspective-correct barycentrics
-are then recomputed with autograd only for the covered pixels.
+are then recomputed for the covered pixels only, from the scan's plane rows, as one autograd node with an
+analytic backward (as are interpolation, vertex normals, Lambert shading and the antialias blend).
 """
 
 from __future__ import annotations
@@ -133,7 +134,8 @@ def apply_matrix(x: torch.Tensor, M: torch.Tensor, idx: torch.Tensor, batched: b
     """
     if M.shape[0] == 1 and not batched:
         return x @ M[0].transpose(0, 1)
-    Mi = M.expand(x.shape[0], 3, 3) if M.shape[0] == 1 else gather(M, idx)
+    # (a row-major M: index_select of a transposed one, such as LAPACK's inverse, is ~20 x slower)
+    Mi = M.expand(x.shape[0], 3, 3) if M.shape[0] == 1 else gather(M.contiguous(), idx)
     if x.dim() == 2:
         return torch.bmm(Mi, x[:, :, None])[:, :, 0]
     return torch.bmm(x, Mi.transpose(-1, -2))
@@ -158,6 +160,15 @@ def _clipped_bbox_slow(tri: torch.Tensor, K: torch.Tensor, near: float) -> tuple
     return torch.where(ok[..., None], uv, big).amin(1), torch.where(ok[..., None], uv, -big).amax(1)
 
 
+def _min_max_rows(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``x.amin(1), x.amax(1)`` of a (N, k, ...) tensor with a small k, as k - 1 elementwise minima and maxima (the
+    same values: CPU reductions over a short axis are several times slower)."""
+    lo, hi = x[:, 0], x[:, 0]
+    for i in range(1, x.shape[1]):
+        lo, hi = torch.minimum(lo, x[:, i]), torch.maximum(hi, x[:, i])
+    return lo, hi
+
+
 def clipped_bbox(tri: torch.Tensor, K: torch.Tensor, near: float,
                  idx: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Screen bbox (lo (N, 2), hi (N, 2)) of the part of each triangle/segment (N, k, 3) with z >= near.
@@ -170,9 +181,12 @@ def clipped_bbox(tri: torch.Tensor, K: torch.Tensor, near: float,
     front = z >= near
     uvw = tri @ K.transpose(-1, -2) if idx is None else apply_matrix(tri, K, idx)
     uv = uvw[..., :2] / uvw[..., 2:3].clamp_min(near * 0.5)
-    lo, hi = uv.amin(1), uv.amax(1)
-    any_front = front.any(1)
-    crossing = torch.nonzero(any_front & ~front.all(1)).flatten()
+    lo, hi = _min_max_rows(uv)
+    # any / all over the k corners as elementwise ops (CPU reductions over a short axis are slow)
+    any_front, all_front = front[:, 0], front[:, 0]
+    for i in range(1, front.shape[1]):
+        any_front, all_front = any_front | front[:, i], all_front & front[:, i]
+    crossing = torch.nonzero(any_front & ~all_front).flatten()
     if crossing.numel():
         Kc = K[crossing] if idx is None else gather(K, idx[crossing])
         clo, chi = _clipped_bbox_slow(tri[crossing], Kc, near)
@@ -250,12 +264,14 @@ def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Te
         if faces.shape[0]:
             tri = gather(verts_cam.detach(), faces)
             n = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # the last plane row of every face
-            nv0 = (n * tri[:, 0]).sum(-1)  # (culling and the contours need n . v0 of all of them)
+            d = n * tri[:, 0]  # n . v0 (culling and the contours need it for all of them; the sum of 3 on columns)
+            nv0 = d[:, 0] + d[:, 1] + d[:, 2]
             facing = torch.sign(nv0)
             rows = _face_rows(tri, n, nv0, facing, face_image, K, Kinv, (h, w), near, cull_backfaces)
             _scan_rows(rows, buf, chunk, w, near)
         covered, pix, pix_face, face, obj = _resolve(buf, face_object)
-    pix_bary, pix_depth = _barycentrics(verts_cam, faces, face_image, Kinv, pix, pix_face, nb, (h, w))
+    pix_bary, pix_depth = _barycentrics(verts_cam, faces, face_image, Kinv, pix, pix_face, nb, (h, w),
+                                        rows if faces.shape[0] else None)
     return Raster(face=face.view(nb, h, w), object=obj.view(nb, h, w), mask=covered.view(nb, h, w), pix=pix,
                   pix_face=pix_face, pix_bary=pix_bary, K=K, face_image=face_image, face_object=face_object,
                   size=(h, w), near=near, facing=facing, pix_depth=pix_depth, Kinv=Kinv)
@@ -268,7 +284,9 @@ class _FaceRows:
     table (F', 20): see :func:`_row_table`; rows (F',) long: the pixel rows each face spans (0: skipped);
     rowbase (F',) long: the flat pixel index of (x = 0, first row); E (F', 3, 3): the sign-normalised edge
     functions of the pixel (u, v, 1), flat_edge (F', 3): which of them are horizontal, has_flat: any is;
-    gid (F',): the global face id of each scanned face (None: all faces, in order; _face_rows always sets it).
+    gid (F',): the global face id of each scanned face (None: all faces, in order; _face_rows always sets it);
+    G (F', 3, 3): the plane rows C Kinv of each face (see :func:`_plane_rows`), nv0 (F',) its n . v0 (what the
+    barycentrics reuse).
     """
 
     table: torch.Tensor
@@ -278,6 +296,8 @@ class _FaceRows:
     flat_edge: torch.Tensor
     has_flat: bool
     gid: torch.Tensor | None
+    G: torch.Tensor | None = None
+    nv0: torch.Tensor | None = None
 
 
 @torch.no_grad()
@@ -298,7 +318,8 @@ def _face_rows(tri: torch.Tensor, n: torch.Tensor, nv0: torch.Tensor, sgn: torch
         tri, n, nv0, sgn, fimg = tri[gid], n[gid], nv0[gid], sgn[gid], face_image[gid]
     lo, hi, any_front = clipped_bbox(tri, K, near, fimg)
     size2 = (tri[:, 1:] - tri[:, :1]).square().sum((1, 2))
-    ok = any_front & (n.square().sum(-1) > 1e-14 * size2.square()) & (sgn != 0)
+    n2 = n.square()
+    ok = any_front & (n2[:, 0] + n2[:, 1] + n2[:, 2] > 1e-14 * size2.square()) & (sgn != 0)
     y0 = torch.ceil(lo[:, 1]).clamp(0, h)
     rows = (torch.floor(hi[:, 1]).clamp(-1, h - 1) - y0 + 1).clamp_min(0)
     # only the faces whose box holds a pixel centre get row constants: the rest (most faces of a finely meshed car
@@ -314,7 +335,7 @@ def _face_rows(tri: torch.Tensor, n: torch.Tensor, nv0: torch.Tensor, sgn: torch
     inv_z = G[:, 2] / torch.where(sgn != 0, nv0, torch.ones_like(nv0))[:, None]
     table = _row_table(E, flat_edge, lo[:, :1].clamp(-1, w), hi[:, :1].clamp(-1, w), y0, inv_z)
     rowbase = fimg * (h * w) + y0.long() * w  # flat index of (x = 0, y0) per face
-    return _FaceRows(table, rows, rowbase, E, flat_edge, bool(flat_edge.any()), gid)
+    return _FaceRows(table, rows, rowbase, E, flat_edge, bool(flat_edge.any()), gid, G, nv0)
 
 
 def _edge_functions(G: torch.Tensor, sgn: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -374,8 +395,8 @@ def _row_spans(fr: _FaceRows, fid: torch.Tensor, dy: torch.Tensor, w: int, clamp
     inf = float("inf")
     tr = gather(fr.table, fid)
     yy = tr[:, 16] + dy
-    q = torch.addcmul(tr[:, 8:16], tr[:, :8], yy[:, None])
-    lu = q.view(-1, 2, 4).amax(2)  # (lower, -upper)
+    q = torch.addcmul(tr[:, 8:16], tr[:, :8], yy[:, None]).view(-1, 2, 4)
+    lu = torch.maximum(torch.maximum(q[:, :, 0], q[:, :, 1]), torch.maximum(q[:, :, 2], q[:, :, 3]))  # (lower, -upper)
     if fr.has_flat:  # rows outside a horizontal edge's half-plane are empty
         e_ = gather(fr.E, fid)
         bad = (fr.flat_edge[fid] & (e_[:, :, 1] * yy[:, None] + e_[:, :, 2] < 0)).any(1)
@@ -384,7 +405,7 @@ def _row_spans(fr: _FaceRows, fid: torch.Tensor, dy: torch.Tensor, w: int, clamp
     lu = torch.nan_to_num(lu, nan=inf, posinf=inf, neginf=-inf)
     xs = torch.ceil(lu - 1e-4).clamp(clamp_lo, clamp_hi)  # (xl, -xr)
     xl = xs[:, 0]
-    span = (1 - xs.sum(1)).clamp_min(0).long()
+    span = (1 - (xs[:, 0] + xs[:, 1])).clamp_min(0).long()
     zr = torch.stack([torch.addcmul(tr[:, 19], tr[:, 17], xl).addcmul_(tr[:, 18], yy), tr[:, 17]], 1)
     lr = torch.stack([gather(fr.rowbase, fid) + dy * w + xl.long(), fid if fr.gid is None else gather(fr.gid, fid)], 1)
     return zr, lr, span
@@ -417,10 +438,13 @@ def _resolve(buf: torch.Tensor, face_object: torch.Tensor) -> tuple[torch.Tensor
 
 
 def _barycentrics(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Tensor, Kinv: torch.Tensor,
-                  pix: torch.Tensor, pix_face: torch.Tensor, nb: int, size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+                  pix: torch.Tensor, pix_face: torch.Tensor, nb: int, size: tuple[int, int],
+                  rows: _FaceRows | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Differentiable perspective-correct barycentrics (M, 3) and camera z (M,) of the covered pixels ``pix``.
 
-    The planes get autograd only for the visible faces (a mark / cumsum compaction: no sort); an empty render
+    One autograd node (:class:`_BaryFn`, an analytic backward) joins them to ``verts_cam``; its forward reuses the
+    plane rows the scan set up (``rows``, the same values). When ``Kinv`` needs a gradient: autograd through the
+    ops, with the planes set up for the visible faces only (a mark / cumsum compaction: no sort). An empty render
     keeps the graph connected (backward works on it).
     """
     h, w = size
@@ -428,20 +452,105 @@ def _barycentrics(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torc
     if not pix.numel():
         zero = verts_cam.sum() * 0
         return verts_cam.new_zeros((0, 3)) + zero, verts_cam.new_zeros((0,)) + zero
-    seen = torch.zeros(faces.shape[0], dtype=torch.bool, device=pix.device)
-    seen[pix_face] = True
-    vis = torch.nonzero(seen).flatten()
-    slot = (torch.cumsum(seen, 0) - 1)[pix_face]
-    C, nv0 = _plane_rows(gather(verts_cam, gather(faces, vis)))
-    G = apply_matrix(C, Kinv.transpose(1, 2), gather(face_image, vis), batched=True)  # C @ Kinv per face
-    # t = G (u, v, 1) = C d for the ray d = Kinv (u, v, 1) of each pixel centre: (b1, b2, 1) n.d
     rem = pix.int() if nb * h * w < 2**31 else pix  # (int32 division is several times faster)
     rem = rem % (h * w) if nb > 1 else rem
-    p = torch.stack([rem % w, rem // w, torch.ones_like(rem)], -1).to(dtype)
-    t = torch.bmm(gather(G, slot), p[:, :, None])[:, :, 0]
+    u, v = (rem % w).to(dtype), (rem // w).to(dtype)
+    if Kinv.requires_grad or rows is None or rows.G is None:
+        seen = torch.zeros(faces.shape[0], dtype=torch.bool, device=pix.device)
+        seen[pix_face] = True
+        vis = torch.nonzero(seen).flatten()
+        slot = (torch.cumsum(seen, 0) - 1)[pix_face]
+        return _bary_forward(verts_cam, gather(faces, vis), gather(face_image, vis), Kinv, slot, u, v)[:2]
+    # the scanned faces' rows, of the faces that won a pixel only (many scanned faces win none: at patch resolution
+    # about half; the backward's per-face work is then on those alone): slot = each pixel's face among them
+    gid = rows.gid
+    inv = torch.empty(faces.shape[0], dtype=torch.long, device=pix.device)
+    inv[gid] = torch.arange(gid.shape[0], device=pix.device)
+    scanned = inv[pix_face]
+    seen = torch.zeros(gid.shape[0], dtype=torch.bool, device=pix.device)
+    seen[scanned] = True
+    vis = torch.nonzero(seen).flatten()
+    slot = (torch.cumsum(seen, 0) - 1)[scanned]
+    fid = gid.index_select(0, vis)
+    return _BaryFn.apply(verts_cam, rows.G.index_select(0, vis), rows.nv0.index_select(0, vis), slot, u, v,
+                         gather(faces, fid), gather(face_image, fid), Kinv)
+
+
+def _bary_forward(verts_cam, fv, fimg, Kinv, slot, u, v):
+    """Barycentrics (M, 3), depth (M,) of the pixels (u, v) of faces ``slot`` (rows of the visible faces ``fv``,
+    images ``fimg``), differentiable through its ops, and the faces' vertices, plane rows C, n . v0 and t (M, 3)."""
+    tri = gather(verts_cam, fv)
+    C, nv0 = _plane_rows(tri)
+    G = apply_matrix(C, Kinv.transpose(1, 2), fimg, batched=True)  # C @ Kinv per face
+    # t = G (u, v, 1) = C d for the ray d = Kinv (u, v, 1) of each pixel centre: (b1, b2, 1) n.d
+    Gs = gather(G, slot)
+    t = Gs[:, :, 0] * u[:, None]  # (mul, add in this order: the rounding of the bmm it replaces)
+    t += Gs[:, :, 1] * v[:, None]
+    t += Gs[:, :, 2]
     tn = t[:, 2:]
     b12 = t[:, :2] / tn
-    return torch.cat([1 - b12.sum(1, keepdim=True), b12], 1), gather(nv0, slot) / tn[:, 0]
+    return torch.cat([1 - b12.sum(1, keepdim=True), b12], 1), gather(nv0, slot) / tn[:, 0], tri, C, nv0, t
+
+
+class _BaryFn(torch.autograd.Function):
+    """:func:`_bary_forward` from the faces' plane rows ``G`` = C Kinv (F', 3, 3) and n . v0 (F',) (the scan's,
+    no autograd), with an analytic backward to the vertices (one node instead of ~40); ``fv`` (F', 3), ``fimg``
+    (F',): the faces' vertices and images."""
+
+    @staticmethod
+    def forward(ctx, verts_cam, G, nv0, slot, u, v, fv, fimg, Kinv):
+        Gs = gather(G, slot)
+        t = Gs[:, :, 0] * u[:, None]  # (mul, add in this order: the rounding of the bmm of _bary_forward)
+        t += Gs[:, :, 1] * v[:, None]
+        t += Gs[:, :, 2]
+        tn = t[:, 2]
+        b1, b2 = t[:, 0] / tn, t[:, 1] / tn  # (on columns: the same values as t[:, :2] / tn and their sum)
+        bary, depth = torch.stack([1 - (b1 + b2), b1, b2], 1), gather(nv0, slot) / tn
+        ctx.save_for_backward(verts_cam, fv, fimg, Kinv, slot, u, v, t, bary, depth)
+        return bary, depth
+
+    @staticmethod
+    def backward(ctx, g_bary, g_depth):
+        # per-pixel work on (M,) columns: CPU kernels are slow on narrow (M, 3) broadcasts and reductions
+        verts_cam, fv, fimg, Kinv, slot, u, v, t, bary, depth = ctx.saved_tensors
+        tri = gather(verts_cam, fv)
+        nf, m = tri.shape[0], t.shape[0]
+        inv = t[:, 2].reciprocal()
+        # b_k = t_k / t_n (k = 1, 2), b_0 = 1 - b_1 - b_2, z = n.v0 / t_n
+        if g_bary is not None:
+            g1, g2 = g_bary[:, 1] - g_bary[:, 0], g_bary[:, 2] - g_bary[:, 0]
+            gt = [g1 * inv, g2 * inv, torch.addcmul(g1 * bary[:, 1], g2, bary[:, 2]).mul_(inv).neg_()]
+        else:
+            gt = [t.new_zeros(m), t.new_zeros(m), t.new_zeros(m)]
+        g_nv0 = None
+        if g_depth is not None:
+            gzi = g_depth * inv
+            gt[2] = torch.addcmul(gt[2], gzi, depth, value=-1)
+            g_nv0 = t.new_zeros(nf).index_add_(0, slot, gzi)
+        # t = G (u, v, 1): dG = sum over the face's pixels of g_t (u, v, 1)^T; G = C Kinv: dC = dG Kinv^T
+        dG = t.new_zeros(3, 3, nf)
+        for i in range(3):
+            dG[i, 0].index_add_(0, slot, gt[i] * u)
+            dG[i, 1].index_add_(0, slot, gt[i] * v)
+            dG[i, 2].index_add_(0, slot, gt[i])
+        dC = apply_matrix(dG.permute(2, 0, 1), Kinv, fimg, batched=True)
+        # C rows (e2 x v0, v0 x e1, e1 x e2) of y = (v0, e1, e2); n.v0 = C_2 . v0
+        v0 = tri[:, 0]
+        e1, e2 = tri[:, 1] - v0, tri[:, 2] - v0
+        dC0, dC1, dC2 = dC[:, 0], dC[:, 1], dC[:, 2]
+        if g_nv0 is not None:
+            dC2 = dC2 + g_nv0[:, None] * v0
+        # row k = y[k - 1] x y[k]; for a x b: d a = b x g, d b = g x a, so gy[k] = y[k + 1] x dC[k + 1] + dC[k] x y[k - 1]
+        # (per row on (F', 3): no roll / cat copies of (F', 3, 3))
+        cross = torch.linalg.cross
+        gy0 = cross(e1, dC1, dim=-1) + cross(dC0, e2, dim=-1)
+        gy1 = cross(e2, dC2, dim=-1) + cross(dC1, v0, dim=-1)
+        gy2 = cross(v0, dC0, dim=-1) + cross(dC2, e1, dim=-1)
+        if g_nv0 is not None:
+            gy0 = gy0 + g_nv0[:, None] * cross(e1, e2, dim=-1)
+        g_tri = torch.stack([gy0 - (gy1 + gy2), gy1, gy2], 1)
+        g_v = torch.zeros_like(verts_cam).index_add_(0, fv.reshape(-1), g_tri.reshape(-1, 3))
+        return g_v, None, None, None, None, None, None, None, None
 
 
 def interpolate(attr: torch.Tensor, rast: Raster, faces: torch.Tensor, *, packed: bool = False) -> torch.Tensor:
@@ -455,9 +564,40 @@ def interpolate(attr: torch.Tensor, rast: Raster, faces: torch.Tensor, *, packed
         attr = attr[:, None]
     nb, (h, w) = rast.num_images, rast.size
     faces = faces.to(device=attr.device, dtype=torch.long)
-    a = gather(attr, gather(faces, rast.pix_face))  # (M, 3, C)
-    vals = torch.bmm(rast.pix_bary[:, None, :].to(attr.dtype), a)[:, 0]
+    vals = _InterpFn.apply(attr, rast.pix_bary.to(attr.dtype), gather(faces, rast.pix_face))
     if packed:
         return vals
     out = vals.new_zeros((nb * h * w, attr.shape[-1])).index_put_((rast.pix,), vals)
     return out.view(nb, h, w, attr.shape[-1])
+
+
+def _interp_forward(attr: torch.Tensor, bary: torch.Tensor, vi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """sum_k bary[:, k] attr[vi[:, k]] (M, C), and the gathered attributes (M, 3, C)."""
+    a = gather(attr, vi)
+    vals = a[:, 0] * bary[:, :1]  # (mul, add in this order: the rounding of a (1, 3) x (3, C) bmm)
+    vals += a[:, 1] * bary[:, 1:2]
+    vals += a[:, 2] * bary[:, 2:]
+    return vals, a
+
+
+class _InterpFn(torch.autograd.Function):
+    """:func:`_interp_forward` as one autograd node: attr's gradient is one index_add of b_k g, the barycentrics'
+    the dot products of g with the three vertices' attributes."""
+
+    @staticmethod
+    def forward(ctx, attr, bary, vi):
+        vals, a = _interp_forward(attr, bary, vi)
+        ctx.save_for_backward(bary, vi, a if ctx.needs_input_grad[1] else None)
+        ctx.num_verts = attr.shape[0]
+        return vals
+
+    @staticmethod
+    def backward(ctx, g):
+        bary, vi, a = ctx.saved_tensors
+        g_attr = g_bary = None
+        if ctx.needs_input_grad[0]:
+            g_attr = g.new_zeros(ctx.num_verts, g.shape[1]).index_add_(
+                0, vi.reshape(-1), (bary[:, :, None] * g[:, None, :]).reshape(-1, g.shape[1]))
+        if ctx.needs_input_grad[1]:
+            g_bary = torch.bmm(g[:, None, :], a.transpose(1, 2))[:, 0]
+        return g_attr, g_bary, None

@@ -67,6 +67,9 @@ def shade_lambert(albedo: torch.Tensor, normals: torch.Tensor, light_dir, ambien
     light = light / light.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     # n . l / |n| on one channel instead of normalising the 3-channel normals (fewer full-size ops)
     # (a matmul for the dot product and rsqrt of the squared norm: cheaper backward than a generic norm)
+    if (light.dim() == 1 and normals.dim() >= 2 and albedo.shape[:-1] == normals.shape[:-1] and not light.requires_grad
+            and isinstance(ambient, (int, float)) and isinstance(diffuse, (int, float))):
+        return _LambertFn.apply(albedo, normals, light, float(ambient), float(diffuse), bool(two_sided))
     if light.dim() == 1 and normals.dim() >= 1:
         dot = normals @ light[:, None]
     else:
@@ -74,6 +77,45 @@ def shade_lambert(albedo: torch.Tensor, normals: torch.Tensor, light_dir, ambien
     ndl = dot * torch.rsqrt((normals * normals).sum(-1, keepdim=True).clamp_min(1e-24))
     ndl = ndl.abs() if two_sided else ndl.clamp_min(0)
     return albedo * (ambient + diffuse * ndl)
+
+
+def _sum_last(x: torch.Tensor) -> torch.Tensor:
+    """``x.sum(-1, keepdim=True)`` (on columns for a few channels: CPU reductions over a short axis are slow)."""
+    if x.shape[-1] > 4:
+        return x.sum(-1, keepdim=True)
+    out = x[..., :1]
+    for i in range(1, x.shape[-1]):
+        out = out + x[..., i:i + 1]
+    return out
+
+
+class _LambertFn(torch.autograd.Function):
+    """:func:`shade_lambert` with a unit light (3,) that needs no gradient: the same forward ops, one autograd node
+    with an analytic backward to the albedo and the normals."""
+
+    @staticmethod
+    def forward(ctx, albedo, normals, light, ambient, diffuse, two_sided):
+        dot = normals @ light[:, None]
+        q = (normals * normals).sum(-1, keepdim=True)
+        r = torch.rsqrt(q.clamp_min(1e-24))
+        s = dot * r
+        f = ambient + diffuse * (s.abs() if two_sided else s.clamp_min(0))
+        ctx.save_for_backward(albedo, normals, light, dot, q, r, s, f)
+        ctx.diffuse, ctx.two_sided = diffuse, two_sided
+        return albedo * f
+
+    @staticmethod
+    def backward(ctx, g):
+        albedo, normals, light, dot, q, r, s, f = ctx.saved_tensors
+        g_albedo = g * f if ctx.needs_input_grad[0] else None
+        g_normals = None
+        if ctx.needs_input_grad[1]:
+            g_s = _sum_last(g * albedo) * ctx.diffuse
+            g_s = g_s * (torch.sign(s) if ctx.two_sided else (s >= 0).to(s.dtype))
+            # s = dot rsqrt(max(q, 1e-24)): d/d dot = r, d/dq = -dot r^3 / 2 (0 below the clamp)
+            g_q = torch.where(q >= 1e-24, g_s * dot * r * r * r * -0.5, 0)
+            g_normals = g_s * r * light + (2 * g_q) * normals
+        return g_albedo, g_normals, None, None, None, None
 
 
 def _unit(x: torch.Tensor) -> torch.Tensor:
@@ -133,7 +175,38 @@ def face_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
 
 
 def vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """Area-weighted unit vertex normals (V, 3) (zero for unused vertices). Differentiable."""
-    fn = face_normals(verts, faces.long())
-    vn = torch.zeros_like(verts).index_add(0, faces.reshape(-1).long(), fn.repeat_interleave(3, 0))
-    return vn / vn.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    """Area-weighted unit vertex normals (V, 3) (zero for unused vertices). Differentiable (one autograd node
+    with an analytic backward)."""
+    return _VertexNormals.apply(verts, faces.long())
+
+
+def _vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    fn = face_normals(verts, faces)
+    vn = torch.zeros_like(verts).index_add(0, faces.reshape(-1), fn.repeat_interleave(3, 0))
+    c = vn.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    return vn / c, vn, c
+
+
+class _VertexNormals(torch.autograd.Function):
+    """:func:`vertex_normals`: out = vn / max(|vn|, 1e-12), vn = sum of the adjacent faces' (v1 - v0) x (v2 - v0)."""
+
+    @staticmethod
+    def forward(ctx, verts, faces):
+        out, vn, c = _vertex_normals(verts, faces)
+        ctx.save_for_backward(verts, faces, out, c)
+        return out
+
+    @staticmethod
+    def backward(ctx, g):
+        verts, faces, out, c = ctx.saved_tensors
+        # through the normalisation (no gradient through the clamp below 1e-12)
+        # (sums of 3 on columns: CPU reductions over a size-3 axis are slow)
+        g_dot = g[:, :1] * out[:, :1] + g[:, 1:2] * out[:, 1:2] + g[:, 2:] * out[:, 2:]
+        g_vn = (g - torch.where(c > 1e-12, g_dot, 0) * out) / c
+        g3 = g_vn.index_select(0, faces.reshape(-1)).view(-1, 3, 3)
+        g_fn = g3[:, 0] + g3[:, 1] + g3[:, 2]
+        tri = verts.index_select(0, faces.reshape(-1)).view(-1, 3, 3)
+        a, b = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+        g_a, g_b = torch.linalg.cross(b, g_fn, dim=-1), torch.linalg.cross(g_fn, a, dim=-1)
+        g_tri = torch.stack([-(g_a + g_b), g_a, g_b], 1)
+        return torch.zeros_like(verts).index_add_(0, faces.reshape(-1), g_tri.view(-1, 3)), None

@@ -145,24 +145,24 @@ def antialias(color: torch.Tensor, rast: Raster, verts_cam: torch.Tensor, faces:
     B > 1), as nvdiffrast does without a topology hash. Differentiable w.r.t. ``color`` and ``verts_cam``
     (the edge positions).
     """
-    base, flat, fresh = _base_image(color, rast, background)
-    shape = base.shape
+    _check_color(color, rast, background)
     faces = faces.to(device=verts_cam.device, dtype=torch.long)
     if faces.shape[0] == 0 or rast.pix.numel() == 0:
-        return base
+        return _base_image(color, rast, background)[0]
     Kb, Kinv = _intrinsics(rast, K, verts_cam)
     topo = _topology_of(rast, faces, topology)
     with torch.no_grad():
         v = verts_cam.detach()
         edges = _edge_frames(_contour_corners(rast, v, faces, topo), v, Kb, Kinv, rast)
         cand = _edge_pixels(edges, chunk, v.dtype)
-        if cand is None:
-            return base
-        win = _winning_edges(cand, edges, rast, faces, verts_cam.dtype)
-        if win is None:
-            return base
-    dist = _winner_distance(verts_cam, Kb, rast.near, edges.clip, win).to(flat.dtype)[:, None]
-    return _blend(flat, dist, win, fresh, shape)
+        win = None if cand is None else _winning_edges(cand, edges, rast, faces, verts_cam.dtype)
+    if win is None:
+        return _base_image(color, rast, background)[0]
+    dist = _winner_distance(verts_cam, Kb, rast.near, edges.clip, win).to(color.dtype)[:, None]
+    if background is not None and torch.is_tensor(background) and background.requires_grad:
+        base, flat, fresh = _base_image(color, rast, background)  # autograd through the composite (to the background)
+        return _blend(flat, dist, win, fresh, base.shape)
+    return _composite_blend(color, rast, background, dist, win)
 
 
 @dataclass
@@ -218,6 +218,13 @@ class _Winners:
     edge_image: torch.Tensor
 
 
+def _check_color(color: torch.Tensor, rast: Raster, background) -> None:
+    fresh = background is not None
+    if color.dim() == 2 and (not fresh or color.shape[0] != rast.pix.numel()):
+        raise ValueError(f"antialias: a packed color must be (M, C) with M = {rast.pix.numel()} covered pixels and "
+                         f"needs a background, got {tuple(color.shape)}, background {'set' if fresh else 'None'}")
+
+
 def _base_image(color: torch.Tensor, rast: Raster, background) -> tuple[torch.Tensor, torch.Tensor, bool]:
     """The image before blending (``color`` over ``background``), its (B * H * W, C) view and whether it is a new
     tensor (then the blend may write into it)."""
@@ -225,9 +232,7 @@ def _base_image(color: torch.Tensor, rast: Raster, background) -> tuple[torch.Te
     c_dim = color.shape[-1]
     fresh = background is not None
     is_packed = color.dim() == 2
-    if is_packed and (not fresh or color.shape[0] != rast.pix.numel()):
-        raise ValueError(f"antialias: a packed color must be (M, C) with M = {rast.pix.numel()} covered pixels and "
-                         f"needs a background, got {tuple(color.shape)}, background {'set' if fresh else 'None'}")
+    _check_color(color, rast, background)
     shape = torch.Size((nb, h, w, c_dim))
     if fresh and (rast.pix.numel() or is_packed):
         # composite(color, rast.mask, background) as a fill and one scatter of the covered pixels (same values,
@@ -318,8 +323,8 @@ def _edge_frames(ci: torch.Tensor, v: torch.Tensor, Kb: torch.Tensor, Kinv: torc
             & (zs.amax(1) >= near))
     # the boxes of pixels within half a pixel of the segments
     wh = torch.tensor([w, h], dtype=ab.dtype, device=ab.device)
-    b0 = torch.ceil(ab.amin(1) - 0.5).clamp(min=torch.zeros_like(wh), max=wh)
-    b1 = torch.floor(ab.amax(1) + 0.5).clamp(min=-torch.ones_like(wh), max=wh - 1)
+    b0 = torch.ceil(torch.minimum(ab[:, 0], ab[:, 1]) - 0.5).clamp(min=torch.zeros_like(wh), max=wh)
+    b1 = torch.floor(torch.maximum(ab[:, 0], ab[:, 1]) + 0.5).clamp(min=-torch.ones_like(wh), max=wh - 1)
     bwh = torch.where(good[:, None], (b1 - b0 + 1).clamp_min(0), 0).long()
     # the step is one pixel along the axis closest to the inward normal
     n_in = perp * sgn[:, None]
@@ -334,9 +339,9 @@ def _edge_frames(ci: torch.Tensor, v: torch.Tensor, Kb: torch.Tensor, Kinv: torc
 
 @torch.no_grad()
 def _box_pixel_distances(le: torch.Tensor, fe: torch.Tensor, local: torch.Tensor, dtype: torch.dtype):
-    """Pixels ``local`` (N,) of the edges' boxes (their columns ``le``, ``fe`` of :class:`_Edges`): x, y, the
-    signed distance to the segment (beyond an end: to that endpoint) times the side sign (> 0 inside), and the
-    segment parameter t of the pixel's foot on the edge's line."""
+    """Pixels ``local`` (N,) of the edges' boxes (their columns ``le``, ``fe`` of :class:`_Edges`; the first 3 and 6
+    rows are enough): x, y, the signed distance to the segment (beyond an end: to that endpoint) times the side sign
+    (> 0 inside), and the segment parameter t of the pixel's foot on the edge's line."""
     px = le[0] + local % le[2]
     py = le[1] + local // le[2]
     qx, qy = px.to(dtype) - fe[0], py.to(dtype) - fe[1]
@@ -355,11 +360,12 @@ def _edge_pixels(edges: _Edges, chunk: int, dtype: torch.dtype) -> _Candidates |
     el, ef, bwh = edges.longs, edges.floats, edges.boxes
     cand = []
     for e, local in expand(bwh[:, 0] * bwh[:, 1], chunk):
-        le = el.index_select(1, e)
-        fe = ef.index_select(1, e)
-        px, py, d, t = _box_pixel_distances(le, fe, local, dtype)
+        # the columns the distances read for every box pixel; all of them for the pairs kept only
+        px, py, d, t = _box_pixel_distances(el[:3].index_select(1, e), ef[:6].index_select(1, e), local, dtype)
         keep = torch.nonzero(d.abs() < 0.5).flatten()
-        cand.append((e[keep], torch.stack([px[keep], py[keep]], -1), d[keep], t[keep], le[:, keep].T, fe[:, keep].T))
+        ek = e[keep]
+        cand.append((ek, torch.stack([px[keep], py[keep]], -1), d[keep], t[keep], el.index_select(1, ek).T,
+                     ef.index_select(1, ek).T))
     if not cand:
         return None
     return _Candidates(*(cand[0] if len(cand) == 1 else (torch.cat(c) for c in zip(*cand, strict=True))))
@@ -383,8 +389,8 @@ def _winning_edges(cand: _Candidates, edges: _Edges, rast: Raster, faces: torch.
     step = sxy[:, 1] * w + sxy[:, 0]
     wh_l = edges.wh.long()
     fwd_xy, bwd_xy = pxy + sxy, pxy - sxy
-    fwd_in = ((fwd_xy >= 0) & (fwd_xy < wh_l)).all(1)
-    bwd_in = ((bwd_xy >= 0) & (bwd_xy < wh_l)).all(1)
+    fwd_in, bwd_in = (fwd_xy >= 0) & (fwd_xy < wh_l), (bwd_xy >= 0) & (bwd_xy < wh_l)
+    fwd_in, bwd_in = fwd_in[:, 0] & fwd_in[:, 1], bwd_in[:, 0] & bwd_in[:, 1]  # (no reduction over a short axis)
     p_fwd = (pix + step).clamp(0, npix - 1)  # one step further into the object (read only where fwd_in)
     p_bwd = (pix - step).clamp(0, npix - 1)  # one step out
     face_flat, obj_flat = rast.face.reshape(-1), rast.object.reshape(-1)
@@ -394,7 +400,8 @@ def _winning_edges(cand: _Candidates, edges: _Edges, rast: Raster, faces: torch.
     fwd_ok = fwd_in & mask_flat[p_fwd] & (obj_flat[p_fwd] == le[:, 6])
     # outside: background, or something behind the edge that is not the surface continuing past it
     fv = gather(faces, face_flat[p_bwd].clamp_min(0))
-    touch = (fv[:, :, None] == e_v[:, None, :]).flatten(1).any(1)
+    touch = (fv == e_v[:, :1]) | (fv == e_v[:, 1:])
+    touch = touch[:, 0] | touch[:, 1] | touch[:, 2]
     bwd_ok = bwd_in & (~mask_flat[p_bwd] | ((depth_flat[p_bwd] > z_edge * (1 + 1e-4)) & ~touch))
     ok = torch.nonzero(fwd_ok & bwd_ok).flatten()
     if ok.numel() == 0:
@@ -456,3 +463,65 @@ def _blend(flat: torch.Tensor, dist: torch.Tensor, win: _Winners, fresh: bool, s
     if fresh:
         return flat.index_put_((win.pix,), out).view(shape)
     return flat.index_put((win.pix,), out).view(shape)
+
+
+def _blend_weights(dist: torch.Tensor, inside: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The weights (N, 3) of (col(q), col(q + step), col(q - step)) at coverage 0.5 + ``dist`` (N, 1) (see
+    :func:`_blend`) and their derivative in dist (N, 3)."""
+    poly = torch.tensor([[[-1.0, 1.0, 0.0], [2.0, 0.0, -2.0]], [[1.0, 0.0, -1.0], [2.0, -2.0, 0.0]]],
+                        dtype=dist.dtype, device=dist.device)[inside.long()]
+    wts = torch.addcmul(poly[:, 0], poly[:, 1], dist).mul_(dist) + torch.tensor([0.0, 0.5, 0.5], dtype=dist.dtype,
+                                                                                  device=dist.device)
+    return wts, torch.addcmul(poly[:, 0], poly[:, 1], dist, value=2.0)
+
+
+def _composite_blend(color: torch.Tensor, rast: Raster, background, dist: torch.Tensor, win: _Winners) -> torch.Tensor:
+    """``_blend(_base_image(color, rast, background), dist, win)`` as one autograd node (:class:`_BlendFn`; the
+    background gets no gradient)."""
+    nb, (h, w) = rast.num_images, rast.size
+    c_dim = color.shape[-1]
+    shape = torch.Size((nb, h, w, c_dim))
+    if background is None:
+        return _BlendFn.apply(color.reshape(nb * h * w, c_dim), dist, None, rast.pix, win, shape)
+    bg = torch.as_tensor(background, dtype=color.dtype, device=color.device)
+    src = color if color.dim() == 2 else gather(color.reshape(nb * h * w, c_dim), rast.pix)
+    return _BlendFn.apply(src, dist, bg, rast.pix, win, shape)
+
+
+class _BlendFn(torch.autograd.Function):
+    """The base image (``src``: the packed covered pixels over ``bg``, or with ``bg`` None the whole (B H W, C)
+    image) with the winners' pixels blended across their edges (:func:`_blend`), differentiable w.r.t. ``src`` and
+    ``dist``: one node instead of the scatters' and the blend's."""
+
+    @staticmethod
+    def forward(ctx, src, dist, bg, pix, win, shape):
+        if bg is None:
+            flat = src.clone()
+        else:
+            flat = torch.empty((shape.numel() // shape[-1], shape[-1]), dtype=src.dtype, device=src.device)
+            flat.view(shape).copy_(bg.expand(shape))
+            flat.index_put_((pix,), src)
+        wts, dwts = _blend_weights(dist, win.inside)
+        col3 = gather(flat, win.idx3)  # (N, 3, C)
+        out = col3[:, 0] * wts[:, :1]  # (mul, add in this order: the rounding of a (1, 3) x (3, C) bmm)
+        out += col3[:, 1] * wts[:, 1:2]
+        out += col3[:, 2] * wts[:, 2:]
+        flat.index_put_((win.pix,), out)
+        ctx.save_for_backward(pix, win.pix, win.idx3, wts, dwts, col3)
+        ctx.packed = bg is not None
+        return flat.view(shape)
+
+    @staticmethod
+    def backward(ctx, g):
+        pix, wpix, idx3, wts, dwts, col3 = ctx.saved_tensors
+        c_dim = g.shape[-1]
+        g = g.reshape(-1, c_dim)
+        g_out = g.index_select(0, wpix)  # (N, C)
+        g_src = g_dist = None
+        if ctx.needs_input_grad[0]:
+            gf = g.index_fill(0, wpix, 0)
+            gf.index_add_(0, idx3.reshape(-1), (wts[:, :, None] * g_out[:, None, :]).reshape(-1, c_dim))
+            g_src = gf.index_select(0, pix) if ctx.packed else gf
+        if ctx.needs_input_grad[1]:
+            g_dist = (torch.bmm(col3, g_out[:, :, None])[:, :, 0] * dwts).sum(1, keepdim=True)
+        return g_src, g_dist, None, None, None, None
