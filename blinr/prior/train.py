@@ -25,6 +25,7 @@ import logging
 import math
 import pickle
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -41,7 +42,9 @@ HELDOUT_SEED = 10_000_000  # procedural seeds >= this are never used for trainin
 
 
 @dataclass
-class TrainConfig:
+class TrainBase:
+    """What every training recipe has: the data (cars, seeds), the optimiser, checkpoints and threads."""
+
     n_train: int = 4000
     seed_offset: int = 0
     seed: int = 0
@@ -50,13 +53,19 @@ class TrainConfig:
     lr: float = 2e-3
     n_pts: int = 128
     n_surface: int = 2048
+    ckpt_every: int = 500
+    log_every: int = 50
+    threads: int = 1  # one intra-op thread: far faster than two on a shared, loaded 2-core machine
+
+
+@dataclass
+class TrainConfig(TrainBase):
+    """The shipped recipe: :class:`TrainBase` and the Chamfer phase that trains the deformation."""
+
     chamfer_from: float = 0.85
     chamfer_batch: int = 8
     chamfer_weight: float = 20.0
     pca_cars: int = 1500
-    ckpt_every: int = 500
-    log_every: int = 50
-    threads: int = 1  # one intra-op thread: far faster than two on a shared, loaded 2-core machine
 
 
 def training_latents(index: int, z_dim: int) -> tuple[np.ndarray, np.ndarray]:
@@ -75,38 +84,51 @@ def car_targets(car, grid_verts: np.ndarray, fine, mt_fine, trunc: float, n_surf
     return sdf, pts.astype(np.float32), labels.astype(np.int8), car.palette.astype(np.float32)
 
 
-def build_data(cfg: TrainConfig, G: Generator, cache: Path | None = None, progress: bool = True) -> dict:
-    if cache is not None and cache.exists():
-        d = dict(np.load(cache))
-        if len(d["sdf"]) == cfg.n_train:
-            return d
-    from tqdm import tqdm
-
+def fine_surface_grid(config: dict):
+    """The 1.5 x finer tet grid whose zero crossings give a training car's surface points, and its extractor."""
     from blinr.prior.dmtet import MarchingTets
 
-    c = G.config
-    fine = kuhn_tet_grid(tuple(int(1.5 * n) for n in c["cells"]), c["lo"], c["hi"])
-    mt_fine = MarchingTets(fine)
-    gv = G.grid_verts.cpu().numpy()
-    rng = np.random.default_rng(cfg.seed + 7)
+    fine = kuhn_tet_grid(tuple(int(1.5 * n) for n in config["cells"]), config["lo"], config["hi"])
+    return fine, MarchingTets(fine)
+
+
+def cached_data(cache: Path | None, n_train: int, key: str, build: Callable[[], dict[str, list]]) -> dict:
+    """The training data in ``cache`` when it holds ``n_train`` cars (rows of ``key``); else ``build()``'s per-car
+    lists stacked, with ``build_minutes``, written to ``cache`` atomically."""
+    if cache is not None and cache.exists():
+        d = dict(np.load(cache))
+        if len(d[key]) == n_train:
+            return d
     t0 = time.time()
-    out = {k: [] for k in ("sdf", "pts", "labels", "palette", "zs", "zt")}
-    seeds = range(cfg.seed_offset, cfg.seed_offset + cfg.n_train)
-    for s in tqdm(seeds, desc="procedural cars", disable=not progress, mininterval=2.0):
-        zs, zt = training_latents(s, c["z_dim"])
-        car = car_from_latent(zs, zt, seed=s)
-        for k, v in zip(out, car_targets(car, gv, fine, mt_fine, c["trunc"], cfg.n_surface, rng) + (zs, zt), strict=True):
-            out[k].append(v)
-    d = {k: np.stack(v) for k, v in out.items()}
+    d = {k: np.stack(v) for k, v in build().items()}
     d["build_minutes"] = np.array((time.time() - t0) / 60)
-    d["sdf"] = d["sdf"].astype(np.float16)
-    d["pts"] = d["pts"].astype(np.float16)
     if cache is not None:
         cache.parent.mkdir(parents=True, exist_ok=True)
         tmp = cache.with_suffix(".tmp.npz")
         np.savez(tmp, **d)
         tmp.replace(cache)
     return d
+
+
+def build_data(cfg: TrainConfig, G: Generator, cache: Path | None = None, progress: bool = True) -> dict:
+    def build() -> dict[str, list]:
+        from tqdm import tqdm
+
+        c = G.config
+        fine, mt_fine = fine_surface_grid(c)
+        gv = G.grid_verts.cpu().numpy()
+        rng = np.random.default_rng(cfg.seed + 7)
+        out = {k: [] for k in ("sdf", "pts", "labels", "palette", "zs", "zt")}
+        seeds = range(cfg.seed_offset, cfg.seed_offset + cfg.n_train)
+        for s in tqdm(seeds, desc="procedural cars", disable=not progress, mininterval=2.0):
+            zs, zt = training_latents(s, c["z_dim"])
+            sdf, pts, labels, palette = car_targets(car_from_latent(zs, zt, seed=s), gv, fine, mt_fine, c["trunc"],
+                                                    cfg.n_surface, rng)
+            for k, v in zip(out, (sdf.astype(np.float16), pts.astype(np.float16), labels, palette, zs, zt), strict=True):
+                out[k].append(v)
+        return out
+
+    return cached_data(cache, cfg.n_train, "sdf", build)
 
 
 def pca_init(G: Generator, sdf: np.ndarray, n: int, seed: int) -> None:
@@ -205,21 +227,31 @@ class _State:
     rng: np.random.Generator
 
 
+def resume_state(G: nn.Module, opt: torch.optim.Optimizer, cfg: TrainBase, ckpt_path: Path, resume: bool,
+                 device="cpu") -> _State | None:
+    """The state of the checkpoint at ``ckpt_path`` (same settings only), with its weights, optimiser and RNGs put
+    back; None when there is none (or ``resume`` is off)."""
+    if not (resume and ckpt_path.exists()):
+        return None
+    state = _State(step=0, elapsed=0.0, rng=np.random.default_rng(cfg.seed))
+    ck = load_checkpoint(ckpt_path, device)
+    check_same_config(ckpt_path, ck, cfg)
+    G.load_state_dict(ck["G"])
+    opt.load_state_dict(ck["opt"])
+    state.step, state.elapsed = ck["step"], ck.get("elapsed", 0.0)
+    state.rng.bit_generator.state = ck["rng"]
+    torch.set_rng_state(ck["torch_rng"])
+    log.info("resumed from %s at step %d", ckpt_path, state.step)
+    return state
+
+
 def _start(G: Generator, opt: torch.optim.Optimizer, data, cfg: TrainConfig, ckpt_path: Path, resume: bool,
            device) -> _State:
     """Resume from ``ckpt_path`` (same settings only) or initialise the SDF basis from a PCA of the training SDFs."""
-    state = _State(step=0, elapsed=0.0, rng=np.random.default_rng(cfg.seed))
-    if resume and ckpt_path.exists():
-        ck = load_checkpoint(ckpt_path, device)
-        check_same_config(ckpt_path, ck, cfg)
-        G.load_state_dict(ck["G"])
-        opt.load_state_dict(ck["opt"])
-        state.step, state.elapsed = ck["step"], ck.get("elapsed", 0.0)
-        state.rng.bit_generator.state = ck["rng"]
-        torch.set_rng_state(ck["torch_rng"])
-        log.info("resumed from %s at step %d", ckpt_path, state.step)
-    else:
+    state = resume_state(G, opt, cfg, ckpt_path, resume, device)
+    if state is None:
         pca_init(G, data["sdf"].astype(np.float32), cfg.pca_cars, cfg.seed)
+        state = _State(step=0, elapsed=0.0, rng=np.random.default_rng(cfg.seed))
     return state
 
 
@@ -315,8 +347,6 @@ def train(
     max_minutes: float | None = None,
 ) -> Generator:
     """Train G; returns it (eval mode). Writes ``out_dir/checkpoint.pt``, ``out_dir/prior.pt``, ``out_dir/train_log.jsonl``."""
-    from tqdm import tqdm
-
     cfg = cfg or TrainConfig()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -329,10 +359,26 @@ def train(
     data_minutes = max(float(data["build_minutes"]), (time.time() - t_start) / 60)
     params = list(G.parameters())
     opt = torch.optim.Adam(params, lr=cfg.lr)
-    ckpt_path = out / "checkpoint.pt"
-    state = _start(G, opt, data, cfg, ckpt_path, resume, device)
+    state = _start(G, opt, data, cfg, out / "checkpoint.pt", resume, device)
     batches = _Batches.from_data(data)
     ch_start = int(cfg.chamfer_from * cfg.steps)
+    train_minutes = optimise(G, opt, params, cfg, state, out,
+                             lambda: _step_losses(G, batches, cfg, state.rng, state.step >= ch_start, device),
+                             lambda r: dict(sdf=f"{r['sdf']:.4f}", seg=f"{r['seg']:.3f}", col=f"{r['col']:.3f}",
+                                            ch=f"{r['chamfer']:.4f}"), "train prior", progress, max_minutes)
+    return _finish(G, cfg, state.step, train_minutes + data_minutes, data_minutes, weights_out or out / "prior.pt")
+
+
+def optimise(G: nn.Module, opt: torch.optim.Optimizer, params: list, cfg: TrainBase, state: _State, out: Path,
+             step_losses: Callable[[], dict], postfix: Callable[[dict], dict], desc: str, progress: bool,
+             max_minutes: float | None) -> float:
+    """Adam steps from ``state.step`` to ``cfg.steps`` at the recipe's learning rate (:func:`_learning_rate`), each
+    on ``step_losses()`` (a dict with ``loss``), gradients clipped at 5; every ``log_every`` steps a line of
+    ``train_log.jsonl``, every ``ckpt_every`` steps and on Ctrl-C a checkpoint in ``out`` (what a resume reads).
+    Stops early past ``max_minutes``. Returns the minutes trained, this run and the resumed ones."""
+    from tqdm import tqdm
+
+    ckpt_path = out / "checkpoint.pt"
     _truncate_log(out / "train_log.jsonl", state.step)  # a resume repeats the steps after its checkpoint: drop them
     logf = open(out / "train_log.jsonl", "a")
     t0 = time.time()
@@ -340,7 +386,7 @@ def train(
     def save() -> None:
         _save_checkpoint(ckpt_path, G, opt, state, time.time() - t0, cfg)
 
-    bar = tqdm(total=cfg.steps, initial=state.step, desc="train prior", disable=not progress, mininterval=2.0)
+    bar = tqdm(total=cfg.steps, initial=state.step, desc=desc, disable=not progress, mininterval=2.0)
     G.train()
     try:
         while state.step < cfg.steps:
@@ -350,7 +396,7 @@ def train(
             lr = _learning_rate(cfg, state.step)
             for gparam in opt.param_groups:
                 gparam["lr"] = lr
-            losses = _step_losses(G, batches, cfg, state.rng, state.step >= ch_start, device)
+            losses = step_losses()
             opt.zero_grad(set_to_none=True)
             losses["loss"].backward()
             torch.nn.utils.clip_grad_norm_(params, 5.0)
@@ -360,8 +406,7 @@ def train(
             if state.step % cfg.log_every == 0 or state.step == cfg.steps:
                 rec = dict(step=state.step, **{k: v.item() for k, v in losses.items()}, lr=lr,
                            minutes=(state.elapsed + time.time() - t0) / 60)
-                bar.set_postfix(sdf=f"{rec['sdf']:.4f}", seg=f"{rec['seg']:.3f}", col=f"{rec['col']:.3f}",
-                                ch=f"{rec['chamfer']:.4f}")
+                bar.set_postfix(**postfix(rec))
                 logf.write(json.dumps(rec) + "\n")
                 logf.flush()
             if state.step % cfg.ckpt_every == 0:
@@ -374,5 +419,4 @@ def train(
     bar.close()
     save()
     logf.close()
-    train_minutes = (state.elapsed + time.time() - t0) / 60 + data_minutes
-    return _finish(G, cfg, state.step, train_minutes, data_minutes, weights_out or out / "prior.pt")
+    return (state.elapsed + time.time() - t0) / 60

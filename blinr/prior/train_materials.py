@@ -20,7 +20,6 @@ Checkpoints every ``ckpt_every`` steps (and on Ctrl-C); rerunning the same comma
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import time
 from dataclasses import asdict, dataclass
@@ -34,15 +33,14 @@ from blinr.prior.generator import WEIGHTS_PATH, load_prior, save_weights
 from blinr.prior.material_generator import MaterialGenerator
 from blinr.prior.materials import SLOTS, material_car_from_latent
 from blinr.prior.procedural import PARTS
-from blinr.prior.tetgrid import kuhn_tet_grid
 from blinr.prior.train import (
     HELDOUT_SEED,
-    _learning_rate,
-    _save_checkpoint,
+    TrainBase,
     _State,
-    _truncate_log,
-    check_same_config,
-    load_checkpoint,
+    cached_data,
+    fine_surface_grid,
+    optimise,
+    resume_state,
     training_latents,
 )
 
@@ -51,18 +49,9 @@ FROZEN = ("map_shape.", "shape_head.", "sdf_mean", "sdf_basis", "deform_basis")
 
 
 @dataclass
-class MaterialTrainConfig:
-    n_train: int = 4000
-    seed_offset: int = 0
-    seed: int = 0
+class MaterialTrainConfig(TrainBase):
     steps: int = 12000
-    batch: int = 48
-    lr: float = 2e-3
     n_pts: int = 384
-    n_surface: int = 2048
-    ckpt_every: int = 500
-    log_every: int = 50
-    threads: int = 1
     base_sha256: str = ""  # of the weights the training starts from (filled in by train_materials)
     recipe: str = "materials"
 
@@ -74,41 +63,29 @@ def _sha256(path: Path) -> str:
 def build_material_data(cfg: MaterialTrainConfig, G: MaterialGenerator, cache: Path | None = None,
                         progress: bool = True) -> dict:
     """Surface points, slot labels, albedo and specular there, and the slot tables of the training cars."""
-    if cache is not None and cache.exists():
-        d = dict(np.load(cache))
-        if len(d["pts"]) == cfg.n_train:
-            return d
-    from tqdm import tqdm
+    def build() -> dict[str, list]:
+        from tqdm import tqdm
 
-    from blinr.prior.dmtet import MarchingTets
-    from blinr.prior.materials import slot_targets_at
+        from blinr.prior.materials import slot_targets_at
 
-    c = G.config
-    fine = kuhn_tet_grid(tuple(int(1.5 * n) for n in c["cells"]), c["lo"], c["hi"])
-    mt_fine = MarchingTets(fine)
-    fine_verts = torch.as_tensor(fine.verts)
-    rng = np.random.default_rng(cfg.seed + 7)
-    t0 = time.time()
-    out = {k: [] for k in ("pts", "slots", "albedo", "spec", "slot_albedo", "slot_spec", "zs", "zt")}
-    seeds = range(cfg.seed_offset, cfg.seed_offset + cfg.n_train)
-    for s in tqdm(seeds, desc="procedural cars with materials", disable=not progress, mininterval=2.0):
-        zs, zt = training_latents(s, c["z_dim"])
-        car = material_car_from_latent(zs, zt, seed=s)
-        fs = torch.as_tensor(car.sdf(fine.verts, normalised=True), dtype=torch.float32)[None]
-        pts = mt_fine(fine_verts, fs).verts.numpy()
-        pts = pts[rng.choice(len(pts), cfg.n_surface, replace=len(pts) < cfg.n_surface)]
-        slots, alb, spec = slot_targets_at(car, pts, normalised=True)
-        for k, v in zip(out, (pts.astype(np.float16), slots.astype(np.int8), alb.astype(np.float16),
-                              spec.astype(np.float16), car.slot_albedo, car.slot_specular, zs, zt), strict=True):
-            out[k].append(v)
-    d = {k: np.stack(v) for k, v in out.items()}
-    d["build_minutes"] = np.array((time.time() - t0) / 60)
-    if cache is not None:
-        cache.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cache.with_suffix(".tmp.npz")
-        np.savez(tmp, **d)
-        tmp.replace(cache)
-    return d
+        fine, mt_fine = fine_surface_grid(G.config)
+        fine_verts = torch.as_tensor(fine.verts)
+        rng = np.random.default_rng(cfg.seed + 7)
+        out = {k: [] for k in ("pts", "slots", "albedo", "spec", "slot_albedo", "slot_spec", "zs", "zt")}
+        seeds = range(cfg.seed_offset, cfg.seed_offset + cfg.n_train)
+        for s in tqdm(seeds, desc="procedural cars with materials", disable=not progress, mininterval=2.0):
+            zs, zt = training_latents(s, G.config["z_dim"])
+            car = material_car_from_latent(zs, zt, seed=s)
+            fs = torch.as_tensor(car.sdf(fine.verts, normalised=True), dtype=torch.float32)[None]
+            pts = mt_fine(fine_verts, fs).verts.numpy()
+            pts = pts[rng.choice(len(pts), cfg.n_surface, replace=len(pts) < cfg.n_surface)]
+            slots, alb, spec = slot_targets_at(car, pts, normalised=True)
+            for k, v in zip(out, (pts.astype(np.float16), slots.astype(np.int8), alb.astype(np.float16),
+                                  spec.astype(np.float16), car.slot_albedo, car.slot_specular, zs, zt), strict=True):
+                out[k].append(v)
+        return out
+
+    return cached_data(cache, cfg.n_train, "pts", build)
 
 
 def _step_losses(G: MaterialGenerator, d: dict, cfg: MaterialTrainConfig, rng: np.random.Generator) -> dict:
@@ -144,7 +121,6 @@ def train_materials(out_dir, cfg: MaterialTrainConfig | None = None, resume: boo
                     weights_out=None, base=None, max_minutes: float | None = None) -> MaterialGenerator:
     """Train the materials prior; returns it (eval mode). Writes ``out_dir/checkpoint.pt``, ``out_dir/train_log.jsonl``,
     the weights (``weights_out``, default ``out_dir/prior.pt``) and the data cache."""
-    from tqdm import tqdm
 
     cfg = cfg or MaterialTrainConfig()
     base = Path(base) if base is not None else WEIGHTS_PATH
@@ -164,56 +140,11 @@ def train_materials(out_dir, cfg: MaterialTrainConfig | None = None, resume: boo
         p.requires_grad_(not name.startswith(FROZEN))
     params = [p for p in G.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params, lr=cfg.lr)
-    ckpt_path = out / "checkpoint.pt"
-    state = _State(step=0, elapsed=0.0, rng=np.random.default_rng(cfg.seed))
-    if resume and ckpt_path.exists():
-        ck = load_checkpoint(ckpt_path)
-        check_same_config(ckpt_path, ck, cfg)
-        G.load_state_dict(ck["G"])
-        opt.load_state_dict(ck["opt"])
-        state.step, state.elapsed = ck["step"], ck.get("elapsed", 0.0)
-        state.rng.bit_generator.state = ck["rng"]
-        torch.set_rng_state(ck["torch_rng"])
-    _truncate_log(out / "train_log.jsonl", state.step)
-    logf = open(out / "train_log.jsonl", "a")
-    t0 = time.time()
-
-    def save() -> None:
-        _save_checkpoint(ckpt_path, G, opt, state, time.time() - t0, cfg)
-
-    bar = tqdm(total=cfg.steps, initial=state.step, desc="train materials prior", disable=not progress, mininterval=2.0)
-    G.train()
-    try:
-        while state.step < cfg.steps:
-            if max_minutes is not None and (time.time() - t0) / 60 > max_minutes:
-                break
-            lr = _learning_rate(cfg, state.step)
-            for gparam in opt.param_groups:
-                gparam["lr"] = lr
-            losses = _step_losses(G, d, cfg, state.rng)
-            opt.zero_grad(set_to_none=True)
-            losses["loss"].backward()
-            torch.nn.utils.clip_grad_norm_(params, 5.0)
-            opt.step()
-            state.step += 1
-            bar.update(1)
-            if state.step % cfg.log_every == 0 or state.step == cfg.steps:
-                rec = dict(step=state.step, **{k: v.item() for k, v in losses.items()}, lr=lr,
-                           minutes=(state.elapsed + time.time() - t0) / 60)
-                bar.set_postfix(seg=f"{rec['seg']:.3f}", col=f"{rec['col']:.3f}", spec=f"{rec['spec']:.3f}")
-                logf.write(json.dumps(rec) + "\n")
-                logf.flush()
-            if state.step % cfg.ckpt_every == 0:
-                save()
-    except KeyboardInterrupt:
-        save()
-        bar.close()
-        logf.close()
-        raise
-    bar.close()
-    save()
-    logf.close()
-    train_minutes = (state.elapsed + time.time() - t0) / 60 + data_minutes
+    state = resume_state(G, opt, cfg, out / "checkpoint.pt", resume) or _State(0, 0.0, np.random.default_rng(cfg.seed))
+    train_minutes = optimise(G, opt, params, cfg, state, out, lambda: _step_losses(G, d, cfg, state.rng),
+                             lambda r: dict(seg=f"{r['seg']:.3f}", col=f"{r['col']:.3f}", spec=f"{r['spec']:.3f}"),
+                             "train materials prior", progress, max_minutes)
+    train_minutes += data_minutes
     G.eval()
     w_avg_shape = G.w_avg_shape.clone()  # the shipped prior's (the shape mapping is frozen): the same average car
     G.update_w_avg()
