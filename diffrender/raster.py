@@ -243,7 +243,8 @@ def rasterize(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torch.Te
     face (any integers >= 0); K (B, 3, 3) or (3, 3) (then B = num_images or max(face_image) + 1);
     size (H, W). Faces are two-sided; the parts closer than ``near`` are clipped (exactly, per pixel);
     zero-area faces are skipped. ``chunk`` bounds the candidate pixels processed at once (memory).
-    Raises ValueError on malformed or non-finite input (``check=False`` skips those checks).
+    Raises ValueError on malformed or non-finite input (``check=False`` skips those checks). The barycentrics'
+    backward reads ``verts_cam`` itself: change it in place before the backward and autograd refuses.
     ``cull_backfaces``: skip the faces whose counter-clockwise side faces away from the camera (n . v0 >= 0):
     for closed meshes with outward (CCW) winding the image is the same and about half the faces are skipped
     (``antialias`` still finds the contours: ``facing`` keeps every face's side). Default: two-sided faces.
