@@ -457,53 +457,56 @@ def _barycentrics(verts_cam: torch.Tensor, faces: torch.Tensor, face_image: torc
     rem = rem % (h * w) if nb > 1 else rem
     u, v = (rem % w).to(dtype), (rem // w).to(dtype)
     if Kinv.requires_grad or rows is None or rows.G is None:
-        seen = torch.zeros(faces.shape[0], dtype=torch.bool, device=pix.device)
-        seen[pix_face] = True
-        vis = torch.nonzero(seen).flatten()
-        slot = (torch.cumsum(seen, 0) - 1)[pix_face]
-        return _bary_forward(verts_cam, gather(faces, vis), gather(face_image, vis), Kinv, slot, u, v)[:2]
+        vis, slot = _compact(pix_face, faces.shape[0])
+        return _bary_forward(verts_cam, gather(faces, vis), gather(face_image, vis), Kinv, slot, u, v)
     # the scanned faces' rows, of the faces that won a pixel only (many scanned faces win none: at patch resolution
     # about half; the backward's per-face work is then on those alone): slot = each pixel's face among them
     gid = rows.gid
     inv = torch.empty(faces.shape[0], dtype=torch.long, device=pix.device)
     inv[gid] = torch.arange(gid.shape[0], device=pix.device)
-    scanned = inv[pix_face]
-    seen = torch.zeros(gid.shape[0], dtype=torch.bool, device=pix.device)
-    seen[scanned] = True
-    vis = torch.nonzero(seen).flatten()
-    slot = (torch.cumsum(seen, 0) - 1)[scanned]
+    vis, slot = _compact(inv[pix_face], gid.shape[0])
     fid = gid.index_select(0, vis)
     return _BaryFn.apply(verts_cam, rows.G.index_select(0, vis), rows.nv0.index_select(0, vis), slot, u, v,
                          gather(faces, fid), gather(face_image, fid), Kinv)
 
 
-def _bary_forward(verts_cam, fv, fimg, Kinv, slot, u, v):
-    """Barycentrics (M, 3), depth (M,) of the pixels (u, v) of faces ``slot`` (rows of the visible faces ``fv``,
-    images ``fimg``), differentiable through its ops, and the faces' vertices, plane rows C, n . v0 and t (M, 3)."""
-    tri = gather(verts_cam, fv)
-    C, nv0 = _plane_rows(tri)
-    G = apply_matrix(C, Kinv.transpose(1, 2), fimg, batched=True)  # C @ Kinv per face
-    # t = G (u, v, 1) = C d for the ray d = Kinv (u, v, 1) of each pixel centre: (b1, b2, 1) n.d
+def _compact(index: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The distinct values of ``index`` (entries of [0, n)) in increasing order, and each entry's position among
+    them (a mark / cumsum compaction: no sort)."""
+    seen = torch.zeros(n, dtype=torch.bool, device=index.device)
+    seen[index] = True
+    return torch.nonzero(seen).flatten(), (torch.cumsum(seen, 0) - 1)[index]
+
+
+def _plane_t(G: torch.Tensor, slot: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """t (M, 3) = G (u, v, 1) of the pixel centres (u, v) on faces ``slot`` of plane rows ``G`` (F', 3, 3): C d for the
+    pixel's ray d = Kinv (u, v, 1), which is (b1, b2, 1) n . d."""
     Gs = gather(G, slot)
-    t = Gs[:, :, 0] * u[:, None]  # (mul, add in this order: the rounding of the bmm it replaces)
+    t = Gs[:, :, 0] * u[:, None]  # (mul, add in this order: the rounding of a bmm)
     t += Gs[:, :, 1] * v[:, None]
     t += Gs[:, :, 2]
+    return t
+
+
+def _bary_forward(verts_cam, fv, fimg, Kinv, slot, u, v):
+    """Barycentrics (M, 3), depth (M,) of the pixels (u, v) of faces ``slot`` (rows of the visible faces ``fv``,
+    images ``fimg``), differentiable through its ops (to the vertices and ``Kinv``)."""
+    C, nv0 = _plane_rows(gather(verts_cam, fv))
+    G = apply_matrix(C, Kinv.transpose(1, 2), fimg, batched=True)  # C @ Kinv per face
+    t = _plane_t(G, slot, u, v)
     tn = t[:, 2:]
     b12 = t[:, :2] / tn
-    return torch.cat([1 - b12.sum(1, keepdim=True), b12], 1), gather(nv0, slot) / tn[:, 0], tri, C, nv0, t
+    return torch.cat([1 - b12.sum(1, keepdim=True), b12], 1), gather(nv0, slot) / tn[:, 0]
 
 
 class _BaryFn(torch.autograd.Function):
-    """:func:`_bary_forward` from the faces' plane rows ``G`` = C Kinv (F', 3, 3) and n . v0 (F',) (the scan's,
+    """:func:`_bary_forward`'s values from the faces' plane rows ``G`` = C Kinv (F', 3, 3) and n . v0 (F',) (the scan's,
     no autograd), with an analytic backward to the vertices (one node instead of ~40); ``fv`` (F', 3), ``fimg``
     (F',): the faces' vertices and images."""
 
     @staticmethod
     def forward(ctx, verts_cam, G, nv0, slot, u, v, fv, fimg, Kinv):
-        Gs = gather(G, slot)
-        t = Gs[:, :, 0] * u[:, None]  # (mul, add in this order: the rounding of the bmm of _bary_forward)
-        t += Gs[:, :, 1] * v[:, None]
-        t += Gs[:, :, 2]
+        t = _plane_t(G, slot, u, v)
         tn = t[:, 2]
         b1, b2 = t[:, 0] / tn, t[:, 1] / tn  # (on columns: the same values as t[:, :2] / tn and their sum)
         bary, depth = torch.stack([1 - (b1 + b2), b1, b2], 1), gather(nv0, slot) / tn

@@ -238,12 +238,18 @@ def _base_image(color: torch.Tensor, rast: Raster, background) -> tuple[torch.Te
         # composite(color, rast.mask, background) as a fill and one scatter of the covered pixels (same values,
         # cheaper than a broadcasting where and its backward)
         bg = torch.as_tensor(background, dtype=color.dtype, device=color.device)
-        flat = torch.empty((nb * h * w, c_dim), dtype=color.dtype, device=color.device)
-        flat.view(shape).copy_(bg.expand(shape))
-        flat.index_put_((rast.pix,), color if is_packed else gather(color.reshape(nb * h * w, c_dim), rast.pix))
+        flat = _over_background(color if is_packed else gather(color.reshape(nb * h * w, c_dim), rast.pix), rast.pix,
+                                bg, shape)
         return flat.view(shape), flat, fresh
     base = composite(color, rast.mask, background) if fresh else color
     return base, base.reshape(nb * h * w, c_dim), fresh
+
+
+def _over_background(packed: torch.Tensor, pix: torch.Tensor, bg: torch.Tensor, shape: torch.Size) -> torch.Tensor:
+    """(B * H * W, C): ``bg`` everywhere, the covered pixels ``pix`` set to ``packed`` (M, C)."""
+    flat = torch.empty((shape.numel() // shape[-1], shape[-1]), dtype=packed.dtype, device=packed.device)
+    flat.view(shape).copy_(bg.expand(shape))
+    return flat.index_put_((pix,), packed)
 
 
 def _intrinsics(rast: Raster, K: torch.Tensor | None, verts_cam: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -455,10 +461,7 @@ def _blend(flat: torch.Tensor, dist: torch.Tensor, win: _Winners, fresh: bool, s
     inside P1 = (1, 0, -1), P2 = (2, -2, 0) and outside P1 = (-1, 1, 0), P2 = (2, 0, -2).
     ``fresh``: ``flat`` is antialias's own tensor and is written in place.
     """
-    poly = torch.tensor([[[-1.0, 1.0, 0.0], [2.0, 0.0, -2.0]], [[1.0, 0.0, -1.0], [2.0, -2.0, 0.0]]],
-                        dtype=flat.dtype, device=flat.device)[win.inside.long()]
-    wts = torch.addcmul(poly[:, 0], poly[:, 1], dist).mul_(dist) + torch.tensor([0.0, 0.5, 0.5], dtype=flat.dtype,
-                                                                                  device=flat.device)
+    wts = _blend_weights(dist, win.inside)[0]
     out = torch.bmm(wts[:, None, :], gather(flat, win.idx3))[:, 0]
     if fresh:
         return flat.index_put_((win.pix,), out).view(shape)
@@ -495,12 +498,7 @@ class _BlendFn(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, src, dist, bg, pix, win, shape):
-        if bg is None:
-            flat = src.clone()
-        else:
-            flat = torch.empty((shape.numel() // shape[-1], shape[-1]), dtype=src.dtype, device=src.device)
-            flat.view(shape).copy_(bg.expand(shape))
-            flat.index_put_((pix,), src)
+        flat = src.clone() if bg is None else _over_background(src, pix, bg, shape)
         wts, dwts = _blend_weights(dist, win.inside)
         col3 = gather(flat, win.idx3)  # (N, 3, C)
         out = col3[:, 0] * wts[:, :1]  # (mul, add in this order: the rounding of a (1, 3) x (3, C) bmm)

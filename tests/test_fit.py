@@ -566,7 +566,8 @@ def test_the_light_fit_recovers_a_known_sun_and_explains_the_photo_better(prior)
 def test_light_parts_gains_and_config():
     """Gains have geometric mean 1 over the used cameras; the shipped prior's parts give specular weights in the
     table's range (the stand-in has none); a Lambert blend beside a light is refused."""
-    from blinr.fit.light import PART_SPECULAR, SunSky, part_specular
+    from blinr.fit.light import SunSky, part_specular
+    from blinr.prior.procedural import PART_SPECULAR
 
     light = SunSky(3, used=torch.tensor([True, False, True]))
     light.params["log_gain"] = torch.tensor([0.2, 5.0, 0.6])

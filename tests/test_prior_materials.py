@@ -125,7 +125,8 @@ def test_init_from_the_shipped_prior_renders_like_it(shipped):
 def test_the_light_model_uses_the_material_head(shipped, materials):
     from types import SimpleNamespace
 
-    from blinr.fit.light import PART_SPECULAR, part_specular
+    from blinr.fit.light import part_specular
+    from blinr.prior.procedural import PART_SPECULAR
 
     ws, wt = materials.sample_w(2, generator=torch.Generator().manual_seed(2))
     m = materials.generate(ws, wt)

@@ -26,9 +26,8 @@ import torch
 import diffrender as dr
 from blinr.fit.appearance import linear_to_srgb, srgb_to_linear
 
-# specular weight per part of the prior (blinr.prior.procedural.PARTS order): paint, glass, tyre, rim, headlight,
-# taillight, trim; a prior without parts gets DEFAULT_SPECULAR everywhere
-PART_SPECULAR = (0.3, 0.8, 0.02, 0.6, 0.6, 0.4, 0.1)
+# a prior without a specular field (no parts) gets DEFAULT_SPECULAR everywhere; the shipped prior's weights per part:
+# blinr.prior.procedural.PART_SPECULAR
 DEFAULT_SPECULAR = 0.2
 SHININESS = 48.0
 GAIN_SIGMA = 0.1  # log-gain spread of the cameras' exposures that the prior expects
@@ -147,25 +146,17 @@ class SunSky:
 
 @torch.no_grad()
 def part_specular(G, mesh, w_s: torch.Tensor, cache: dict, w_t: torch.Tensor | None = None) -> torch.Tensor | None:
-    """(V, 1) specular weight of every vertex of ``mesh``. A prior with a material head (``specular_field``, the
-    ``materials`` prior) gives it from its slot field at w_S and its per-slot weights at the current ``w_t``;
-    otherwise the prior's soft part weights times PART_SPECULAR (None for a prior without ``part_logits`` over those
-    parts: the constant DEFAULT_SPECULAR). The point-dependent part is cached per vertex tensor (the geometry stays
-    while w_S is frozen); no gradient flows to the latents through it."""
-    from blinr.prior.generator import has_part_field
-
-    if hasattr(G, "specular_field") and w_t is not None:
-        if cache.get("specular_field_of") is not mesh.verts:
-            cache["specular_field"] = G.specular_field(mesh.verts.detach(), mesh.vert_object, w_s.detach())
-            cache["specular_field_of"] = mesh.verts
-        return cache["specular_field"](w_t.detach())
-    if not has_part_field(G):
+    """(V, 1) specular weight of every vertex of ``mesh``: the prior's ``specular_field`` (the shipped prior: its soft
+    part weights times PART_SPECULAR; the ``materials`` prior: its slot weights times the slots' weights at the
+    current ``w_t``), or None for a prior without one (the constant DEFAULT_SPECULAR). The point-dependent part is
+    cached per vertex tensor (the geometry stays while w_S is frozen); no gradient flows to the latents through it."""
+    field = getattr(G, "specular_field", None)
+    if field is None:
         return None
     if cache.get("specular_of") is not mesh.verts:
-        weights = torch.softmax(G.part_logits(mesh.verts.detach(), mesh.vert_object, w_s.detach()), -1)
-        cache["specular"] = weights @ torch.tensor(PART_SPECULAR, dtype=weights.dtype, device=weights.device)[:, None]
+        cache["specular"] = field(mesh.verts.detach(), mesh.vert_object, w_s.detach())
         cache["specular_of"] = mesh.verts
-    return cache["specular"]
+    return None if cache["specular"] is None else cache["specular"](None if w_t is None else w_t.detach())
 
 
 def make_light(kind: str, vs, n_cameras: int, lr: float) -> SunSky | None:

@@ -27,14 +27,12 @@ def heldout_cars(n: int, start: int = HELDOUT_SEED, resolution: float = 0.03, ma
     return [make_car(start + i, resolution=resolution) for i in range(n)]
 
 
-def predicted_specular(G, verts: torch.Tensor, obj: torch.Tensor, w_s: torch.Tensor, w_t: torch.Tensor) -> torch.Tensor:
-    """(N,) specular weights a prior gives the fitter's light (:func:`blinr.fit.light.part_specular`) at points."""
-    from types import SimpleNamespace
-
-    from blinr.fit.light import DEFAULT_SPECULAR, part_specular
-
-    spec = part_specular(G, SimpleNamespace(verts=verts, vert_object=obj), w_s, {}, w_t)
-    return torch.full((len(verts),), DEFAULT_SPECULAR) if spec is None else spec[:, 0]
+def predicted_specular(G, verts: torch.Tensor, obj: torch.Tensor, w_s: torch.Tensor, w_t: torch.Tensor) -> torch.Tensor | None:
+    """(N,) specular weights the prior gives points (its ``specular_field``, what the fitter's light reads), or None
+    for a prior without one."""
+    field = getattr(G, "specular_field", None)
+    field = None if field is None else field(verts, obj, w_s)
+    return None if field is None else field(w_t)[:, 0]
 
 
 def _targets(G, cars, n_pts=2048, seed=0):
@@ -110,8 +108,9 @@ def mesh_metrics(G, w_s, w_t, cars: list[ProceduralCar], n_samples: int = 10000,
             with torch.no_grad():
                 vt = torch.as_tensor(v, device=G.device)
                 sp = predicted_specular(G, vt, torch.zeros(len(v), dtype=torch.long, device=G.device), w_s[i : i + 1],
-                                        w_t[i : i + 1]).cpu().numpy()
-            specular.append(float(np.abs(sp - car.slot_specular[car.vertex_slots][nn]).mean()))
+                                        w_t[i : i + 1])
+            if sp is not None:
+                specular.append(float(np.abs(sp.cpu().numpy() - car.slot_specular[car.vertex_slots][nn]).mean()))
     return dict(
         chamfer_pct=np.asarray(chamfer), colour_err=np.asarray(colour), closed=np.asarray(closed), faces=np.asarray(faces),
         specular_err=np.asarray(specular),

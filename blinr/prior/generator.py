@@ -255,6 +255,19 @@ class Generator(TetGridPrior):
         return self.mt(self.grid_positions(w_s, coeffs), sdf)
 
     # ------------------------------------------------------------------ texture field
+    def specular_field(self, points: torch.Tensor, obj: torch.Tensor,
+                       w_s: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor] | None:
+        """Specular weights (N, 1) at ``points`` of objects ``obj`` as a function of w_T: the soft part weights
+        times :data:`blinr.prior.procedural.PART_SPECULAR` (w_T does not change them); None without a part field
+        over those parts."""
+        from blinr.prior.procedural import PART_SPECULAR
+
+        if not has_part_field(self):
+            return None
+        weights = torch.softmax(self.part_logits(points, obj, w_s), -1)
+        spec = weights @ torch.tensor(PART_SPECULAR, dtype=weights.dtype, device=weights.device)[:, None]
+        return lambda w_t: spec
+
     def part_logits(self, points: torch.Tensor, obj: torch.Tensor, w_s: torch.Tensor) -> torch.Tensor:
         """Part logits (N, P) at points (N, 3) of objects ``obj`` (N,) given their w_S (B, Ds)."""
         return self._part_logits(posenc(points, self.config["pe_freqs"]), obj, w_s)

@@ -9,7 +9,7 @@ each with its own colour and specular weight from w_T.
 - Albedo: one RGB per slot from w_T (``palette_head``, (B, S, 3)); RGB = slot weights @ slot colours, the
   shipped prior's colour path with S slots instead of P parts (``colour_field`` / ``colour_rows`` unchanged).
 - Material: one specular weight per slot from w_T (``spec_head``, sigmoid); per point = slot weights @ them
-  (:meth:`specular_field`), used by :func:`blinr.fit.light.part_specular` instead of the fixed ``PART_SPECULAR``.
+  (:meth:`specular_field`), which overrides the shipped prior's fixed weight per part (``PART_SPECULAR``).
 
 Geometry and the mapping network of w_S are the shipped prior's (copied at the start of training and frozen,
 :mod:`blinr.prior.train_materials`): the same w_S gives the same mesh in both priors.
@@ -78,8 +78,8 @@ class MaterialGenerator(Generator):
     def init_from(self, G: Generator) -> None:
         """Copy a shipped-format generator's weights (geometry, both mappings, the part field); the slot logits and
         slot colours start as their part's (so the start renders like ``G``: the same colours and part weights);
-        the specular head starts at the shipped fixed per-part weights (``blinr.fit.light.PART_SPECULAR``)."""
-        from blinr.fit.light import PART_SPECULAR
+        the specular head starts at the shipped fixed per-part weights (:data:`blinr.prior.procedural.PART_SPECULAR`)."""
+        from blinr.prior.procedural import PART_SPECULAR
 
         last_pal = f"palette_head.{len(G.palette_head) - 1}."
         state = {k: v for k, v in G.state_dict().items() if not k.startswith(("seg_out.", last_pal))}

@@ -24,6 +24,9 @@ from blinr.mesh import TexturedMesh
 BODY_TYPES = ("sedan", "hatchback", "suv", "van", "pickup", "wagon", "coupe")
 PARTS = ("paint", "glass", "tyre", "rim", "headlight", "taillight", "trim")
 PAINT, GLASS, TYRE, RIM, HEADLIGHT, TAILLIGHT, TRIM = range(len(PARTS))
+# specular weight of each part (PARTS order) under the fitter's light (blinr.fit.light): glossy paint, glass, matte
+# rubber, chrome rims, lights, plastic trim
+PART_SPECULAR = (0.3, 0.8, 0.02, 0.6, 0.6, 0.4, 0.1)
 NORMALISED_HALF_EXTENT = 0.45
 
 # (name, probability, base rgb, jitter): white, black, greys and silver dominate (global fleet statistics)

@@ -326,8 +326,9 @@ class InrTracker:
 
     def _life(self, t: Track) -> int:
         """Lost frames a track survives: ``n_life``, or ``n_life_parked`` for a parked one (its fused pose holds)."""
-        parked = t.fusion is not None and t.fusion.motion.mode == "parked"
-        return self.config.n_life if not parked or self.config.n_life_parked is None else self.config.n_life_parked
+        if self.config.n_life_parked is None or not _parked(t):
+            return self.config.n_life
+        return self.config.n_life_parked
 
     def _age_unmatched(self, matched: set[int]) -> None:
         """Unmatched tracks are lost; one lost for more than ``n_life`` frames is removed."""
@@ -373,10 +374,14 @@ class InrTracker:
                 t.camera = cam
 
     def _output(self, t: Track) -> TrackOutput:
-        parked = t.fusion is not None and t.fusion.motion.mode == "parked"
-        most = max(self.config.report_lost, self.config.report_lost_parked if parked else 0)
+        most = max(self.config.report_lost, self.config.report_lost_parked if _parked(t) else 0)
         reported = t.state in ("tracked", "new") or (t.state == "lost" and t.lost_count <= most)
         return TrackOutput(track_id=t.track_id, box=t.box.copy(), score=t.score, label=t.label, state=t.state, age=t.age,
                            hits=t.hits, lost_count=t.lost_count, reported=reported, detection_index=t.detection_index,
                            affinity=t.affinity, velocity=t.kf.velocity, removed_reason=t.removed_reason,
                            motion=None if t.fusion is None else t.fusion.record(t.kf))
+
+
+def _parked(t: Track) -> bool:
+    """Whether the track's fusion holds it parked (its pose is the fused estimate of all its views)."""
+    return t.fusion is not None and t.fusion.motion.mode == "parked"
